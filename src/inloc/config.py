@@ -1,0 +1,238 @@
+"""One typed configuration with named presets. Every threshold of the pipeline lives here.
+
+Presets:
+  * ``paper``   - the authors' implementation (NetVLAD + VGG16 conv5/conv3 + DensePV); needs the
+                  NetVLAD weights file (see ``inloc.features.vgg16``).
+  * ``default`` - offline, no weights: DenseVLAD retrieval + dense RootSIFT grids + DensePV.
+  * ``fast``    - ``default`` with fewer candidates and binarized dense features.
+
+Parameters tied to InLoc's image sizes (1600x1200 cutouts, 4032x3024 queries) are expressed relative
+to image size here, with the conversion in the field comment.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field, fields, is_dataclass
+from pathlib import Path
+from typing import Any
+
+from .errors import InLocError
+
+
+@dataclass
+class ImageConfig:
+    max_side: int = 1600          # images with a longer side are resized (antialiased) before features
+
+
+@dataclass
+class DenseVLADConfig:
+    """DenseVLAD (Torii et al. CVPR 2015): RootSIFT on a dense grid at several scales, VLAD."""
+
+    bin_sizes: tuple[int, ...] = (4, 6, 8, 10)   # SIFT bin sizes (px): 16/24/32/40 px patches
+    step: int = 4                                 # grid step (px) at the working resolution
+    max_side: int = 640                           # images are resized to this long side first
+    vocab_size: int = 128                         # k-means centres (faiss), learned on the database
+    train_descriptors: int = 200_000              # descriptors sampled to learn the vocabulary
+    power_norm: float = 0.5                       # signed power normalisation exponent
+    whiten: bool = True                           # PCA-whitening learned on the database
+    pca_dim: int = 4096                           # output dimension (capped by database size)
+    seed: int = 0
+
+
+@dataclass
+class RetrievalConfig:
+    method: str = "densevlad"                     # "densevlad" | "netvlad"
+    top_k: int = 100                              # candidates shortlisted per query (paper: 100)
+    restrict_to_floor: str | None = None
+    netvlad_weights: str | None = None            # path; else searched in the torch hub cache
+    netvlad_format: str = "auto"                  # "auto" | "matlab" | "pytorch"
+    densevlad: DenseVLADConfig = field(default_factory=DenseVLADConfig)
+
+
+@dataclass
+class DenseFeatureConfig:
+    """Coarse + fine dense feature grids for DensePE."""
+
+    kind: str = "rootsift"        # "rootsift" (training-free) | "vgg16" (conv5/conv3 of NetVLAD)
+    max_side: int = 640           # working resolution (long side) of the dense grids
+    coarse_bin: int = 16          # rootsift: coarse cell size (px) and stride
+    coarse_stride: int = 16
+    fine_bin: int = 8             # rootsift: fine cell size (px) and stride
+    fine_stride: int = 8
+    smooth_ratio: float = 1 / 6   # gaussian sigma = bin * smooth_ratio before gradients
+    min_contrast: float = 0.01    # cells whose raw descriptor norm is below this are dropped
+    binarize: bool = False        # sign-binarized descriptors + Hamming matching (paper sec. 5.3)
+
+
+@dataclass
+class MatchingConfig:
+    coarse_neighbourhood: int = 1     # fine search under the (2n+1)^2 coarse cells around a match
+    mutual: bool = True
+
+
+@dataclass
+class HomographyConfig:
+    """Verification of tentative matches by up to two homographies (paper: re-ranking 100 -> 10)."""
+
+    enabled: bool = True
+    max_homographies: int = 2
+    ransac_iters: int = 10_000
+    confidence: float = 0.999
+    threshold_rel: float = 0.05       # inlier transfer error / image width (10 conv3 cells = 80 px @ 1600)
+    min_inliers_rel: float = 0.0133   # accept a homography only with > this * (fine cells) inliers
+                                      # (400 of 200x150 conv3 cells at 1600x1200)
+    min_tentatives: int = 10
+    rerank_top: int = 10              # candidates kept for pose estimation
+    retrieval_weight: float = 1.0     # re-rank score = weight * retrieval score + inliers
+
+
+@dataclass
+class PnPConfig:
+    threshold_deg: float = 1.0        # angular inlier threshold; pixels = f * tan(1 deg)
+    max_iters: int = 1000
+    min_iters: int = 100
+    confidence: float = 0.95
+    refine_iters: int = 10            # non-linear refinement rounds on the inliers (LO)
+    min_matches: int = 6
+    xyz_interpolation: str = "nearest"  # "nearest" | "bilinear" lookup of database 3D
+
+
+@dataclass
+class PVConfig:
+    """DensePV: render the scan from the candidate pose, compare DenseRootSIFT with the query."""
+
+    enabled: bool = True
+    render_scale: float | None = None       # fixed scale of the query size; None = auto
+    render_target_pixels: int = 504 * 378  # auto scale: ~the paper's 1/8 of 4032x3024 (never > 1)
+    point_source: str = "scan"              # "scan" (the candidate's scan) | "floor" (nearby scans too)
+    floor_radius_m: float = 10.0            # "floor": scans with centre within this radius
+    splat: int = 1                          # point splat size in pixels (1 = paper)
+    fill_holes: bool = False                # inpaint blank pixels before DenseSIFT (paper footnote)
+    sift_bin: int = 8
+    sift_step: int = 4
+    sift_smooth: float = 8 / 6
+    contrast_threshold: float = 0.005
+    min_mask_fraction: float = 0.0          # below this fraction of rendered pixels the score is 0
+
+
+@dataclass
+class AcceptanceConfig:
+    """When is the best pose trusted? Queries failing this are reported 'rejected' with evidence."""
+
+    enabled: bool = True
+    min_inliers: int = 15
+    min_inlier_ratio: float = 0.0
+    min_pv_score: float = 0.0
+    agree_position_m: float = 0.5           # candidates whose poses agree within this distance...
+    agree_rotation_deg: float = 10.0        # ...and angle vote for each other
+    min_agreeing: int = 1                   # votes needed (1 = the best pose alone)
+
+
+@dataclass
+class EvalConfig:
+    thresholds_m: tuple[float, ...] = (0.25, 0.5, 1.0)
+    threshold_deg: float = 10.0
+    fine_threshold: tuple[float, float] = (0.05, 5.0)
+    curve_max_m: float = 2.0
+
+
+@dataclass
+class Config:
+    name: str = "default"
+    image: ImageConfig = field(default_factory=ImageConfig)
+    retrieval: RetrievalConfig = field(default_factory=RetrievalConfig)
+    dense: DenseFeatureConfig = field(default_factory=DenseFeatureConfig)
+    matching: MatchingConfig = field(default_factory=MatchingConfig)
+    homography: HomographyConfig = field(default_factory=HomographyConfig)
+    pnp: PnPConfig = field(default_factory=PnPConfig)
+    pv: PVConfig = field(default_factory=PVConfig)
+    acceptance: AcceptanceConfig = field(default_factory=AcceptanceConfig)
+    evaluation: EvalConfig = field(default_factory=EvalConfig)
+    num_threads: int = 2
+
+    # ---------------------------------------------------------------------------------- I/O
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> "Config":
+        return _from_dict(cls, d)
+
+    def save(self, path: str | Path) -> None:
+        from .datasets.imageio import write_text
+
+        write_text(path, json.dumps(self.to_dict(), indent=2) + "\n")
+
+    @classmethod
+    def load(cls, path: str | Path) -> "Config":
+        p = Path(path)
+        if not p.is_file():
+            raise InLocError("config file not found", p)
+        try:
+            return cls.from_dict(json.loads(p.read_text()))
+        except (json.JSONDecodeError, TypeError) as e:
+            raise InLocError(f"invalid config ({e})", p) from None
+
+    def replace(self, **overrides: Any) -> "Config":
+        """Copy with dotted overrides, e.g. ``cfg.replace(**{"retrieval.top_k": 50})``."""
+        d = self.to_dict()
+        for key, value in overrides.items():
+            node = d
+            *parents, leaf = key.split(".")
+            for p in parents:
+                if p not in node or not isinstance(node[p], dict):
+                    raise InLocError(f"unknown config section {key!r}")
+                node = node[p]
+            if leaf not in node:
+                raise InLocError(f"unknown config key {key!r}")
+            node[leaf] = value
+        return Config.from_dict(d)
+
+
+def _from_dict(cls: type, d: dict[str, Any]) -> Any:
+    known = {f.name: f for f in fields(cls)}
+    unknown = set(d) - set(known)
+    if unknown:
+        raise InLocError(f"unknown config keys in {cls.__name__}: {sorted(unknown)}")
+    kwargs = {}
+    defaults = cls()
+    for name, value in d.items():
+        current = getattr(defaults, name)
+        if is_dataclass(current):
+            kwargs[name] = _from_dict(type(current), value)
+        elif isinstance(current, tuple) and isinstance(value, list):
+            kwargs[name] = tuple(value)
+        else:
+            kwargs[name] = value
+    return cls(**kwargs)
+
+
+def _paper() -> Config:
+    c = Config(name="paper")
+    c.retrieval.method = "netvlad"
+    c.dense.kind = "vgg16"
+    c.dense.max_side = 1600
+    c.pv.render_scale = 1 / 8
+    c.acceptance.enabled = False  # the paper always answers with the best pose
+    return c
+
+
+def _fast() -> Config:
+    c = Config(name="fast")
+    c.retrieval.top_k = 30
+    c.homography.rerank_top = 5
+    c.dense.binarize = True
+    return c
+
+
+PRESETS = {"default": Config, "paper": _paper, "fast": _fast}
+
+
+def get_config(name: str = "default") -> Config:
+    """A fresh Config of a named preset, or loaded from a JSON file path."""
+    if name in PRESETS:
+        return PRESETS[name]()
+    if name.endswith(".json"):
+        return Config.load(name)
+    raise InLocError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)} or a .json file")

@@ -1,0 +1,126 @@
+"""Dense SIFT / RootSIFT on a regular grid (VLFeat ``vl_dsift`` "fast" mode, vectorised numpy + OpenCV).
+
+Written by hand because no maintained Python package provides VLFeat's dense SIFT (cyvlfeat needs a
+compiled VLFeat; OpenCV's SIFT computes descriptors at keypoints with its own scale/orientation
+normalisation). One function serves DenseVLAD, the DensePE grids and DensePV's DenseRootSIFT.
+
+Definition (per descriptor: 4x4 spatial bins of ``bin_size`` px, 8 orientations, 128-D):
+  1. optional Gaussian smoothing (sigma = ``smooth_sigma``);
+  2. gradients by central differences; orientation ``atan2(gy, gx)`` (y down) split bilinearly between
+     the two nearest of 8 orientation bins, weighted by the gradient magnitude;
+  3. each orientation plane is convolved with the separable triangular kernel
+     ``max(0, 1 - |dx|/bin_size)`` (bilinear spatial binning; peak 1, i.e. not normalised) and sampled
+     at the 4x4 bin centres;
+  4. "fast" (flat) window: every bin is multiplied by one Gaussian weight ``exp(-o^2 / (2 w^2))`` where
+     ``o`` is the bin centre's offset in bins from the descriptor centre and ``w = 2`` (VLFeat's default
+     window size);
+  5. raw descriptor norm < ``contrast_threshold`` -> descriptor zeroed (the norm is reported); else L2
+     normalise, clamp at 0.2, L2 normalise; RootSIFT: ``sqrt(d / (|d|_1 + 1e-12))``.
+Grid: bin centres of the first descriptor at pixel 0 (VLFeat's default bounds); descriptor centres at
+``1.5 * bin_size + k * step`` along each axis, as many as fit so that the last bin centre is inside.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+N_ORI = 8
+N_BINS = 4
+WINDOW_SIZE = 2.0
+
+
+@dataclass(frozen=True)
+class DenseDescriptors:
+    desc: np.ndarray   # (ny, nx, 128) float32
+    xs: np.ndarray     # (nx,) descriptor centre x (pixels)
+    ys: np.ndarray     # (ny,) descriptor centre y
+    norm: np.ndarray   # (ny, nx) raw (pre-normalisation) descriptor norm: the contrast
+
+    @property
+    def grid_shape(self) -> tuple[int, int]:
+        return self.desc.shape[:2]
+
+    def centres(self) -> np.ndarray:
+        """(ny*nx, 2) (x, y) centres in row-major cell order."""
+        X, Y = np.meshgrid(self.xs, self.ys)
+        return np.stack([X.ravel(), Y.ravel()], axis=1)
+
+
+def to_gray(img: np.ndarray) -> np.ndarray:
+    """RGB uint8/float -> float32 gray in [0, 1] (uint8) or unchanged scale (float)."""
+    a = np.asarray(img)
+    if a.ndim == 3:
+        a = cv2.cvtColor(a if a.dtype == np.uint8 else a.astype(np.float32), cv2.COLOR_RGB2GRAY)
+    a = a.astype(np.float32)
+    return a / 255.0 if np.asarray(img).dtype == np.uint8 else a
+
+
+def orientation_planes(gray: np.ndarray, smooth_sigma: float | None = None) -> np.ndarray:
+    """(8, H, W) gradient magnitude split over 8 orientation bins (steps 1-2 above)."""
+    g = np.asarray(gray, np.float32)
+    if smooth_sigma and smooth_sigma > 0:
+        g = cv2.GaussianBlur(g, (0, 0), float(smooth_sigma), borderType=cv2.BORDER_REPLICATE)
+    gy, gx = np.gradient(g)
+    mag = np.hypot(gx, gy)
+    t = (np.arctan2(gy, gx) % (2 * np.pi)) * (N_ORI / (2 * np.pi))
+    b0 = np.floor(t).astype(np.int64) % N_ORI
+    w1 = (t - np.floor(t)).astype(np.float32)
+    planes = np.zeros((N_ORI,) + g.shape, np.float32)
+    for k in range(N_ORI):  # 8 iterations over whole images, not a per-pixel loop
+        planes[k] = mag * (np.where(b0 == k, 1 - w1, 0) + np.where((b0 + 1) % N_ORI == k, w1, 0))
+    return planes
+
+
+def triangular_kernel(bin_size: int) -> np.ndarray:
+    r = np.arange(-(bin_size - 1), bin_size, dtype=np.float32)
+    return 1.0 - np.abs(r) / bin_size
+
+
+def grid_positions(length: int, bin_size: int, step: int) -> np.ndarray:
+    """First-bin-centre coordinates of the descriptors along one axis."""
+    last = length - 1 - (N_BINS - 1) * bin_size
+    return np.arange(0, last + 1, step, dtype=np.int64) if last >= 0 else np.zeros(0, np.int64)
+
+
+def bin_weights() -> np.ndarray:
+    o = np.arange(N_BINS) - (N_BINS - 1) / 2
+    return np.exp(-o**2 / (2 * WINDOW_SIZE**2)).astype(np.float32)
+
+
+def normalize_sift(raw: np.ndarray, contrast_threshold: float = 0.0,
+                   root: bool = True) -> tuple[np.ndarray, np.ndarray]:
+    """(..., 128) raw histograms -> (normalised descriptors, raw norms) (step 5)."""
+    norm = np.linalg.norm(raw, axis=-1)
+    d = raw / np.maximum(norm, 1e-12)[..., None]
+    d = np.minimum(d, 0.2)
+    d /= np.maximum(np.linalg.norm(d, axis=-1), 1e-12)[..., None]
+    if root:
+        d = np.sqrt(d / (np.abs(d).sum(-1, keepdims=True) + 1e-12))
+    d[norm < max(contrast_threshold, 1e-12)] = 0
+    return d.astype(np.float32), norm.astype(np.float32)
+
+
+def dense_sift(gray: np.ndarray, bin_size: int, step: int, smooth_sigma: float | None = None,
+               contrast_threshold: float = 0.0, root: bool = True) -> DenseDescriptors:
+    """Dense (Root)SIFT of a float gray image (see the module docstring for the exact definition)."""
+    gray = np.asarray(gray, np.float32)
+    if gray.ndim != 2:
+        raise ValueError(f"dense_sift expects a 2-D gray image, got {gray.shape}")
+    planes = orientation_planes(gray, smooth_sigma)
+    k = triangular_kernel(bin_size)
+    for o in range(N_ORI):
+        planes[o] = cv2.sepFilter2D(planes[o], -1, k, k, borderType=cv2.BORDER_CONSTANT)
+    x0 = grid_positions(gray.shape[1], bin_size, step)
+    y0 = grid_positions(gray.shape[0], bin_size, step)
+    offs = np.arange(N_BINS) * bin_size
+    X = x0[:, None] + offs[None, :]          # (nx, 4)
+    Y = y0[:, None] + offs[None, :]          # (ny, 4)
+    s = planes[:, Y[:, :, None, None], X[None, None, :, :]]          # (8, ny, 4, nx, 4)
+    w = bin_weights()
+    s = s * w[None, None, :, None, None] * w[None, None, None, None, :]
+    raw = s.transpose(1, 3, 2, 4, 0).reshape(len(y0), len(x0), N_BINS * N_BINS * N_ORI)
+    desc, norm = normalize_sift(raw, contrast_threshold, root)
+    half = (N_BINS - 1) / 2 * bin_size
+    return DenseDescriptors(desc, x0 + half, y0 + half, norm)
