@@ -29,5 +29,291 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
 
+def _cmd_evaluate(sub) -> None:
+    p = sub.add_parser("evaluate", help="score a results file against reference poses; print the table")
+    p.add_argument("--results", required=True, help="results file: name qw qx qy qz tx ty tz per line")
+    p.add_argument("--reference", required=True,
+                   help="results-format file, InLoc-layout folder (query/reference_poses.txt) or RGB-D frames folder")
+    p.add_argument("--frames", help="START:STOP:STEP frame numbers when --reference is an RGB-D folder")
+    p.add_argument("--floors", help="'name floor' per line (per-floor tables)")
+    p.add_argument("--plot", help="write recall curves to this PNG")
+    p.add_argument("--config", default="default", help="preset name or config .json (evaluation section)")
+
+    def run(a) -> int:
+        from pathlib import Path
+
+        from .config import get_config
+        from .datasets.results import read_results
+        from .evaluation import metrics
+
+        reference, floors = metrics.load_reference(a.reference, a.frames)
+        if a.floors:
+            floors = metrics.read_floors(a.floors)
+        report = metrics.evaluate(read_results(a.results), reference, floors, get_config(a.config).evaluation)
+        print(metrics.format_table(report))
+        if a.plot:
+            from .evaluation.plots import plot_recall_curves
+
+            print(f"curves -> {plot_recall_curves({Path(a.results).name: report}, a.plot)}")
+        return 0
+
+    p.set_defaults(func=run)
+
+
+# ------------------------------------------------------------------------------- build / localize
+def _add_config_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--preset", default="default",
+                   help="configuration preset (default | fast | paper) or a config .json file")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a config value, e.g. --set retrieval.top_k=50 (repeatable)")
+
+
+def _config_from_args(args: argparse.Namespace):
+    import json
+
+    from .config import get_config
+
+    cfg = get_config(args.preset)
+    over = {}
+    for kv in args.set:
+        if "=" not in kv:
+            raise InLocError(f"--set expects KEY=VALUE, got {kv!r}")
+        k, v = kv.split("=", 1)
+        try:
+            over[k] = json.loads(v)
+        except json.JSONDecodeError:
+            over[k] = v
+    return cfg.replace(**over) if over else cfg
+
+
+def _add_rgbd_args(p: argparse.ArgumentParser, what: str) -> None:
+    g = p.add_argument_group(f"RGB-D frames ({what})")
+    g.add_argument("--frames", help="frame selection START:STOP:STEP (Python slice over frame numbers)")
+    g.add_argument("--color-intrinsics", help="colour camera: 3x3 K text file or fx,fy,cx,cy "
+                   "(default: 7-Scenes Kinect colour calibration fx 532.57 fy 531.54 cx 320 cy 240)")
+    g.add_argument("--depth-intrinsics", help="depth camera: 3x3 K file or fx,fy,cx,cy "
+                   "(default: camera-intrinsics.txt of the folder)")
+    g.add_argument("--depth-to-color", help="depth -> colour extrinsic: 'tx,ty,tz' metres or a 4x4 file "
+                   "t with X_colour = R X_depth + t (default: 7-Scenes Kinect, t = -(2.3, 0.6, 1.1) cm, i.e. "
+                   "-0.023,-0.006,-0.011: the published offset is the colour centre in the depth frame)")
+    g.add_argument("--registered", action="store_true",
+                   help="depth is already registered to the colour camera (default: off, because Kinect-style "
+                        "data has separate sensors and reading 3D at the same pixel biases poses by ~3 deg)")
+
+
+def _add_dask_args(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("distributed (dask.distributed, extra inloc[distributed])")
+    g.add_argument("--scheduler", help="dask scheduler address, e.g. tcp://host:8786 (a dask-jobqueue cluster)")
+    g.add_argument("--workers", type=int, help="run on a local dask cluster of N worker processes")
+
+
+def _spec_from_args(root: str, args: argparse.Namespace):
+    from .datasets.source import make_spec
+
+    return make_spec(root, frames=args.frames, color_intrinsics=args.color_intrinsics,
+                     depth_intrinsics=args.depth_intrinsics, depth_to_color=args.depth_to_color,
+                     registered=args.registered)
+
+
+def _cmd_build(sub) -> None:
+    p = sub.add_parser("build", help="build a localization database from a dataset folder",
+                       description="Compute global descriptors, the retrieval index and dense feature grids of "
+                       "every database image of SOURCE and store them under --out. SOURCE is an InLoc-layout "
+                       "folder (database/cutouts/..., e.g. a synthetic building) or a 7-Scenes-style RGB-D frames "
+                       "folder (frame-N.color.jpg / .depth.png / .pose.txt, directly or under frames/). "
+                       "An interrupted build resumes when re-run with the same arguments.")
+    p.add_argument("source")
+    p.add_argument("--out", required=True, help="database folder to create")
+    _add_config_args(p)
+    _add_rgbd_args(p, "when SOURCE is a frames folder")
+    _add_dask_args(p)
+
+    def run(a):
+        from .localizer import build_database
+
+        spec, cfg = _spec_from_args(a.source, a), _config_from_args(a)
+        if a.scheduler or a.workers:
+            from .distributed import build_database_distributed, client_for
+
+            with client_for(a.scheduler, a.workers) as client:
+                store = build_database_distributed(spec, cfg, a.out, client)
+        else:
+            store = build_database(spec, cfg, a.out)
+        print(f"database ready: {store.root}")
+    p.set_defaults(func=run)
+
+
+def _load_queries(a, store):
+    """Queries from one image, a folder of images, an InLoc-layout folder or an RGB-D frames folder."""
+    from pathlib import Path
+
+    from .datasets import inloc_layout, rgbd_frames
+    from .datasets.model import Query
+    from .datasets.source import detect_kind, load_source
+
+    q = Path(a.queries)
+    intr = getattr(a, "intrinsics", None)
+    if q.is_file():
+        files = [q]
+    elif q.is_dir() and (q / "database" / "cutouts").is_dir():
+        ds = inloc_layout.read_inloc_layout(q)
+        qs = ds.queries
+        if intr:
+            qs = [Query(x.name, x.image_path, rgbd_frames.parse_intrinsics(intr, x.camera.width, x.camera.height))
+                  for x in qs]
+        return [Query(x.name, x.image_path, x.camera) for x in qs]  # reference poses are never read here
+    elif q.is_dir():
+        try:
+            kind = detect_kind(q)
+        except InLocError:
+            kind = None
+        if kind == "rgbd":
+            spec = _spec_from_args(str(q), a)
+            if intr:
+                spec.color_intrinsics = intr
+            return [Query(x.name, x.image_path, x.camera) for x in load_source(spec, as_queries=True).queries]
+        files = sorted(p for p in q.iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png"))
+    else:
+        raise InLocError("query path not found", q)
+    if not files:
+        raise InLocError("no query images found", q)
+    out = []
+    for f in files:
+        w, h = inloc_layout.image_size(f)
+        cam = rgbd_frames.parse_intrinsics(intr, w, h) if intr else inloc_layout.iphone7_camera(w, h)
+        out.append(Query(f.name, f, cam))
+    return out
+
+
+def _cmd_localize(sub) -> None:
+    p = sub.add_parser("localize", help="localize query images against a built database",
+                       description="Localize queries and write the submission file (name qw qx qy qz tx ty tz, "
+                       "world->camera; rejected and failed queries are left out) plus a JSON-lines log with "
+                       "every stage's evidence (--out with .log.jsonl) and the config used (.config.json). "
+                       "QUERIES is one image, a folder of images, an InLoc-layout folder (its query/ images) or "
+                       "an RGB-D frames folder (poses in it are never read).")
+    p.add_argument("db", help="database folder made by `inloc build`")
+    p.add_argument("--queries", required=True)
+    p.add_argument("--out", required=True, help="results file to write")
+    p.add_argument("--intrinsics", help="query intrinsics: 3x3 K file or fx,fy,cx,cy at the image size "
+                   "(default: InLoc's iPhone 7 intrinsics scaled to the image; a layout's query/cameras.txt)")
+    p.add_argument("--floor", help="restrict retrieval to one floor/scene")
+    _add_config_args(p)
+    _add_rgbd_args(p, "when QUERIES is a frames folder")
+    _add_dask_args(p)
+
+    def run(a):
+        from .localizer import Localizer
+
+        loc = Localizer(a.db, _config_from_args(a) if (a.set or a.preset != "default") else None)
+        if a.floor:
+            loc.config.retrieval.restrict_to_floor = a.floor
+        queries = _load_queries(a, loc.store)
+        if a.scheduler or a.workers:
+            from .distributed import client_for, localize_distributed
+
+            with client_for(a.scheduler, a.workers) as client:
+                res = localize_distributed(a.db, queries, client, loc.config, a.out)
+        else:
+            res = loc.localize_batch(queries, a.out)
+        counts = {s: sum(r.status == s for r in res) for s in ("localized", "rejected", "failed")}
+        print(f"{len(res)} queries: " + ", ".join(f"{v} {k}" for k, v in counts.items()) + f" -> {a.out}")
+    p.set_defaults(func=run)
+
+
+def _cmd_report(sub) -> None:
+    p = sub.add_parser("report", help="write a static HTML report of a localization run",
+                       description="Per query: the query, the chosen database image with the PnP inlier matches, "
+                       "the view synthesized from the estimated pose, the DensePV error map and the pose error; "
+                       "a summary with recall curves and the table. Open OUT/index.html in a browser.")
+    p.add_argument("db", help="database folder the run used")
+    p.add_argument("--log", required=True, help="the .log.jsonl written by `inloc localize`")
+    p.add_argument("--reference", help="reference poses: results-format file or a dataset folder with poses")
+    p.add_argument("--out", required=True, help="report folder")
+    p.add_argument("--max-queries", type=int, default=60, help="queries shown in the per-query table")
+    p.add_argument("--frames", help="with an RGB-D frames folder as --reference: START:STOP:STEP")
+
+    def run(a):
+        from .evaluation.metrics import load_reference
+        from .evaluation.report import write_report
+        from .localizer import Localizer, read_log
+
+        ref, floors = load_reference(a.reference, a.frames) if a.reference else ({}, {})
+        out = write_report(read_log(a.log), Localizer(a.db), ref, floors, a.out, max_queries=a.max_queries)
+        print(f"report: {out}")
+    p.set_defaults(func=run)
+
+
+def _cmd_demo(sub) -> None:
+    p = sub.add_parser("demo", help="synthetic building -> build -> localize -> evaluate -> report",
+                       description="Generate the synthetic `demo` building (2 query floors + 1 confuser floor), build "
+                       "the database, localize its queries, print the recall table and write an HTML report. "
+                       "About 10 minutes on 2 cores.")
+    p.add_argument("--out", default="demo_out")
+    p.add_argument("--building", default="demo", help="synthetic building preset (tiny | demo)")
+    p.add_argument("--seed", type=int, default=0)
+    _add_config_args(p)
+
+    def run(a):
+        from pathlib import Path
+
+        from .demo import run_demo
+
+        run_demo(Path(a.out), a.building, a.seed, _config_from_args(a))
+    p.set_defaults(func=run)
+
+
+# ------------------------------------------------------------------------------- baselines (issue 8)
+def _cmd_ablation(sub) -> None:
+    from .baselines.ablation import ROWS
+
+    p = sub.add_parser("ablation", help="the paper's comparison table (baselines vs InLoc) on a built database",
+                       description="Run the paper's rows (Table 1 / Figure 5): Direct 2D-3D; BoW+SparsePE(+DensePV); "
+                       "DenseVLAD-or-NetVLAD + SparsePE(+DensePV); + DensePE(+DensePV) on QUERIES against the "
+                       "database DB, and write OUT/table.md, table.csv, curves.png, results/<row>.txt and "
+                       "errors.json. Sparse database features are cached in DB/baselines/.")
+    p.add_argument("db", help="database folder made by `inloc build`")
+    p.add_argument("--queries", required=True, help="as for `inloc localize`; must come with reference poses")
+    p.add_argument("--reference", help="reference poses (default: from --queries, e.g. an InLoc-layout folder)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--rows", nargs="+", choices=ROWS, help="subset of rows (default: all)")
+    p.add_argument("--limit", type=int, help="only the first N queries")
+    p.add_argument("--intrinsics", help="query intrinsics (as for `inloc localize`)")
+    _add_config_args(p)
+    _add_rgbd_args(p, "when QUERIES is a frames folder")
+
+    def run(a):
+        from .baselines.ablation import run_ablation
+        from .evaluation.metrics import load_reference
+        from .store import Store
+
+        cfg = _config_from_args(a) if (a.set or a.preset != "default") else None
+        queries = _load_queries(a, Store(a.db))
+        ref, floors = load_reference(a.reference or a.queries, a.frames)
+        queries = [q for q in queries if q.name in ref][: a.limit]
+        res = run_ablation(a.db, queries, ref, a.out, cfg, floors, a.rows)
+        print(res.table)
+        print(f"-> {res.out_dir}")
+    p.set_defaults(func=run)
+
+
+def _cmd_synth(sub) -> None:
+    p = sub.add_parser("synth", help="generate the synthetic building (InLoc layout with exact ground truth)",
+                       description="Generate a synthetic indoor building: floors with rooms, corridors and "
+                       "furniture, RGBD panoramic scans cut into 36 views each, and changed query views with "
+                       "reference poses, written in the InLoc layout at --out (complete or absent).")
+    p.add_argument("--preset", default="demo", help="tiny (unit tests), demo (make demo) or large (InLoc scale)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", required=True, help="output folder (must not exist unless --overwrite)")
+    p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")
+    p.add_argument("--workers", type=int, default=2, help="threads writing cutouts (output does not depend on it)")
+
+    def run(a):
+        from .datasets.synthetic import generate
+
+        print(generate(a.preset, a.seed, a.out, overwrite=a.overwrite, workers=a.workers))
+    p.set_defaults(func=run)
+
+
 if __name__ == "__main__":
     sys.exit(main())

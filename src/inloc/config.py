@@ -32,12 +32,37 @@ class DenseVLADConfig:
     bin_sizes: tuple[int, ...] = (4, 6, 8, 10)   # SIFT bin sizes (px): 16/24/32/40 px patches
     step: int = 4                                 # grid step (px) at the working resolution
     max_side: int = 640                           # images are resized to this long side first
+    smooth_ratio: float = 1 / 6                   # gaussian sigma = bin / 6 (vl_phow magnif 6)
+    contrast_threshold: float = 0.005             # raw-norm below this: descriptor dropped (vl_phow),
+                                                  # so flat regions do not vote for a word
     vocab_size: int = 128                         # k-means centres (faiss), learned on the database
     train_descriptors: int = 200_000              # descriptors sampled to learn the vocabulary
+    kmeans_iters: int = 20                        # faiss k-means iterations
     power_norm: float = 0.5                       # signed power normalisation exponent
     whiten: bool = True                           # PCA-whitening learned on the database
-    pca_dim: int = 4096                           # output dimension (capped by database size)
+    pca_dim: int = 4096                           # output dimension (capped by database size - 1)
+    whiten_train: int = 4096                      # database VLADs sampled to learn the whitening (bounds
+                                                  # memory: N x K*128 floats, and the N x N eigenproblem)
+    whiten_reg: float = 0.0                       # eigenvalue floor = reg * largest eigenvalue: damps
+                                                  # noise dims when whitening small databases
     seed: int = 0
+
+
+@dataclass
+class RetrievalGTConfig:
+    """Retrieval ground truth (``inloc.retrieval.evaluate``): when does a database image see the query's surface?
+
+    A database image is a positive when, on the same floor, >= ``min_overlap`` of its sampled 3D points project
+    inside the query image (reference pose), seen from both cameras within ``max_angle_deg`` of each other and
+    at distances within a factor ``max_scale``; images with no 3D fall back to pose proximity.
+    """
+
+    sample_step: int = 8              # every n-th pixel (both axes) of the database XYZ is tested
+    min_overlap: float = 0.10         # fraction of the sampled valid points that must be visible
+    max_angle_deg: float = 60.0       # angle between the two viewing rays of a point
+    max_scale: float = 2.0            # max ratio of the point's distances to the two camera centres
+    fallback_distance_m: float = 1.5  # no-XYZ fallback: camera centres within this distance...
+    fallback_angle_deg: float = 45.0  # ...and optical axes within this angle
 
 
 @dataclass
@@ -47,7 +72,10 @@ class RetrievalConfig:
     restrict_to_floor: str | None = None
     netvlad_weights: str | None = None            # path; else searched in the torch hub cache
     netvlad_format: str = "auto"                  # "auto" | "matlab" | "pytorch"
+    netvlad_bf16: bool = False                    # CPU bf16 autocast (benchmarks/RESULTS.md: ranking check)
+    netvlad_channels_last: bool = False           # channels_last memory format (CPU speed only)
     densevlad: DenseVLADConfig = field(default_factory=DenseVLADConfig)
+    gt: RetrievalGTConfig = field(default_factory=RetrievalGTConfig)  # recall@N ground truth
 
 
 @dataclass
@@ -56,19 +84,27 @@ class DenseFeatureConfig:
 
     kind: str = "rootsift"        # "rootsift" (training-free) | "vgg16" (conv5/conv3 of NetVLAD)
     max_side: int = 640           # working resolution (long side) of the dense grids
+    upsample: bool = True         # smaller images are upsampled to max_side too: the same relative grid
+                                  # for queries and cutouts (320x240 synthetic views: ~1-2 cm vs 4-12 cm)
     coarse_bin: int = 16          # rootsift: coarse cell size (px) and stride
     coarse_stride: int = 16
     fine_bin: int = 8             # rootsift: fine cell size (px) and stride
     fine_stride: int = 8
     smooth_ratio: float = 1 / 6   # gaussian sigma = bin * smooth_ratio before gradients
-    min_contrast: float = 0.01    # cells whose raw descriptor norm is below this are dropped
+    min_contrast: float = 0.005   # cells with raw descriptor norm / bin^2 (gradient energy per bin area,
+                                  # bin-size independent) below this are dropped (~7 % of a kitchen frame)
     binarize: bool = False        # sign-binarized descriptors + Hamming matching (paper sec. 5.3)
+    binary_threshold: str = "mean"  # "mean": sign(d - mean(d)), since RootSIFT is non-negative;
+                                    # "zero": plain sign (the paper's CNN features)
 
 
 @dataclass
 class MatchingConfig:
     coarse_neighbourhood: int = 1     # fine search under the (2n+1)^2 coarse cells around a match
     mutual: bool = True
+    refine: str = "parabola"          # sub-cell refinement of fine matches: "none" | "parabola" (1-D
+                                      # parabola fits on the similarity to the 3x3 neighbouring cells)
+    chunk: int = 1024                 # coarse matches processed per batch (bounds memory)
 
 
 @dataclass
@@ -76,6 +112,7 @@ class HomographyConfig:
     """Verification of tentative matches by up to two homographies (paper: re-ranking 100 -> 10)."""
 
     enabled: bool = True
+    method: str = "ransac"            # cv2 estimator: "ransac" | "usac" (LO-RANSAC) | "magsac"
     max_homographies: int = 2
     ransac_iters: int = 10_000
     confidence: float = 0.999
@@ -105,8 +142,14 @@ class PVConfig:
     enabled: bool = True
     render_scale: float | None = None       # fixed scale of the query size; None = auto
     render_target_pixels: int = 504 * 378  # auto scale: ~the paper's 1/8 of 4032x3024 (never > 1)
-    point_source: str = "scan"              # "scan" (the candidate's scan) | "floor" (nearby scans too)
-    floor_radius_m: float = 10.0            # "floor": scans with centre within this radius
+    point_source: str = "nearby"            # "scan": only the candidate's scan (paper) | "nearby": plus the
+                                            # scans of the same floor whose views centre within
+                                            # nearby_radius_m of the candidate pose (fuses RGB-D frames;
+                                            # fills what one scan does not see)
+    nearby_radius_m: float = 1.5
+    max_scans: int = 8                      # "nearby": at most this many scans (closest first)
+    max_points: int = 3_000_000             # random subsample above this (bounds rendering time)
+    cache_scans: int = 16                   # scan point clouds kept in memory by the localizer
     splat: int = 1                          # point splat size in pixels (1 = paper)
     fill_holes: bool = False                # inpaint blank pixels before DenseSIFT (paper footnote)
     sift_bin: int = 8
@@ -114,6 +157,9 @@ class PVConfig:
     sift_smooth: float = 8 / 6
     contrast_threshold: float = 0.005
     min_mask_fraction: float = 0.0          # below this fraction of rendered pixels the score is 0
+    shared_query_grid: bool = False         # True: query DenseRootSIFT once per query (normalised over the
+                                            # whole image) instead of per candidate mask (paper); faster,
+                                            # approximate at mask borders
 
 
 @dataclass
@@ -127,6 +173,12 @@ class AcceptanceConfig:
     agree_position_m: float = 0.5           # candidates whose poses agree within this distance...
     agree_rotation_deg: float = 10.0        # ...and angle vote for each other
     min_agreeing: int = 1                   # votes needed (1 = the best pose alone)
+    # added by DensePV (combined rule, see inloc.verify.acceptance): a lone winner (support below
+    # min_agreeing) is still accepted when its own evidence is strong; and the winner's PV score must beat
+    # the best DISAGREEING candidate's by this factor (1.0 = off: the argmax always passes)
+    strong_pv_score: float = float("inf")
+    strong_inlier_ratio: float = float("inf")
+    min_pv_margin: float = 1.0
 
 
 @dataclass
@@ -135,6 +187,39 @@ class EvalConfig:
     threshold_deg: float = 10.0
     fine_threshold: tuple[float, float] = (0.05, 5.0)
     curve_max_m: float = 2.0
+    curve_points: int = 201           # samples of the recall curve over 0..curve_max_m (1 cm steps at 2 m)
+
+
+@dataclass
+class BaselineConfig:
+    """Baselines of the paper's Table 1 / Figure 5 (issue 8): SparsePE, Direct 2D-3D, BoW (DisLoc family).
+
+    Sparse features are OpenCV SIFT (DoG) as RootSIFT: the paper's affine-covariant Hessian-affine
+    detector is not available in our dependencies.
+    """
+
+    sift_max_side: int = 1600            # images are resized (antialiased) to this long side before SIFT
+    sift_max_features: int = 8000        # strongest keypoints kept per image (0 = all)
+    sift_contrast: float = 0.02          # cv2 SIFT contrastThreshold (cv2 default 0.04; lower for weak texture)
+    sift_edge: float = 10.0              # cv2 SIFT edgeThreshold
+    match_mutual: bool = True            # SparsePE tentatives: mutual nearest neighbours
+    match_ratio: float | None = None     # Lowe ratio; None = no ratio test (paper: "not applied")
+    verify_model: str = "fundamental"    # SparsePE spatial verification: "fundamental" | "homography"
+    verify_threshold_rel: float = 0.005  # RANSAC threshold / image width (8 px at 1600 px)
+    verify_iters: int = 5000
+    verify_confidence: float = 0.999
+    verify_min_inliers: int = 12         # fewer verified matches -> candidate scores 0
+    pose_top: int = 10                   # re-ranked candidates that get a P3P-LO-RANSAC (paper: 10)
+    direct_top_images: int = 5           # Direct 2D-3D: matches of the images with most matches pooled
+    direct_index: str = "Flat"           # faiss index_factory string of the 3D descriptor set
+    bow_vocab_size: int = 4096           # k-means words (paper's DisLoc: 200K; capped by data)
+    bow_train_descriptors: int = 200_000
+    bow_kmeans_iters: int = 20
+    bow_he_bits: int = 64                # Hamming-embedding signature length
+    bow_he_threshold: int = 24           # max Hamming distance of a match (Jegou et al. 2008: 24 of 64)
+    bow_he_sigma: float = 16.0           # match weight exp(-h^2 / sigma^2)
+    bow_burstiness: bool = True          # intra-image burstiness normalisation (Jegou et al. 2009)
+    seed: int = 0
 
 
 @dataclass
@@ -149,6 +234,7 @@ class Config:
     pv: PVConfig = field(default_factory=PVConfig)
     acceptance: AcceptanceConfig = field(default_factory=AcceptanceConfig)
     evaluation: EvalConfig = field(default_factory=EvalConfig)
+    baselines: BaselineConfig = field(default_factory=BaselineConfig)  # issue 8
     num_threads: int = 2
 
     # ---------------------------------------------------------------------------------- I/O
@@ -213,7 +299,9 @@ def _paper() -> Config:
     c.retrieval.method = "netvlad"
     c.dense.kind = "vgg16"
     c.dense.max_side = 1600
-    c.pv.render_scale = 1 / 8
+    # pv.render_scale stays auto: it gives exactly the paper's 1/8 (504x378) for 4032x3024 queries and
+    # the same pixel count for smaller ones
+    c.pv.point_source = "scan"    # the ONE scan behind the candidate's database image
     c.acceptance.enabled = False  # the paper always answers with the best pose
     return c
 

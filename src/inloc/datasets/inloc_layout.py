@@ -44,7 +44,7 @@ DB_FOV_DEG = 60.0
 def iphone7_camera(width: int = IPHONE7_SIZE[0], height: int = IPHONE7_SIZE[1]) -> Camera:
     """InLoc query intrinsics (f = 3136 px at 4032x3024, centred), scaled to the actual image size."""
     fw, fh = IPHONE7_SIZE if width >= height else IPHONE7_SIZE[::-1]  # portrait photos too
-    full = Camera(IPHONE7_FOCAL, IPHONE7_FOCAL, fw / 2, fh / 2, fw, fh)
+    full = Camera(IPHONE7_FOCAL, IPHONE7_FOCAL, (fw - 1) / 2, (fh - 1) / 2, fw, fh)  # centre, (0,0)-pixel convention
     return full if (width, height) == (fw, fh) else full.scaled(width, height)
 
 
@@ -139,8 +139,9 @@ def _read_cameras(path: Path) -> dict[str, Camera]:
 
 
 def _write_cameras(path: Path, cams: dict[str, Camera]) -> None:
-    imageio.write_text(path, "".join(f"{n} {c.width} {c.height} {c.fx!r} {c.fy!r} {c.cx!r} {c.cy!r}\n"
-                                     for n, c in cams.items()))
+    # float(): numpy scalars repr as 'np.float64(...)' (numpy >= 2), which the reader cannot parse
+    imageio.write_text(path, "".join(f"{n} {c.width} {c.height} {float(c.fx)!r} {float(c.fy)!r} "
+                                     f"{float(c.cx)!r} {float(c.cy)!r}\n" for n, c in cams.items()))
 
 
 def _read_floors(path: Path) -> dict[str, str]:

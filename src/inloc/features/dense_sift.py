@@ -63,14 +63,17 @@ def orientation_planes(gray: np.ndarray, smooth_sigma: float | None = None) -> n
     if smooth_sigma and smooth_sigma > 0:
         g = cv2.GaussianBlur(g, (0, 0), float(smooth_sigma), borderType=cv2.BORDER_REPLICATE)
     gy, gx = np.gradient(g)
-    mag = np.hypot(gx, gy)
+    mag = np.hypot(gx, gy).ravel()
     t = (np.arctan2(gy, gx) % (2 * np.pi)) * (N_ORI / (2 * np.pi))
-    b0 = np.floor(t).astype(np.int64) % N_ORI
-    w1 = (t - np.floor(t)).astype(np.float32)
-    planes = np.zeros((N_ORI,) + g.shape, np.float32)
-    for k in range(N_ORI):  # 8 iterations over whole images, not a per-pixel loop
-        planes[k] = mag * (np.where(b0 == k, 1 - w1, 0) + np.where((b0 + 1) % N_ORI == k, w1, 0))
-    return planes
+    f = np.floor(t)
+    w1 = (t - f).astype(np.float32).ravel()
+    b0 = f.astype(np.intp).ravel() % N_ORI
+    # scatter each pixel's two bilinear shares into its two orientation planes (b0 != b0 + 1 mod 8)
+    planes = np.zeros((N_ORI, g.size), np.float32)
+    pix = np.arange(g.size)
+    planes[b0, pix] = mag * (1 - w1)
+    planes[(b0 + 1) % N_ORI, pix] = mag * w1
+    return planes.reshape((N_ORI,) + g.shape)
 
 
 def triangular_kernel(bin_size: int) -> np.ndarray:
@@ -92,12 +95,14 @@ def bin_weights() -> np.ndarray:
 def normalize_sift(raw: np.ndarray, contrast_threshold: float = 0.0,
                    root: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """(..., 128) raw histograms -> (normalised descriptors, raw norms) (step 5)."""
-    norm = np.linalg.norm(raw, axis=-1)
-    d = raw / np.maximum(norm, 1e-12)[..., None]
-    d = np.minimum(d, 0.2)
-    d /= np.maximum(np.linalg.norm(d, axis=-1), 1e-12)[..., None]
+    raw = np.asarray(raw, np.float32)
+    norm = np.sqrt(np.einsum("...i,...i->...", raw, raw))  # float32 throughout, in place below
+    d = raw * (1.0 / np.maximum(norm, 1e-12))[..., None]
+    np.minimum(d, 0.2, out=d)
+    d *= (1.0 / np.maximum(np.sqrt(np.einsum("...i,...i->...", d, d)), 1e-12))[..., None]
     if root:
-        d = np.sqrt(d / (np.abs(d).sum(-1, keepdims=True) + 1e-12))
+        d *= (1.0 / (np.abs(d).sum(-1) + 1e-12))[..., None]
+        np.sqrt(d, out=d)
     d[norm < max(contrast_threshold, 1e-12)] = 0
     return d.astype(np.float32), norm.astype(np.float32)
 
@@ -114,13 +119,16 @@ def dense_sift(gray: np.ndarray, bin_size: int, step: int, smooth_sigma: float |
         planes[o] = cv2.sepFilter2D(planes[o], -1, k, k, borderType=cv2.BORDER_CONSTANT)
     x0 = grid_positions(gray.shape[1], bin_size, step)
     y0 = grid_positions(gray.shape[0], bin_size, step)
-    offs = np.arange(N_BINS) * bin_size
-    X = x0[:, None] + offs[None, :]          # (nx, 4)
-    Y = y0[:, None] + offs[None, :]          # (ny, 4)
-    s = planes[:, Y[:, :, None, None], X[None, None, :, :]]          # (8, ny, 4, nx, 4)
+    ny, nx = len(y0), len(x0)
     w = bin_weights()
-    s = s * w[None, None, :, None, None] * w[None, None, None, None, :]
-    raw = s.transpose(1, 3, 2, 4, 0).reshape(len(y0), len(x0), N_BINS * N_BINS * N_ORI)
+    # bin (by, bx) of every descriptor sits on one strided sub-grid of the planes: 16 slices, no gather
+    raw = np.empty((ny, nx, N_BINS, N_BINS, N_ORI), np.float32)
+    for by in range(N_BINS if ny and nx else 0):
+        ys = slice(by * bin_size, by * bin_size + (ny - 1) * step + 1, step)
+        for bx in range(N_BINS):
+            xs = slice(bx * bin_size, bx * bin_size + (nx - 1) * step + 1, step)
+            raw[:, :, by, bx, :] = planes[:, ys, xs].transpose(1, 2, 0) * (w[by] * w[bx])
+    raw = raw.reshape(ny, nx, N_BINS * N_BINS * N_ORI)
     desc, norm = normalize_sift(raw, contrast_threshold, root)
     half = (N_BINS - 1) / 2 * bin_size
     return DenseDescriptors(desc, x0 + half, y0 + half, norm)

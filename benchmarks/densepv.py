@@ -1,0 +1,313 @@
+"""DensePV benchmarks: timing, DensePE alone vs DensePE + DensePV, acceptance trade-off.
+
+  python benchmarks/densepv.py timing  KITCHEN_DIR [--repeats 5]
+  python benchmarks/densepv.py kitchen KITCHEN_DIR --split near|wide --out runs/kitchen_near.json
+  python benchmarks/densepv.py layout  INLOC_LAYOUT_DIR --out runs/demo.json [--top-k 30]
+  python benchmarks/densepv.py analyse runs/*.json
+
+``kitchen``/``layout`` run a self-contained DensePE (dense RootSIFT grids -> coarse-to-fine matches ->
+homography re-ranking -> one P3P-LO-RANSAC per top-10 candidate; shortlist: all database images for the
+small kitchen database, DenseVLAD top-k for a layout) then DensePV on every candidate pose, and store
+every candidate's evidence (pose, inliers, ratio, PV score) with the reference pose. ``analyse`` replays
+the selection (inliers = DensePE alone, PV score = DensePE + DensePV) and acceptance rules on them.
+Timings on a shared 2-core CPU are noisy: medians are printed.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from inloc.config import AcceptanceConfig, Config, get_config
+from inloc.datasets.model import DatabaseImage, Dataset, Query
+from inloc.geometry import Camera, Pose, pose_error
+from inloc.verify import CandidateEvidence, decide, verify_candidates
+from inloc.verify.render import render_camera, render_points
+
+KITCHEN_FRAMES = range(300, 1000)
+
+
+# ------------------------------------------------------------------------------------------ data
+def kitchen_dataset(root: str) -> Dataset:
+    from inloc.datasets.rgbd_frames import SEVEN_SCENES_KINECT as K
+    from inloc.datasets.rgbd_frames import read_rgbd_frames
+
+    return read_rgbd_frames(root, KITCHEN_FRAMES, K.color_camera, K.depth_camera, K.depth_to_color)
+
+
+def kitchen_split(ds: Dataset, split: str, min_dist: float = 0.75) -> tuple[list[DatabaseImage], list[Query]]:
+    """near: temporal split (db 300-649 every 10th, queries 650-999 every 10th, 0.03-0.48 m apart);
+    wide: queries 700-795 every 5th, database = frames >= ``min_dist`` from EVERY query, every 8th."""
+    num = lambda d: int(d.scan.split("-")[1])  # noqa: E731  frame-000123
+    by_n = {num(d): d for d in ds.database}
+    if split == "near":
+        db = [by_n[n] for n in range(300, 650, 10)]
+        qs = [by_n[n] for n in range(650, 1000, 10)]
+    elif split == "wide":
+        qs = [by_n[n] for n in range(700, 800, 5)]
+        qc = np.array([q.pose.center for q in qs])
+        far = [d for n, d in sorted(by_n.items())
+               if np.linalg.norm(qc - d.pose.center, axis=1).min() >= min_dist]
+        db = far[::8]
+    else:
+        raise SystemExit(f"unknown split {split!r}")
+    return db, [Query(d.name, d.image_path, d.camera, d.pose, d.floor) for d in qs]
+
+
+# ------------------------------------------------------------------------------------ pipeline
+class MiniPE:
+    """DensePE over a fixed database list (grids cached in memory)."""
+
+    def __init__(self, db: list[DatabaseImage], cfg: Config):
+        from inloc.features.grids import extract_grids
+
+        self.db, self.cfg = db, cfg
+        t = time.perf_counter()
+        self.grids = [extract_grids(d.load_image(), cfg.dense) for d in db]
+        print(f"  database grids: {len(db)} images in {time.perf_counter() - t:.1f} s")
+
+    def candidates(self, rgb: np.ndarray, cam: Camera, shortlist: list[int] | None = None) -> tuple[list, dict]:
+        from inloc.features.grids import extract_grids
+        from inloc.matching.coarse_to_fine import match_coarse_to_fine
+        from inloc.matching.homography import rerank, verify
+        from inloc.pose.pnp import estimate_pose
+
+        cfg, T = self.cfg, {}
+        t = time.perf_counter()
+        qg = extract_grids(rgb, cfg.dense)
+        idx = list(range(len(self.db))) if shortlist is None else list(shortlist)
+        ms, nh = [], []
+        for i in idx:
+            m = match_coarse_to_fine(qg, self.grids[i], cfg.matching)
+            h = verify(m, qg.image_size, self.grids[i].image_size, len(self.grids[i].fine), cfg.homography)
+            ms.append(m)
+            nh.append(h.n_inliers)
+        order = rerank(np.zeros(len(idx)), np.array(nh), cfg.homography)
+        T["match"] = time.perf_counter() - t
+        t = time.perf_counter()
+        out = []
+        for k in order:
+            d = self.db[idx[k]]
+            est = estimate_pose(ms[k].q_xy, ms[k].db_xy, d.load_xyz(), cam, cfg.pnp)
+            out.append({"db": d.name, "db_index": idx[k], "n_h": int(nh[k]), "pose": est.pose,
+                        "n_inliers": int(est.n_inliers), "ratio": float(est.inlier_ratio)})
+        T["pnp"] = time.perf_counter() - t
+        return out, T
+
+
+def nearby_points(ds: Dataset, db: list[DatabaseImage], d: DatabaseImage, pose: Pose, radius: float,
+                  max_scans: int, cache: dict) -> tuple[np.ndarray, np.ndarray]:
+    """Points of the candidate's scan plus the database scans whose views centre within ``radius``."""
+    centres = {}
+    for e in db:
+        centres.setdefault(e.scan, []).append(e.pose.center)
+    dist = sorted((float(np.linalg.norm(np.mean(c, 0) - pose.center)), s) for s, c in centres.items() if s != d.scan)
+    scans = [d.scan] + [s for r, s in dist if r <= radius][: max_scans - 1]
+    parts = []
+    for s in scans:
+        if s not in cache:
+            cache[s] = ds.scans[s].load()
+        parts.append(cache[s])
+    return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
+
+
+def run(ds: Dataset, db: list[DatabaseImage], queries: list[Query], cfg: Config, out: Path,
+        shortlists: dict[str, list[int]] | None = None) -> None:
+    pe = MiniPE(db, cfg)
+    by_name = {d.name: d for d in db}
+    cache: dict = {}
+    recs = []
+    for qi, q in enumerate(queries):
+        rgb = q.load_image()
+        cands, T = pe.candidates(rgb, q.camera, None if shortlists is None else shortlists[q.name])
+        poses = [c["pose"] for c in cands]
+        for src in ("scan", "nearby"):
+            t = time.perf_counter()
+            if src == "scan":
+                pts = lambda i: _scan(ds, by_name[cands[i]["db"]], cache)  # noqa: E731
+            else:
+                pts = lambda i: nearby_points(ds, db, by_name[cands[i]["db"]], poses[i],  # noqa: E731
+                                              cfg.pv.nearby_radius_m, cfg.pv.max_scans, cache)
+            res = verify_candidates(rgb, q.camera, poses, pts, cfg.pv)
+            T[f"pv_{src}"] = time.perf_counter() - t
+            for c, r in zip(cands, res):
+                c[f"pv_{src}"] = float(r.score)
+        for c in cands:
+            p = c.pop("pose")
+            c["pose"] = None if p is None else [*p.quaternion.tolist(), *p.t.tolist()]
+            c["err"] = None if p is None else list(pose_error(q.pose, p))
+        recs.append({"query": q.name, "floor": q.floor, "candidates": cands, "timings": T})
+        best = max(cands, key=lambda c: c["pv_scan"]) if cands else None
+        print(f"  [{qi + 1}/{len(queries)}] {q.name}: PV best err {best and best['err']} "
+              f"t={ {k: round(v, 2) for k, v in T.items()} }", flush=True)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps({"config": cfg.name, "records": recs}, indent=1))
+    print(f"wrote {out}")
+
+
+def _scan(ds: Dataset, d: DatabaseImage, cache: dict):
+    if d.scan not in cache:
+        cache[d.scan] = ds.scans[d.scan].load()
+    return cache[d.scan]
+
+
+# --------------------------------------------------------------------------------------- analyse
+def _pose(v) -> Pose | None:
+    return None if v is None else Pose.from_qt(np.array(v[:4]), np.array(v[4:]))
+
+
+def recall(errs: list, thr=(0.25, 0.5, 1.0), deg=10.0) -> dict:
+    e = np.array([x if x is not None else (np.inf, np.inf) for x in errs], float).reshape(-1, 2)
+    r = {f"{t}m": 100 * float(np.mean((e[:, 0] <= t) & (e[:, 1] <= deg))) for t in thr}
+    fin = e[np.isfinite(e[:, 0])]
+    r["med_m"] = float(np.median(e[:, 0])) if len(e) else float("nan")
+    r["med_deg"] = float(np.median(e[:, 1])) if len(e) else float("nan")
+    r["n"] = len(e)
+    r["n_pose"] = len(fin)
+    return r
+
+
+def evidence(rec: dict, src: str) -> list[CandidateEvidence]:
+    return [CandidateEvidence(_pose(c["pose"]), c["n_inliers"], c["ratio"], c[f"pv_{src}"], 0.0, c["db"])
+            for c in rec["candidates"]]
+
+
+def analyse(paths: list[str], correct=(0.5, 10.0)) -> None:
+    rules = {
+        "argmax (paper)": AcceptanceConfig(enabled=False),
+        "inliers>=15": AcceptanceConfig(min_inliers=15),
+        "ratio>=0.25": AcceptanceConfig(min_inliers=15, min_inlier_ratio=0.25),
+        "agree>=2": AcceptanceConfig(min_inliers=15, min_agreeing=2),
+        "agree>=2|ratio>=0.25": AcceptanceConfig(min_inliers=15, min_agreeing=2, strong_inlier_ratio=0.25),
+        "agree>=2|ratio>=0.2": AcceptanceConfig(min_inliers=15, min_agreeing=2, strong_inlier_ratio=0.2),
+        "agree>=3|ratio>=0.25": AcceptanceConfig(min_inliers=15, min_agreeing=3, strong_inlier_ratio=0.25),
+        "default": get_config().acceptance,
+    }
+    for p in paths:
+        data = json.loads(Path(p).read_text())
+        recs = data["records"]
+        print(f"\n== {p} ({len(recs)} queries)")
+        pe = []
+        for r in recs:
+            ok = [c for c in r["candidates"] if c["pose"] is not None]
+            pe.append(max(ok, key=lambda c: c["n_inliers"])["err"] if ok else None)
+        print(f"  DensePE alone (most inliers):  {_fmt(recall(pe))}")
+        for src in ("scan", "nearby"):
+            pv = []
+            for r in recs:
+                ok = [c for c in r["candidates"] if c["pose"] is not None]
+                pv.append(max(ok, key=lambda c: c[f"pv_{src}"])["err"] if ok else None)
+            print(f"  DensePE + DensePV ({src:6s}):    {_fmt(recall(pv))}")
+        oracle = [min((c["err"] for c in r["candidates"] if c["err"]), key=lambda e: e[0], default=None)
+                  for r in recs]
+        print(f"  oracle (best of top-10):       {_fmt(recall(oracle))}")
+        print(f"  acceptance (PV {'nearby'}, correct = {correct[0]} m & {correct[1]} deg): "
+              "kept-correct / correct, rejected-wrong / wrong")
+        for name, rule in rules.items():
+            kc = c_all = rw = w_all = 0
+            for r in recs:
+                d = decide(evidence(r, "nearby"), rule)
+                if d.best_index is None:
+                    w_all += 1
+                    rw += 1
+                    continue
+                e = r["candidates"][d.best_index]["err"]
+                good = e[0] <= correct[0] and e[1] <= correct[1]
+                c_all += good
+                w_all += not good
+                kc += good and d.accepted
+                rw += (not good) and (not d.accepted)
+            print(f"    {name:24s} kept {kc}/{c_all}  rejected {rw}/{w_all}")
+        tim = {k: float(np.median([r["timings"][k] for r in recs])) for k in recs[0]["timings"]}
+        print("  median timings (s): " + ", ".join(f"{k} {v:.2f}" for k, v in tim.items()))
+
+
+def _fmt(r: dict) -> str:
+    return (f"{r['0.25m']:5.1f} / {r['0.5m']:5.1f} / {r['1.0m']:5.1f} %  median {100 * r['med_m']:.1f} cm "
+            f"{r['med_deg']:.2f} deg  ({r['n_pose']}/{r['n']} with a pose)")
+
+
+# ---------------------------------------------------------------------------------------- timing
+def timing(root: str, repeats: int) -> None:
+    ds = kitchen_dataset(root)
+    cfg = get_config().pv
+    db = {d.name: d for d in ds.database}
+    q = db["frame-000700.color.jpg"]
+    pts = [ds.scans[f"frame-{n:06d}"].load() for n in range(690, 730, 5)]  # 8 frames fused ("nearby")
+    xyz, rgb = np.concatenate([p[0] for p in pts]), np.concatenate([p[1] for p in pts])
+    img = q.load_image()
+    big_cam = q.camera.scaled(4032, 3024)
+    big = cv2.resize(img, (4032, 3024), interpolation=cv2.INTER_CUBIC)
+    print(f"points rendered per candidate: {len(xyz)} (8 fused RGB-D frames)")
+    for name, im, cam in (("640x480", img, q.camera), ("4032x3024", big, big_cam)):
+        rc = render_camera(cam, cfg)
+        poses = [q.pose] * 10
+        tr, t1, t10 = [], [], []
+        for _ in range(repeats):
+            t = time.perf_counter()
+            render_points(xyz, rgb, q.pose, rc)
+            tr.append(time.perf_counter() - t)
+            t = time.perf_counter()
+            verify_candidates(im, cam, poses[:1], [(xyz, rgb)], cfg)
+            t1.append(time.perf_counter() - t)
+            t = time.perf_counter()
+            verify_candidates(im, cam, poses, [(xyz, rgb)] * 10, cfg)
+            t10.append(time.perf_counter() - t)
+            t = time.perf_counter()
+        print(f"query {name} -> render {rc.width}x{rc.height}: render {np.median(tr):.3f} s, "
+              f"1 candidate {np.median(t1):.3f} s, query with 10 candidates {np.median(t10):.2f} s "
+              f"(median of {repeats})")
+        sh = cfg.__class__(**{**cfg.__dict__, "shared_query_grid": True})
+        t = time.perf_counter()
+        verify_candidates(im, cam, poses, [(xyz, rgb)] * 10, sh)
+        print(f"    shared_query_grid=True: query with 10 candidates {time.perf_counter() - t:.2f} s (1 run)")
+
+
+# ------------------------------------------------------------------------------------------ main
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("mode", choices=["timing", "kitchen", "layout", "analyse"])
+    ap.add_argument("paths", nargs="+")
+    ap.add_argument("--split", default="near", choices=["near", "wide"])
+    ap.add_argument("--out", default="runs/densepv.json")
+    ap.add_argument("--config", default="default")
+    ap.add_argument("--top-k", type=int, default=30, help="layout: DenseVLAD shortlist size")
+    ap.add_argument("--max-queries", type=int, default=None)
+    ap.add_argument("--repeats", type=int, default=5)
+    a = ap.parse_args()
+    cfg = get_config(a.config)
+    if a.mode == "timing":
+        timing(a.paths[0], a.repeats)
+    elif a.mode == "analyse":
+        analyse(a.paths)
+    elif a.mode == "kitchen":
+        ds = kitchen_dataset(a.paths[0])
+        db, qs = kitchen_split(ds, a.split)
+        qs = qs[: a.max_queries]
+        print(f"kitchen {a.split}: {len(db)} database frames, {len(qs)} queries; nearest database camera "
+              f"{np.median([min(np.linalg.norm(q.pose.center - d.pose.center) for d in db) for q in qs]):.2f} m "
+              "(median)")
+        run(ds, db, qs, cfg, Path(a.out))
+    else:
+        from inloc.datasets.inloc_layout import read_inloc_layout
+        from inloc.retrieval.densevlad import DenseVLAD
+
+        ds = read_inloc_layout(a.paths[0])
+        qs = [q for q in ds.queries if q.pose is not None][: a.max_queries]
+        t = time.perf_counter()
+        dv = DenseVLAD(cfg.retrieval.densevlad)
+        G = dv.fit_describe(d.load_image() for d in ds.database)
+        sl = {}
+        for q in qs:
+            s = G @ dv.describe(q.load_image()).ravel()
+            sl[q.name] = list(np.argsort(-s)[: a.top_k])
+        print(f"DenseVLAD shortlists (top {a.top_k}) in {time.perf_counter() - t:.0f} s")
+        run(ds, ds.database, qs, cfg, Path(a.out), sl)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,479 @@
+"""Orchestration, and only that: ``build_database`` and ``Localizer``.
+
+Data flow per query (paper sec. 4): global descriptor -> top-k shortlist (retrieval) -> dense coarse-to-fine
+matching + homography verification of every shortlisted image -> re-rank (retrieval score + inliers) ->
+top-n -> one P3P-LO-RANSAC per candidate -> DensePV score per candidate pose -> best pose -> acceptance rule
+-> ``LocalizationResult`` (localized | rejected | failed) holding every stage's evidence.
+"""
+from __future__ import annotations
+
+import json
+import time
+import traceback
+from collections import OrderedDict
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Iterable, Sequence
+
+import numpy as np
+from tqdm import tqdm
+
+from .config import Config, get_config
+from .datasets.imageio import atomic_path, write_text
+from .datasets.model import DatabaseImage, Dataset, Query
+from .datasets.results import write_results
+from .datasets.source import SourceSpec, load_source, make_spec
+from .errors import InLocError
+from .features.grids import extract_grids, grids_from_cnn_maps
+from .geometry import Camera, Pose
+from .matching.coarse_to_fine import match_coarse_to_fine
+from .matching.homography import rerank, verify
+from .pose.pnp import estimate_pose
+from .retrieval import make_global_describer
+from .retrieval.index import GlobalIndex
+from .store import Store
+from .verify.acceptance import CandidateEvidence, decide
+from .verify.pv import verify_candidates
+
+STATUSES = ("localized", "rejected", "failed")
+
+
+# --------------------------------------------------------------------------------------- results
+@dataclass
+class CandidateResult:
+    """Evidence for one re-ranked database image."""
+
+    db_name: str
+    retrieval_rank: int
+    retrieval_score: float
+    n_tentatives: int
+    n_homography_inliers: int
+    rerank_score: float
+    pose: Pose | None = None
+    n_inliers: int = 0
+    inlier_ratio: float = 0.0
+    pnp_reason: str | None = None
+    pv_score: float = 0.0
+
+    def to_json(self) -> dict:
+        d = asdict(self)
+        d["pose"] = _pose_json(self.pose)
+        return d
+
+
+@dataclass
+class LocalizationResult:
+    query: str
+    status: str                                   # "localized" | "rejected" | "failed"
+    pose: Pose | None = None                      # best pose (kept for rejected queries too, as evidence)
+    db_name: str | None = None                    # database image of the best pose
+    reason: str | None = None                     # why rejected / failed
+    candidates: list[CandidateResult] = field(default_factory=list)
+    shortlist: list[tuple[str, float]] = field(default_factory=list)
+    inlier_q_xy: np.ndarray | None = None         # best candidate's PnP inliers: query pixels
+    inlier_db_xy: np.ndarray | None = None        # ... and the matching database pixels
+    evidence: dict = field(default_factory=dict)
+    timings: dict[str, float] = field(default_factory=dict)
+    camera: Camera | None = None                  # the query camera used
+
+    @property
+    def localized(self) -> bool:
+        return self.status == "localized"
+
+    def to_json(self) -> dict:
+        return {
+            "query": self.query, "status": self.status, "pose": _pose_json(self.pose), "db_name": self.db_name,
+            "reason": self.reason, "candidates": [c.to_json() for c in self.candidates],
+            "shortlist": [[n, float(s)] for n, s in self.shortlist],
+            "inlier_q_xy": None if self.inlier_q_xy is None else np.round(self.inlier_q_xy, 2).tolist(),
+            "inlier_db_xy": None if self.inlier_db_xy is None else np.round(self.inlier_db_xy, 2).tolist(),
+            "evidence": _jsonable(self.evidence), "timings": self.timings,
+            "camera": None if self.camera is None else asdict(self.camera),
+        }
+
+    @classmethod
+    def from_json(cls, d: dict) -> "LocalizationResult":
+        cands = []
+        for c in d.get("candidates", []):
+            c = dict(c)
+            c["pose"] = _pose_from_json(c.get("pose"))
+            cands.append(CandidateResult(**c))
+        arr = lambda v: None if v is None else np.asarray(v, float).reshape(-1, 2)  # noqa: E731
+        return cls(d["query"], d["status"], _pose_from_json(d.get("pose")), d.get("db_name"), d.get("reason"),
+                   cands, [tuple(x) for x in d.get("shortlist", [])], arr(d.get("inlier_q_xy")),
+                   arr(d.get("inlier_db_xy")), d.get("evidence", {}), d.get("timings", {}),
+                   Camera(**d["camera"]) if d.get("camera") else None)
+
+
+def _pose_json(p: Pose | None) -> dict | None:
+    return None if p is None else {"q": p.quaternion.tolist(), "t": p.t.tolist()}
+
+
+def _pose_from_json(d: dict | None) -> Pose | None:
+    return None if d is None else Pose.from_qt(d["q"], d["t"])
+
+
+def _jsonable(o):
+    if isinstance(o, dict):
+        return {str(k): _jsonable(v) for k, v in o.items()}
+    if isinstance(o, (list, tuple)):
+        return [_jsonable(v) for v in o]
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.floating, np.integer, np.bool_)):
+        return o.item()
+    if isinstance(o, Pose):
+        return _pose_json(o)
+    return o
+
+
+# ------------------------------------------------------------------------------------------ build
+def _check_same_config(store: Store, config: Config) -> None:
+    if store.config_path.is_file():
+        old = store.read_config().to_dict()
+        new = config.to_dict()
+        keys = ("retrieval", "dense", "image")
+        if any(old[k] != new[k] for k in keys):
+            raise InLocError("an unfinished or finished build with different feature settings is here; "
+                             "use another --out or delete it", store.root)
+
+
+def load_cnn(config: Config):
+    """The VGG16/NetVLAD network when the config needs it (paper preset), else None."""
+    if config.retrieval.method == "netvlad" or config.dense.kind == "vgg16":
+        from .features.vgg16 import load_netvlad
+
+        return load_netvlad(config.retrieval.netvlad_weights, config.retrieval.netvlad_format)
+    return None
+
+
+def describe_image(rgb: np.ndarray, config: Config, describer, cnn, raw: bool) -> tuple:
+    """(dense grids, global descriptor) of one image; one CNN pass serves both when a CNN is used."""
+    if cnn is not None:
+        maps = cnn.forward_all(rgb)
+        g = grids_from_cnn_maps(maps["conv3"], maps["conv5"], (rgb.shape[1], rgb.shape[0]), config.dense) \
+            if config.dense.kind == "vgg16" else extract_grids(rgb, config.dense)
+        glob = np.asarray(maps["global"], np.float32) if config.retrieval.method == "netvlad" else None
+    else:
+        g = extract_grids(rgb, config.dense)
+        glob = None
+    if glob is None:
+        glob = describer.describe_raw(rgb) if raw else describer.describe(rgb)
+    return g, glob
+
+
+def build_database(source: str | Path | SourceSpec | Dataset, config: Config | str = "default",
+                   out_dir: str | Path = "db", shard_size: int = 32, progress: bool = True,
+                   max_shards: int | None = None, map_shards=None) -> Store:
+    """Compute and persist everything localization needs. Resumable: re-running the same call after an
+    interruption continues with the first missing shard. ``max_shards`` stops early (tests of resumption).
+
+    ``source`` is a dataset folder (InLoc layout or RGB-D frames; auto-detected), a ``SourceSpec``, or an
+    in-memory ``Dataset`` (then it is not re-openable by path: pass the same Dataset to ``Localizer``).
+    ``map_shards(tasks, config, describer)`` may compute the shards elsewhere (``inloc.distributed``): it
+    gets ``[(shard index, [DatabaseImage])]`` and yields ``(shard index, records)`` in any order.
+    """
+    config = get_config(config) if isinstance(config, str) else config
+    store = Store(out_dir)
+    store.root.mkdir(parents=True, exist_ok=True)
+    _check_same_config(store, config)
+    if isinstance(source, Dataset):
+        dataset, spec = source, None
+    else:
+        spec = source if isinstance(source, SourceSpec) else make_spec(source)
+        dataset = load_source(spec)
+    dataset.require_database()
+    db = dataset.database
+    config.save(store.config_path)
+    if spec is not None:
+        store.write_json(store.source_path, spec.to_dict())
+    store.write_json(store.names_path, [{"name": d.name, "floor": d.floor, "scan": d.scan} for d in db])
+    store.write_json(store.root / "build.json", {"shard_size": shard_size, "n_images": len(db)})
+
+    cnn = load_cnn(config)
+    describer = make_global_describer(config)
+    if describer.needs_fit and not store.describer_path.is_file():
+        describer.fit_vocabulary(_iter_images(db, describer.vocabulary_sample(len(db)), progress, "vocabulary"))
+        describer.save(store.describer_path)
+    elif describer.needs_fit:
+        describer = describer.load(store.describer_path)
+
+    n_shards = (len(db) + shard_size - 1) // shard_size
+    todo = [i for i in range(n_shards) if not store.shard_path(i).is_file()]
+    if max_shards is not None:
+        todo = todo[:max_shards]
+    tasks = [(i, db[i * shard_size:(i + 1) * shard_size]) for i in todo]
+    mapper = map_shards or (lambda ts, cfg, desc: ((i, compute_shard(imgs, cfg, desc, cnn)) for i, imgs in ts))
+    bar = tqdm(total=len(db), desc="features", disable=not progress, initial=(n_shards - len(todo)) * shard_size)
+    for i, recs in mapper(tasks, config, describer):  # the caller's process is the only writer
+        store.write_shard(i, recs)
+        bar.update(len(recs))
+    bar.close()
+    if any(not store.shard_path(i).is_file() for i in range(n_shards)):
+        return store  # stopped early: unfinished, resumable
+
+    names, raws = [], []
+    for i in range(n_shards):
+        n, r = store.read_shard_globals(i)
+        names += n
+        raws.append(r)
+    if names != [d.name for d in db]:
+        raise InLocError("feature shards do not match the dataset (was the dataset changed?); rebuild", store.root)
+    raw = np.concatenate(raws)
+    if describer.needs_fit:
+        describer.fit_whitening(raw)
+        describer.save(store.describer_path)
+    glob = describer.project(raw)
+    with atomic_path(store.global_path) as tmp:
+        import h5py
+
+        with h5py.File(tmp, "w") as f:
+            f.create_dataset("global", data=glob)
+    index = GlobalIndex(glob.shape[1])
+    index.add(glob)
+    index.save(store.index_path)
+    write_text(store.complete_path, time.strftime("%Y-%m-%dT%H:%M:%S") + "\n")
+    return store
+
+
+def compute_shard(images: Sequence[DatabaseImage], config: Config, describer, cnn=None) -> list[tuple]:
+    """Feature records (name, dense grids, raw global descriptor) of a run of database images."""
+    if cnn is None and (config.retrieval.method == "netvlad" or config.dense.kind == "vgg16"):
+        cnn = load_cnn(config)
+    out = []
+    for d in images:
+        g, glob = describe_image(d.load_image(), config, describer, cnn, raw=True)
+        out.append((d.name, g, glob))
+    return out
+
+
+def _iter_images(db: Sequence[DatabaseImage], idx: Iterable[int], progress: bool, desc: str):
+    idx = list(idx)
+    for i in tqdm(idx, desc=desc, disable=not progress):
+        yield db[i].load_image()
+
+
+# ------------------------------------------------------------------------------------- localize
+class Localizer:
+    """Localize query images against a built database (``build_database``)."""
+
+    def __init__(self, db_dir: str | Path, config: Config | str | None = None,
+                 dataset: Dataset | None = None) -> None:
+        self.store = Store(db_dir)
+        self.store.require_complete()
+        built = self.store.read_config()
+        cfg = built if config is None else (get_config(config) if isinstance(config, str) else config)
+        # Feature settings are fixed at build time: always use the built ones.
+        cfg.retrieval.method, cfg.retrieval.densevlad = built.retrieval.method, built.retrieval.densevlad
+        cfg.dense, cfg.image = built.dense, built.image
+        self.config = cfg
+        if dataset is None:
+            dataset = load_source(self.store.read_source())
+        self.dataset = dataset
+        self.names = [r["name"] for r in self.store.read_names()]
+        by_name = dataset.db_by_name()
+        missing = [n for n in self.names if n not in by_name]
+        if missing:
+            raise InLocError(f"{len(missing)} database images of the store are not in the dataset "
+                             f"(first: {missing[0]})", self.store.root)
+        self.db = [by_name[n] for n in self.names]
+        self.floors = np.array([d.floor for d in self.db])
+        self.shard_size = int(self.store.read_json(self.store.root / "build.json")["shard_size"])
+        self.cnn = load_cnn(cfg)
+        self.describer = make_global_describer(cfg)
+        if self.describer.needs_fit:
+            self.describer = self.describer.load(self.store.describer_path)
+        self.index = GlobalIndex.load(self.store.index_path)
+        self._scan_centres = self._compute_scan_centres()
+        self._points_cache: OrderedDict[str, tuple[np.ndarray, np.ndarray]] = OrderedDict()
+
+    # ------------------------------------------------------------------------------ helpers
+    def _compute_scan_centres(self) -> dict[str, tuple[str, np.ndarray]]:
+        acc: dict[str, list[np.ndarray]] = {}
+        floor: dict[str, str] = {}
+        for d in self.db:
+            if d.scan is not None:
+                acc.setdefault(d.scan, []).append(d.pose.center)
+                floor[d.scan] = d.floor
+        return {s: (floor[s], np.mean(c, axis=0)) for s, c in acc.items()}
+
+    def _scan_points(self, scan: str) -> tuple[np.ndarray, np.ndarray]:
+        if scan in self._points_cache:
+            self._points_cache.move_to_end(scan)
+            return self._points_cache[scan]
+        if scan not in self.dataset.scans:
+            raise InLocError(f"scan {scan!r} has no point cloud in the dataset (DensePV needs it)")
+        pts = self.dataset.scans[scan].load()
+        self._points_cache[scan] = pts
+        while len(self._points_cache) > self.config.pv.cache_scans:
+            self._points_cache.popitem(last=False)
+        return pts
+
+    def points_for(self, db_image: DatabaseImage, pose: Pose | None) -> tuple[np.ndarray, np.ndarray]:
+        """The coloured points DensePV renders for a candidate (config ``pv.point_source``)."""
+        cfg = self.config.pv
+        scans = [db_image.scan] if db_image.scan else []
+        if cfg.point_source == "nearby" and pose is not None:
+            c = pose.center
+            near = sorted((float(np.linalg.norm(cen - c)), s) for s, (fl, cen) in self._scan_centres.items()
+                          if fl == db_image.floor and s != db_image.scan)
+            scans += [s for dist, s in near if dist <= cfg.nearby_radius_m][: max(0, cfg.max_scans - len(scans))]
+        if not scans:
+            return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8)
+        parts = [self._scan_points(s) for s in scans]
+        xyz = np.concatenate([p[0] for p in parts])
+        rgb = np.concatenate([p[1] for p in parts])
+        if len(xyz) > cfg.max_points:  # deterministic subsample bounds the rendering cost
+            keep = np.random.default_rng(0).choice(len(xyz), cfg.max_points, replace=False)
+            xyz, rgb = xyz[keep], rgb[keep]
+        return xyz, rgb
+
+    # ------------------------------------------------------------------------------ localize
+    def localize(self, query: Query, floor: str | None = None) -> LocalizationResult:
+        """Never raises for a bad query: returns a 'failed' result with the reason."""
+        try:
+            res = self._localize(query, floor)
+        except InLocError as e:
+            res = LocalizationResult(query.name, "failed", reason=str(e))
+        except Exception as e:  # a bug or a library failure must not kill a batch
+            res = LocalizationResult(query.name, "failed", reason=f"{type(e).__name__}: {e}",
+                                     evidence={"traceback": traceback.format_exc(limit=5)})
+        res.camera = query.camera
+        return res
+
+    def _localize(self, query: Query, floor: str | None) -> LocalizationResult:
+        cfg = self.config
+        T: dict[str, float] = {}
+        t0 = time.perf_counter()
+        rgb = query.load_image()
+        cam = query.camera
+        if (cam.width, cam.height) != (rgb.shape[1], rgb.shape[0]):
+            raise InLocError(f"query image is {rgb.shape[1]}x{rgb.shape[0]} but its camera is "
+                             f"{cam.width}x{cam.height} (wrong intrinsics?)", query.image_path)
+        T["load"] = time.perf_counter() - t0
+
+        t = time.perf_counter()
+        qgrids, qglob = describe_image(rgb, cfg, self.describer, self.cnn, raw=False)
+        T["features"] = time.perf_counter() - t
+
+        t = time.perf_counter()
+        floor = floor or cfg.retrieval.restrict_to_floor
+        allowed = None if floor is None else (self.floors == floor)
+        idx, scores = self.index.search(qglob, min(cfg.retrieval.top_k, len(self.db)), allowed=allowed)
+        idx, scores = np.asarray(idx).ravel(), np.asarray(scores).ravel()
+        keep = idx >= 0
+        idx, scores = idx[keep], scores[keep]
+        T["retrieval"] = time.perf_counter() - t
+        shortlist = [(self.names[i], float(s)) for i, s in zip(idx, scores)]
+        if len(idx) == 0:
+            return LocalizationResult(query.name, "failed", reason="retrieval returned no candidates",
+                                      timings=T)
+
+        # dense matching + homography verification of every shortlisted image
+        t_match = t_h = 0.0
+        matches, n_h = [], np.zeros(len(idx), int)
+        for k, i in enumerate(idx):
+            t = time.perf_counter()
+            dbg = self.store.read_grids(int(i), self.shard_size)
+            m = match_coarse_to_fine(qgrids, dbg, cfg.matching)
+            t_match += time.perf_counter() - t
+            t = time.perf_counter()
+            h = verify(m, qgrids.image_size, dbg.image_size, len(dbg.fine), cfg.homography)
+            t_h += time.perf_counter() - t
+            matches.append(m)
+            n_h[k] = h.n_inliers
+        T["matching"], T["homography"] = t_match, t_h
+        order = np.asarray(rerank(scores, n_h, cfg.homography))[: cfg.homography.rerank_top]
+
+        # one P3P-LO-RANSAC per re-ranked candidate
+        t = time.perf_counter()
+        cands: list[CandidateResult] = []
+        estimates = []
+        for k in order:
+            d = self.db[int(idx[k])]
+            m = matches[k]
+            est = estimate_pose(m.q_xy, m.db_xy, d.load_xyz(), cam, cfg.pnp)
+            estimates.append(est)
+            cands.append(CandidateResult(
+                d.name, int(k), float(scores[k]), int(len(m.q_xy)), int(n_h[k]),
+                float(cfg.homography.retrieval_weight * scores[k] + n_h[k]), est.pose, int(est.n_inliers),
+                float(est.inlier_ratio), est.reason))
+        T["pnp"] = time.perf_counter() - t
+
+        # DensePV
+        t = time.perf_counter()
+        if cfg.pv.enabled:
+            poses = [c.pose for c in cands]
+            pts = [self.points_for(self.db[int(idx[k])], c.pose) if c.pose is not None else None
+                   for k, c in zip(order, cands)]
+            pvs = verify_candidates(rgb, cam, poses, pts, cfg.pv)
+            for c, pv in zip(cands, pvs):
+                c.pv_score = float(pv.score)
+        T["pv"] = time.perf_counter() - t
+
+        ev = [CandidateEvidence(c.pose, c.n_inliers, c.inlier_ratio, c.pv_score, c.retrieval_score, c.db_name)
+              for c in cands]
+        dec = decide(ev, cfg.acceptance, use_pv=cfg.pv.enabled)
+        T["total"] = time.perf_counter() - t0
+        res = LocalizationResult(query.name, "failed", candidates=cands, shortlist=shortlist,
+                                 evidence=dict(dec.evidence), timings=T)
+        if dec.best_index is None:
+            res.reason = dec.reason or "no candidate produced a pose"
+            return res
+        best = cands[dec.best_index]
+        est = estimates[dec.best_index]
+        res.pose, res.db_name = best.pose, best.db_name
+        if est.inlier_mask is not None and len(est.inlier_mask):
+            m = matches[order[dec.best_index]]
+            valid = est.valid_mask if getattr(est, "valid_mask", None) is not None else slice(None)
+            res.inlier_q_xy = est.q_xy[est.inlier_mask]
+            res.inlier_db_xy = m.db_xy[valid][est.inlier_mask] if getattr(est, "valid_mask", None) is not None \
+                else None
+        res.status = "localized" if dec.accepted else "rejected"
+        res.reason = None if dec.accepted else dec.reason
+        return res
+
+    def localize_batch(self, queries: Sequence[Query], results_path: str | Path | None = None,
+                       log_path: str | Path | None = None, progress: bool = True) -> list[LocalizationResult]:
+        """Localize many queries. One failure never stops the batch. Writes the submission file
+        (localized queries only, as the benchmark expects), a JSON-lines log of every query's evidence
+        and the config used. Resumable: queries already in the log are not run again."""
+        log_path = Path(log_path) if log_path else (Path(results_path).with_suffix(".log.jsonl")
+                                                    if results_path else None)
+        done: dict[str, LocalizationResult] = {}
+        if log_path is not None and log_path.is_file():
+            for line in log_path.read_text().splitlines():
+                if line.strip():
+                    r = LocalizationResult.from_json(json.loads(line))
+                    done[r.query] = r
+        results = []
+        fh = open(log_path, "a") if log_path is not None else None
+        try:
+            for q in tqdm(queries, desc="localize", disable=not progress):
+                if q.name in done:
+                    results.append(done[q.name])
+                    continue
+                r = self.localize(q)
+                results.append(r)
+                if fh is not None:
+                    fh.write(json.dumps(r.to_json()) + "\n")
+                    fh.flush()
+        finally:
+            if fh is not None:
+                fh.close()
+        if results_path is not None:
+            write_results(results_path, {r.query: r.pose for r in results if r.localized})
+            self.config.save(Path(results_path).with_suffix(".config.json"))
+        return results
+
+
+def read_log(path: str | Path) -> list[LocalizationResult]:
+    p = Path(path)
+    if not p.is_file():
+        raise InLocError("log file not found", p)
+    return [LocalizationResult.from_json(json.loads(l)) for l in p.read_text().splitlines() if l.strip()]
+
+
+def queries_from_images(paths: Sequence[Path], camera_for) -> list[Query]:
+    """Queries from plain image files; ``camera_for(path) -> Camera`` gives each one's intrinsics."""
+    return [Query(p.name, p, camera_for(p)) for p in paths]

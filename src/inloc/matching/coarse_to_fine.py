@@ -1,0 +1,212 @@
+"""Coarse-to-fine dense matching (paper sec. 4.2), batched over coarse matches.
+
+1. mutual nearest neighbours over all valid coarse cells of the two images;
+2. for each coarse match, mutual NN among the valid fine cells whose centres lie under the
+   (2n+1)^2 coarse neighbourhood of the matched cell, on each side (3x3 coarse = 6x6 fine cells at a
+   2:1 stride ratio); the windows of all coarse matches are processed as one batched tensor;
+3. duplicate fine pairs removed;
+4. optional sub-cell refinement ("parabola"): match positions are otherwise quantised to fine-cell
+   centres; a 1-D parabola through the similarities of a cell to the matched cell's two neighbours
+   along x (and y) locates the similarity peak between cells. "parabola" moves the database point
+   only; "parabola2" refines both sides and applies half of each offset (symmetric).
+
+Float descriptors: similarity = dot product of L2-normalised vectors (same order as L2 distance).
+Binary (packed) descriptors: similarity = 1 - Hamming / bits.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..config import MatchingConfig
+from ..errors import InLocError
+from ..features.binarize import hamming_distances, hamming_mutual_nn
+from ..features.grids import DenseGrids
+
+_NEG = -1e9
+
+
+@dataclass
+class Matches:
+    """Tentative correspondences between a query and a database image (original pixels)."""
+
+    q_xy: np.ndarray          # (M, 2) float32
+    db_xy: np.ndarray         # (M, 2) float32
+    sim: np.ndarray           # (M,) float32 similarity (higher = better)
+    coarse_pairs: np.ndarray  # (Mc, 2) int64 (query coarse cell, database coarse cell)
+    q_idx: np.ndarray | None = None   # (M,) fine cell indices
+    db_idx: np.ndarray | None = None
+
+    def __len__(self) -> int:
+        return len(self.q_xy)
+
+    def subset(self, mask: np.ndarray) -> "Matches":
+        sel = lambda a: None if a is None else a[mask]  # noqa: E731
+        return Matches(self.q_xy[mask], self.db_xy[mask], self.sim[mask], self.coarse_pairs,
+                       sel(self.q_idx), sel(self.db_idx))
+
+
+def _empty(coarse_pairs: np.ndarray | None = None) -> Matches:
+    z = np.zeros((0, 2), np.float32)
+    e = np.zeros(0, np.int64)
+    cp = np.zeros((0, 2), np.int64) if coarse_pairs is None else coarse_pairs
+    return Matches(z, z.copy(), np.zeros(0, np.float32), cp, e, e.copy())
+
+
+# ------------------------------------------------------------------------------ coarse level
+def _mutual_nn_float(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    S = torch.from_numpy(np.ascontiguousarray(a, np.float32)) @ torch.from_numpy(
+        np.ascontiguousarray(b, np.float32)).T
+    ab = S.argmax(1)
+    ba = S.argmax(0)
+    ia = torch.nonzero(ba[ab] == torch.arange(len(a))).flatten()
+    return ia.numpy(), ab[ia].numpy()
+
+
+def coarse_mutual_nn(q: DenseGrids, db: DenseGrids) -> np.ndarray:
+    """(Mc, 2) mutual-NN pairs of valid coarse cells (query index, database index)."""
+    qi = np.nonzero(q.coarse_valid)[0]
+    di = np.nonzero(db.coarse_valid)[0]
+    if len(qi) == 0 or len(di) == 0:
+        return np.zeros((0, 2), np.int64)
+    if q.binary:
+        a, b, _ = hamming_mutual_nn(q.coarse[qi], db.coarse[di])
+    else:
+        a, b = _mutual_nn_float(q.coarse[qi], db.coarse[di])
+    return np.stack([qi[a], di[b]], axis=1).astype(np.int64)
+
+
+# ------------------------------------------------------------------------------ fine windows
+def _axis_windows(c: np.ndarray, f: np.ndarray, cs: float, fs: float, n: int) -> np.ndarray:
+    """Per coarse coordinate, the K fine indices whose centres lie in [c - R, c + R), -1 outside."""
+    R = (n + 0.5) * cs
+    K = max(1, int(np.ceil(2 * R / fs - 1e-6)))
+    start = np.ceil((c - R - f[0]) / fs - 1e-6).astype(np.int64)
+    idx = start[:, None] + np.arange(K)[None, :]
+    idx[(idx < 0) | (idx >= len(f))] = -1
+    return idx
+
+
+def fine_windows(g: DenseGrids, coarse_idx: np.ndarray, n: int) -> np.ndarray:
+    """(M, K) fine-cell indices under the (2n+1)^2 coarse neighbourhood of each coarse cell; -1 = none."""
+    cxs, cys, csx, csy = g.axes("coarse")
+    fxs, fys, fsx, fsy = g.axes("fine")
+    gw_c = g.coarse_shape[1]
+    gw_f = g.fine_shape[1]
+    ix = _axis_windows(cxs, fxs, csx, fsx, n)[coarse_idx % gw_c]     # (M, Kx)
+    iy = _axis_windows(cys, fys, csy, fsy, n)[coarse_idx // gw_c]    # (M, Ky)
+    W = iy[:, :, None] * gw_f + ix[:, None, :]
+    W[(iy[:, :, None] < 0) | (ix[:, None, :] < 0)] = -1
+    W = W.reshape(len(coarse_idx), -1)
+    W[W >= 0] = np.where(g.fine_valid[W[W >= 0]], W[W >= 0], -1)
+    return W
+
+
+def _window_sims(q: DenseGrids, db: DenseGrids, Wq: np.ndarray, Wd: np.ndarray) -> torch.Tensor:
+    """(M, Kq, Kd) similarities between the fine cells of paired windows; invalid = _NEG."""
+    if q.binary:
+        D = hamming_distances(q.fine[np.maximum(Wq, 0)], db.fine[np.maximum(Wd, 0)])
+        S = torch.from_numpy(1.0 - D.astype(np.float32) / (q.fine.shape[1] * 8))
+    else:
+        fq = torch.from_numpy(q.fine)
+        fd = torch.from_numpy(db.fine)
+        A = fq[torch.from_numpy(np.maximum(Wq, 0))]
+        B = fd[torch.from_numpy(np.maximum(Wd, 0))]
+        S = torch.bmm(A, B.transpose(1, 2))
+    bad = torch.from_numpy((Wq < 0)[:, :, None] | (Wd < 0)[:, None, :])
+    return S.masked_fill(bad, _NEG)
+
+
+def _fine_mutual(S: torch.Tensor, Wq: np.ndarray, Wd: np.ndarray, mutual: bool):
+    row = S.argmax(2)                                   # (M, Kq) best db cell per query cell
+    best = S.gather(2, row[:, :, None])[:, :, 0]
+    ok = best > _NEG / 2
+    if mutual:
+        col = S.argmax(1)                               # (M, Kd) best query cell per db cell
+        ok &= col.gather(1, row) == torch.arange(S.shape[1])[None, :]
+    m, i = torch.nonzero(ok, as_tuple=True)
+    m, i = m.numpy(), i.numpy()
+    j = row[m, i].numpy()
+    return Wq[m, i], Wd[m, j], best[m, i].numpy()
+
+
+# ------------------------------------------------------------------------------ sub-cell refinement
+def _sims_to(g_feat: np.ndarray, ref: np.ndarray, idx: np.ndarray, binary: bool) -> np.ndarray:
+    """Similarity of descriptors ``ref`` (M, D) to cells ``idx`` (M, k) of ``g_feat``; -inf where idx < 0."""
+    F = g_feat[np.maximum(idx, 0)]
+    if binary:
+        s = 1.0 - np.bitwise_count(F ^ ref[:, None, :]).sum(-1) / (ref.shape[1] * 8)
+    else:
+        s = np.einsum("mkd,md->mk", F, ref)
+    return np.where(idx >= 0, s, -np.inf)
+
+
+def _neighbours(g: DenseGrids, idx: np.ndarray) -> np.ndarray:
+    """(M, 4) fine-cell indices of the left, right, up, down neighbours; -1 outside / invalid."""
+    gh, gw = g.fine_shape
+    r, c = idx // gw, idx % gw
+    rr = np.stack([r, r, r - 1, r + 1], 1)
+    cc = np.stack([c - 1, c + 1, c, c], 1)
+    nb = np.where((rr >= 0) & (rr < gh) & (cc >= 0) & (cc < gw), rr * gw + cc, -1)
+    return np.where(g.fine_valid[np.maximum(nb, 0)] & (nb >= 0), nb, -1)
+
+
+def _parabola_offsets(g_other: DenseGrids, ref_feat: np.ndarray, idx: np.ndarray, s0: np.ndarray,
+                      binary: bool) -> np.ndarray:
+    """(M, 2) sub-cell peak offsets (in cells, |o| <= 0.5) around cells ``idx`` of ``g_other``."""
+    s = _sims_to(g_other.fine, ref_feat, _neighbours(g_other, idx), binary)
+    lo, hi = s[:, [0, 2]], s[:, [1, 3]]
+    den = lo - 2 * s0[:, None] + hi
+    with np.errstate(invalid="ignore", divide="ignore"):
+        o = 0.5 * (lo - hi) / den
+    o = np.where(np.isfinite(o) & (den < 0), o, 0.0)
+    return np.clip(o, -0.5, 0.5)
+
+
+def refine_subcell(q: DenseGrids, db: DenseGrids, qi: np.ndarray, di: np.ndarray, s0: np.ndarray,
+                   mode: str) -> tuple[np.ndarray, np.ndarray]:
+    """Refined (q_xy, db_xy) of fine matches ``qi <-> di`` (see the module docstring)."""
+    q_xy = q.fine_xy[qi].astype(np.float64)
+    db_xy = db.fine_xy[di].astype(np.float64)
+    if mode == "none" or len(qi) == 0:
+        return q_xy.astype(np.float32), db_xy.astype(np.float32)
+    _, _, dsx, dsy = db.axes("fine")
+    od = _parabola_offsets(db, q.fine[qi], di, s0, q.binary) * (dsx, dsy)
+    if mode == "parabola":
+        return q_xy.astype(np.float32), (db_xy + od).astype(np.float32)
+    if mode == "parabola2":
+        _, _, qsx, qsy = q.axes("fine")
+        oq = _parabola_offsets(q, db.fine[di], qi, s0, q.binary) * (qsx, qsy)
+        return (q_xy + 0.5 * oq).astype(np.float32), (db_xy + 0.5 * od).astype(np.float32)
+    raise InLocError(f"unknown match refinement {mode!r} (use 'none', 'parabola' or 'parabola2')")
+
+
+# ------------------------------------------------------------------------------ entry point
+def match_coarse_to_fine(q: DenseGrids, db: DenseGrids, cfg: MatchingConfig) -> Matches:
+    """Dense coarse-to-fine matches between query grids ``q`` and database grids ``db``."""
+    if q.binary != db.binary or q.coarse.shape[1] != db.coarse.shape[1] or q.fine.shape[1] != db.fine.shape[1]:
+        raise InLocError(f"incompatible grids: query {q.coarse.dtype}{q.coarse.shape[1:]} / "
+                         f"{q.fine.shape[1:]}, database {db.coarse.dtype}{db.coarse.shape[1:]} / "
+                         f"{db.fine.shape[1:]}")
+    cp = coarse_mutual_nn(q, db)
+    if len(cp) == 0:
+        return _empty(cp)
+    n = cfg.coarse_neighbourhood
+    Wq_all = fine_windows(q, cp[:, 0], n)
+    Wd_all = fine_windows(db, cp[:, 1], n)
+    out_q, out_d, out_s = [], [], []
+    for s in range(0, len(cp), max(1, cfg.chunk)):  # memory-bounded batches of coarse matches
+        Wq, Wd = Wq_all[s:s + cfg.chunk], Wd_all[s:s + cfg.chunk]
+        a, b, sim = _fine_mutual(_window_sims(q, db, Wq, Wd), Wq, Wd, cfg.mutual)
+        out_q.append(a)
+        out_d.append(b)
+        out_s.append(sim)
+    qi, di, sim = np.concatenate(out_q), np.concatenate(out_d), np.concatenate(out_s)
+    if len(qi) == 0:
+        return _empty(cp)
+    _, first = np.unique(qi * len(db.fine) + di, return_index=True)
+    qi, di, sim = qi[first], di[first], sim[first].astype(np.float32)
+    q_xy, db_xy = refine_subcell(q, db, qi, di, sim, cfg.refine)
+    return Matches(q_xy, db_xy, sim, cp, qi, di)

@@ -1,0 +1,86 @@
+"""Verification of tentative matches by up to two RANSAC homographies, and shortlist re-ranking.
+
+Paper rule (authors' code, expressed relative to image size, see ``HomographyConfig``): fit a homography
+(query -> database) with RANSAC; inlier if the transfer error in the database image is below
+``threshold_rel * database width``; accept it only with more than ``min_inliers_rel * fine_cells``
+inliers, else the pair scores 0; remove its inliers and fit a second one under the same rule. Fewer than
+``min_tentatives`` matches: no homography. The pair's score is the number of accepted inliers; the
+shortlist is re-ranked by ``retrieval_weight * retrieval score + inliers``.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from ..config import HomographyConfig
+from ..errors import InLocError
+from .coarse_to_fine import Matches
+
+_METHODS = {"ransac": cv2.RANSAC, "usac": cv2.USAC_DEFAULT, "magsac": cv2.USAC_MAGSAC}
+
+
+@dataclass
+class HomographyResult:
+    n_inliers: int                      # inliers of the accepted homographies (0 if the first fails)
+    inlier_mask: np.ndarray             # (M,) bool, union of the accepted homographies' inliers
+    homographies: list[np.ndarray] = field(default_factory=list)  # accepted 3x3, query -> database
+    raw_inliers: list[int] = field(default_factory=list)          # inliers of each fit, before the rule
+    reason: str | None = None           # why nothing was accepted, if so
+
+
+def _fit(src: np.ndarray, dst: np.ndarray, thr: float, cfg: HomographyConfig):
+    if cfg.method not in _METHODS:
+        raise InLocError(f"unknown homography method {cfg.method!r} (use one of {sorted(_METHODS)})")
+    try:
+        H, mask = cv2.findHomography(src.astype(np.float64), dst.astype(np.float64), _METHODS[cfg.method],
+                                     thr, maxIters=int(cfg.ransac_iters), confidence=float(cfg.confidence))
+    except cv2.error:
+        return None, None
+    if H is None or mask is None or not np.all(np.isfinite(H)):
+        return None, None
+    return H, mask.ravel().astype(bool)
+
+
+def verify(matches: Matches, q_size: tuple[int, int], db_size: tuple[int, int], fine_cells: int,
+           cfg: HomographyConfig) -> HomographyResult:
+    """Homography verification of ``matches`` (sizes are (w, h); ``fine_cells`` sets the accept count)."""
+    M = len(matches)
+    res = HomographyResult(0, np.zeros(M, bool))
+    if not cfg.enabled:
+        res.reason = "disabled"
+        return res
+    thr = cfg.threshold_rel * float(db_size[0])
+    min_inl = cfg.min_inliers_rel * float(fine_cells)
+    remaining = np.arange(M)
+    for k in range(cfg.max_homographies):
+        if len(remaining) < max(4, cfg.min_tentatives):
+            res.reason = res.reason or "too few tentative matches"
+            break
+        H, mask = _fit(matches.q_xy[remaining], matches.db_xy[remaining], thr, cfg)
+        if H is None:
+            res.reason = res.reason or "ransac failed"
+            break
+        n = int(mask.sum())
+        res.raw_inliers.append(n)
+        if n <= min_inl:
+            res.reason = res.reason or f"homography {k + 1} has {n} <= {min_inl:.0f} inliers"
+            break
+        res.homographies.append(H)
+        res.inlier_mask[remaining[mask]] = True
+        remaining = remaining[~mask]
+    res.n_inliers = int(res.inlier_mask.sum())
+    if res.homographies:
+        res.reason = None
+    return res
+
+
+def rerank(retrieval_scores: np.ndarray, n_inliers: np.ndarray, cfg: HomographyConfig) -> np.ndarray:
+    """Indices of the ``cfg.rerank_top`` best candidates by ``weight * score + inliers`` (stable)."""
+    s = np.asarray(retrieval_scores, np.float64).reshape(-1)
+    n = np.asarray(n_inliers, np.float64).reshape(-1)
+    if s.shape != n.shape:
+        raise InLocError(f"rerank: {len(s)} retrieval scores but {len(n)} inlier counts")
+    order = np.argsort(-(cfg.retrieval_weight * s + n), kind="stable")
+    return order[: cfg.rerank_top]

@@ -1,0 +1,57 @@
+"""NetVLAD global descriptor (paper sec. 4.1) behind the common describer interface.
+
+Images larger than ``max_side`` are downscaled (antialiased) first, as the authors' code does with
+1600 px; the network itself is ``inloc.features.vgg16``.
+"""
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ..datasets.imageio import write_text
+from ..errors import InLocError
+from ..features.vgg16 import NetVLADModel, load_netvlad
+from .densevlad import resize_max_side
+
+
+class NetVLADDescriber:
+    """``describe(rgb) -> (4096,)`` unit vector (K*D without whitening); ``fit`` is a no-op."""
+
+    fitted = True
+
+    def __init__(self, weights: str | Path | None = None, fmt: str = "auto", max_side: int = 1600,
+                 bf16: bool = False, channels_last: bool = False, model: NetVLADModel | None = None) -> None:
+        self.model = model or load_netvlad(weights, fmt, bf16=bf16, channels_last=channels_last)  # type: ignore[arg-type]
+        self.max_side = int(max_side)
+
+    @property
+    def dim(self) -> int:
+        return self.model.dim
+
+    def fit(self, images=None) -> "NetVLADDescriber":
+        return self
+
+    def describe(self, rgb: np.ndarray) -> np.ndarray:
+        return self.model.describe(resize_max_side(np.asarray(rgb), self.max_side)).astype(np.float32)
+
+    def save(self, path: str | Path) -> None:
+        """Record which weights were used (the weights themselves are not copied)."""
+        m = self.model
+        write_text(path, json.dumps({"format": "inloc.netvlad/1", "weights": m.source, "fmt": m.fmt,
+                                     "max_side": self.max_side, "bf16": m.bf16,
+                                     "channels_last": m.channels_last}) + "\n")
+
+    @classmethod
+    def load(cls, path: str | Path) -> "NetVLADDescriber":
+        p = Path(path)
+        if not p.is_file():
+            raise InLocError("NetVLAD describer file not found", p)
+        try:
+            d = json.loads(p.read_text())
+            if d.get("format") != "inloc.netvlad/1":
+                raise KeyError("format")
+        except (json.JSONDecodeError, KeyError, AttributeError):
+            raise InLocError("not a NetVLAD describer file", p) from None
+        return cls(d["weights"], d["fmt"], d["max_side"], d["bf16"], d["channels_last"])

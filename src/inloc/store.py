@@ -1,0 +1,126 @@
+"""The database on disk: everything ``build_database`` computes, written atomically and resumably.
+
+Layout of a store folder::
+
+  config.json         the configuration used to build (localization reuses its feature settings)
+  source.json         where the dataset comes from (``inloc.datasets.source.SourceSpec``)
+  names.json          database image names in index order, with floor and scan
+  describer.h5        the global describer's learned state (DenseVLAD vocabulary + PCA), if any
+  features/shard_NNNNN.h5   per-image dense grids + raw global descriptors, ``shard_size`` images each
+  global.h5           final global descriptors (after PCA-whitening)
+  index.faiss         the retrieval index over them
+  COMPLETE            written last: a store without it is an unfinished build (``build`` resumes it)
+
+Every file is written to a temporary name and renamed, so a killed build never leaves a half-written
+file that looks complete; a resumed build skips the shards that exist.
+"""
+from __future__ import annotations
+
+import json
+from contextlib import contextmanager
+from pathlib import Path
+from typing import Iterator
+
+import h5py
+import numpy as np
+
+from .config import Config
+from .datasets.imageio import atomic_path, write_text
+from .datasets.source import SourceSpec
+from .errors import InLocError
+from .features.grids import DenseGrids, read_grids, write_grids
+
+
+class Store:
+    def __init__(self, root: str | Path) -> None:
+        self.root = Path(root)
+
+    # paths ------------------------------------------------------------------------------------
+    config_path = property(lambda self: self.root / "config.json")
+    source_path = property(lambda self: self.root / "source.json")
+    names_path = property(lambda self: self.root / "names.json")
+    describer_path = property(lambda self: self.root / "describer.h5")
+    global_path = property(lambda self: self.root / "global.h5")
+    index_path = property(lambda self: self.root / "index.faiss")
+    complete_path = property(lambda self: self.root / "COMPLETE")
+
+    def shard_path(self, i: int) -> Path:
+        return self.root / "features" / f"shard_{i:05d}.h5"
+
+    @property
+    def is_complete(self) -> bool:
+        return self.complete_path.is_file()
+
+    def require_complete(self) -> None:
+        if not self.root.is_dir():
+            raise InLocError("database folder not found (run `inloc build` first)", self.root)
+        if not self.is_complete:
+            raise InLocError("database build is unfinished (run `inloc build` again to resume it)", self.root)
+
+    # small JSON files ------------------------------------------------------------------------
+    def write_json(self, path: Path, obj: object) -> None:
+        write_text(path, json.dumps(obj, indent=2) + "\n")
+
+    def read_json(self, path: Path) -> object:
+        if not path.is_file():
+            raise InLocError("missing store file", path)
+        return json.loads(path.read_text())
+
+    def read_config(self) -> Config:
+        return Config.load(self.config_path)
+
+    def read_source(self) -> SourceSpec:
+        return SourceSpec(**self.read_json(self.source_path))
+
+    def read_names(self) -> list[dict]:
+        return list(self.read_json(self.names_path))
+
+    # feature shards ------------------------------------------------------------------------------
+    def write_shard(self, i: int, records: list[tuple[str, DenseGrids | None, np.ndarray]]) -> None:
+        """records: (image name, dense grids, raw global descriptor) per image of the shard."""
+        path = self.shard_path(i)
+        with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
+            for j, (name, grids, raw) in enumerate(records):
+                g = f.create_group(f"{j:06d}")
+                g.attrs["name"] = name
+                g.create_dataset("global_raw", data=np.asarray(raw, np.float32))
+                if grids is not None:
+                    write_grids(g.create_group("grids"), grids)
+
+    @contextmanager
+    def _open(self, path: Path) -> Iterator[h5py.File]:
+        try:
+            f = h5py.File(path, "r")
+        except OSError as e:
+            raise InLocError(f"cannot read HDF5 file ({e})", path) from None
+        try:
+            yield f
+        finally:
+            f.close()
+
+    def read_shard_globals(self, i: int) -> tuple[list[str], np.ndarray]:
+        with self._open(self.shard_path(i)) as f:
+            keys = sorted(f.keys())
+            return [str(f[k].attrs["name"]) for k in keys], np.stack([f[k]["global_raw"][()] for k in keys])
+
+    def _shard_handle(self, i: int) -> h5py.File:
+        # Shards stay open while localizing: re-opening an HDF5 file per candidate costs more than the read.
+        handles = self.__dict__.setdefault("_handles", {})
+        if i not in handles:
+            try:
+                handles[i] = h5py.File(self.shard_path(i), "r")
+            except OSError as e:
+                raise InLocError(f"cannot read HDF5 file ({e})", self.shard_path(i)) from None
+        return handles[i]
+
+    def read_grids(self, index: int, shard_size: int) -> DenseGrids:
+        """Dense grids of the database image at ``index`` (index order = names.json)."""
+        f = self._shard_handle(index // shard_size)
+        return read_grids(f[f"{index % shard_size:06d}"]["grids"])
+
+    def close(self) -> None:
+        for f in self.__dict__.pop("_handles", {}).values():
+            f.close()
+
+    def __getstate__(self) -> dict:  # picklable for dask: open handles stay behind
+        return {"root": self.root}

@@ -1,0 +1,157 @@
+"""DensePV (paper sec. 4.3): score a candidate pose by comparing the query with a rendering of the map.
+
+Per candidate (exactly the authors' code, see shared/reference/inloc-parameters.md):
+  1. render the scan's coloured points from the candidate pose with the query camera at the render scale
+     (``render.render_scale``: 1/8 for 4032x3024 queries, ~504x378 pixels for smaller ones, never > 1);
+  2. query and rendering to grayscale, each normalised by the mean and std of its pixels inside the
+     rendering's mask; pixels outside the mask set to 0;
+  3. DenseRootSIFT on both (bin 8 px, step 4 px, Gaussian smoothing 8/6, fast mode, contrast 0.005);
+  4. score = 1 / median over descriptors whose centre lies in the mask of ||d_query - d_render||_2;
+     0 for a failed pose, an empty mask or no descriptor centre in the mask.
+The candidate with the highest score is the answer (``select_best``).
+"""
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from ..config import PVConfig
+from ..errors import InLocError
+from ..features.dense_sift import DenseDescriptors, dense_sift, to_gray
+from ..geometry import Camera, Pose
+from .render import Rendering, fill_holes, render_camera, render_points
+
+Points = tuple[np.ndarray, np.ndarray]  # (N,3) float32 world xyz, (N,3) uint8 rgb
+
+
+@dataclass(frozen=True)
+class PVResult:
+    score: float                 # 1 / median descriptor distance; 0 when the candidate cannot be scored
+    median_dist: float           # NaN when no descriptor was compared
+    n_desc: int                  # descriptors compared (centre inside the mask)
+    mask_fraction: float         # fraction of rendered pixels
+    error_map: np.ndarray        # (ny, nx) per-descriptor L2 distance, NaN outside the mask
+    reason: str | None = None    # why the score is 0 ("no pose", "empty mask", ...), else None
+    xs: np.ndarray = field(default_factory=lambda: np.zeros(0))  # descriptor centres (render pixels)
+    ys: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    @property
+    def ok(self) -> bool:
+        return self.reason is None
+
+
+def failed(reason: str, mask_fraction: float = 0.0) -> PVResult:
+    return PVResult(0.0, float("nan"), 0, mask_fraction, np.zeros((0, 0), np.float32), reason)
+
+
+def normalize_masked(gray: np.ndarray, mask: np.ndarray) -> np.ndarray:
+    """(gray - mean) / std over the masked pixels; 0 outside the mask (and everywhere if it is empty)."""
+    g = np.asarray(gray, np.float32)
+    vals = g[mask]
+    if vals.size == 0:
+        return np.zeros_like(g)
+    sd = float(vals.std())
+    out = (g - float(vals.mean())) / (sd if sd > 1e-12 else 1.0)  # flat image: keep it flat, no NaN
+    out[~mask] = 0
+    return out
+
+
+def pv_descriptors(gray_norm: np.ndarray, cfg: PVConfig) -> DenseDescriptors:
+    """DenseRootSIFT with DensePV's parameters."""
+    return dense_sift(gray_norm, cfg.sift_bin, cfg.sift_step, cfg.sift_smooth, cfg.contrast_threshold, root=True)
+
+
+def _resize_to(rgb: np.ndarray, width: int, height: int) -> np.ndarray:
+    if rgb.shape[1] == width and rgb.shape[0] == height:
+        return rgb
+    return cv2.resize(rgb, (width, height), interpolation=cv2.INTER_AREA)
+
+
+def compare(dq: DenseDescriptors, dr: DenseDescriptors, mask: np.ndarray) -> PVResult:
+    """Score from query and rendering descriptors on the same grid (step 4 of the module docstring)."""
+    frac = float(mask.mean()) if mask.size else 0.0
+    if dq.desc.shape != dr.desc.shape:
+        raise InLocError(f"DensePV: descriptor grids differ {dq.desc.shape} vs {dr.desc.shape}")
+    iy, ix = np.rint(dr.ys).astype(np.int64), np.rint(dr.xs).astype(np.int64)
+    inside = mask[iy[:, None], ix[None, :]]
+    err = np.linalg.norm(dq.desc - dr.desc, axis=-1).astype(np.float32)
+    err[~inside] = np.nan
+    n = int(inside.sum())
+    if n == 0:
+        return PVResult(0.0, float("nan"), 0, frac, err, "no descriptor centre in the mask", dr.xs, dr.ys)
+    med = float(np.median(err[inside]))
+    score = 1.0 / max(med, 1e-12)  # identical images: huge but finite
+    return PVResult(score, med, n, frac, err, None, dr.xs, dr.ys)
+
+
+def _prepare(rendering: Rendering, cfg: PVConfig) -> Rendering | PVResult:
+    if cfg.fill_holes:
+        rendering = fill_holes(rendering, max(3, 2 * cfg.splat + 1))
+    frac = rendering.mask_fraction
+    if not rendering.mask.any():
+        return failed("empty mask (no point projects into the image)", 0.0)
+    if frac < cfg.min_mask_fraction:
+        return failed(f"mask fraction {frac:.4f} below pv.min_mask_fraction", frac)
+    return rendering
+
+
+def _score_gray(query_gray: np.ndarray, rendering: Rendering, cfg: PVConfig,
+                query_desc: DenseDescriptors | None = None) -> PVResult:
+    prep = _prepare(rendering, cfg)
+    if isinstance(prep, PVResult):
+        return prep
+    mask = prep.mask
+    dr = pv_descriptors(normalize_masked(to_gray(prep.rgb), mask), cfg)
+    dq = query_desc if query_desc is not None else pv_descriptors(normalize_masked(query_gray, mask), cfg)
+    return compare(dq, dr, mask)
+
+
+def pv_score(query_rgb: np.ndarray, rendering: Rendering, cfg: PVConfig) -> PVResult:
+    """DensePV score of one rendering against the query (resized to the rendering's size if needed)."""
+    q = np.asarray(query_rgb)
+    if q.ndim != 3 or q.shape[2] != 3:
+        raise InLocError(f"DensePV: query image must be HxWx3 RGB, got shape {q.shape}")
+    h, w = rendering.mask.shape
+    return _score_gray(to_gray(_resize_to(q, w, h)), rendering, cfg)
+
+
+def verify_candidates(query_rgb: np.ndarray, query_camera: Camera, poses: Sequence[Pose | None],
+                      points: Sequence[Points] | Callable[[int], Points], cfg: PVConfig) -> list[PVResult]:
+    """DensePV scores of candidate poses (one result per pose, ``None`` pose -> score 0, reason "no pose").
+
+    ``points[i]`` (or ``points(i)``, called only for candidates with a pose, so scans load lazily) gives
+    the coloured world points to render for candidate i. The query is resized and converted to gray once;
+    with ``cfg.shared_query_grid`` its DenseRootSIFT grid is also computed once (normalised over the
+    whole image) instead of per candidate mask.
+    """
+    q = np.asarray(query_rgb)
+    if q.ndim != 3 or q.shape[2] != 3:
+        raise InLocError(f"DensePV: query image must be HxWx3 RGB, got shape {q.shape}")
+    if (q.shape[1], q.shape[0]) != (query_camera.width, query_camera.height):
+        raise InLocError(f"DensePV: query image is {q.shape[1]}x{q.shape[0]} but its camera is "
+                         f"{query_camera.width}x{query_camera.height}")
+    if not callable(points) and len(points) != len(poses):
+        raise InLocError(f"DensePV: {len(poses)} poses but {len(points)} point sets")
+    cam = render_camera(query_camera, cfg)
+    gray = to_gray(_resize_to(q, cam.width, cam.height))
+    shared = (pv_descriptors(normalize_masked(gray, np.ones(gray.shape, bool)), cfg)
+              if cfg.shared_query_grid else None)
+    out: list[PVResult] = []
+    for i, pose in enumerate(poses):  # loop over <= 10 candidates, each fully vectorised
+        if pose is None:
+            out.append(failed("no pose"))
+            continue
+        xyz, rgb = points(i) if callable(points) else points[i]
+        out.append(_score_gray(gray, render_points(xyz, rgb, pose, cam, cfg.splat), cfg, shared))
+    return out
+
+
+def select_best(results: Sequence[PVResult]) -> int | None:
+    """Index of the highest DensePV score (first on ties); None when no candidate could be scored."""
+    scores = np.array([r.score for r in results], float)
+    if scores.size == 0 or not np.any(scores > 0):
+        return None
+    return int(np.argmax(scores))

@@ -1,0 +1,227 @@
+"""DensePE grids, binarization, coarse-to-fine matching and homography verification / re-ranking."""
+from __future__ import annotations
+
+import cv2
+import h5py
+import numpy as np
+import pytest
+import skimage.data
+
+from inloc.config import get_config
+from inloc.errors import InLocError
+from inloc.features import binarize as bz
+from inloc.features.grids import DenseGrids, extract_grids, grids_from_cnn_maps, read_grids, write_grids
+from inloc.matching import match_coarse_to_fine, rerank, verify
+from inloc.matching.coarse_to_fine import fine_windows
+
+# a known homography: ~8 deg in-plane rotation, 10 % zoom, mild perspective
+H_GT = np.array([[1.08, -0.15, 20.0], [0.13, 1.06, -30.0], [1e-4, -5e-5, 1.0]])
+
+
+def _transfer(H: np.ndarray, xy: np.ndarray) -> np.ndarray:
+    return cv2.perspectiveTransform(xy[None].astype(np.float64), H)[0]
+
+
+@pytest.fixture(scope="module")
+def pair():
+    img = cv2.resize(skimage.data.astronaut(), (640, 480), interpolation=cv2.INTER_AREA)
+    warped = cv2.warpPerspective(img, H_GT, (640, 480), flags=cv2.INTER_LINEAR)
+    return img, warped
+
+
+def _grids(img, binary=False, **dense):
+    cfg = get_config()
+    cfg.dense.binarize = binary
+    for k, v in dense.items():
+        setattr(cfg.dense, k, v)
+    return extract_grids(img, cfg.dense)
+
+
+# ------------------------------------------------------------------------------ grids
+def test_grids_geometry_and_original_pixels():
+    img = cv2.resize(skimage.data.astronaut(), (1280, 960))
+    g = _grids(img)                              # features at 640 px: cell centres in 1280 px units
+    assert g.image_size == (1280, 960)
+    xs, ys, sx, sy = g.axes("coarse")
+    assert abs(sx - 32) < 1e-3 and abs(sy - 32) < 1e-3       # coarse stride 16 px at half resolution
+    assert abs(xs[0] - ((24 + 0.5) * 2 - 0.5)) < 1e-3        # first centre 1.5 bins in, pixel-centre rule
+    assert g.axes("fine")[2] == pytest.approx(16)
+    assert g.coarse.dtype == np.float32 and np.allclose(np.linalg.norm(g.coarse[g.coarse_valid], axis=1), 1,
+                                                        atol=1e-4)
+    flat = np.zeros((480, 640, 3), np.uint8)
+    flat[:, 320:] = skimage.data.astronaut()[:480, :320]
+    gf = _grids(flat)                            # blank half = low contrast = invalid
+    left = gf.coarse_xy[:, 0] < 280
+    assert not gf.coarse_valid[left].any() and gf.coarse_valid[gf.coarse_xy[:, 0] > 360].mean() > 0.8
+    with pytest.raises(InLocError):
+        extract_grids(np.zeros((480, 640)), get_config().dense)
+    with pytest.raises(InLocError):
+        _grids(img, kind="vgg16")                # no network given
+    with pytest.raises(InLocError):
+        _grids(img, kind="surf")
+
+
+def test_fine_windows_cover_3x3_coarse_cells():
+    g = _grids(cv2.resize(skimage.data.astronaut(), (640, 480)))
+    _, _, csx, csy = g.axes("coarse")
+    ci = np.arange(len(g.coarse))
+    W = fine_windows(g, ci, 1)
+    assert W.shape == (len(ci), 36)                          # 2:1 strides: 6 x 6 fine cells
+    m, k = np.nonzero(W >= 0)
+    d = np.abs(g.fine_xy[W[m, k]] - g.coarse_xy[ci[m]])
+    assert (d[:, 0] <= 1.5 * csx).all() and (d[:, 1] <= 1.5 * csy).all()
+    inner = (g.coarse_xy[:, 0] > 60) & (g.coarse_xy[:, 0] < 580) & (g.coarse_xy[:, 1] > 60) \
+        & (g.coarse_xy[:, 1] < 420)
+    full = (fine_windows(_grids(np.full((480, 640, 3), 128, np.uint8), min_contrast=-1.0), ci, 1) >= 0)
+    assert full[inner].all()                                 # away from borders all 36 cells exist
+
+
+def test_grids_h5_roundtrip(tmp_path, pair):
+    for binary in (False, True):
+        g = _grids(pair[0], binary)
+        with h5py.File(tmp_path / "g.h5", "a") as f:
+            write_grids(f.require_group(f"img/{binary}"), g)
+        with h5py.File(tmp_path / "g.h5", "r") as f:
+            r = read_grids(f[f"img/{binary}"])
+        for name in ("coarse", "coarse_xy", "coarse_valid", "fine", "fine_xy", "fine_valid"):
+            a, b = getattr(g, name), getattr(r, name)
+            assert a.dtype == b.dtype and np.array_equal(a, b), name
+        assert (r.coarse_shape, r.fine_shape, r.image_size) == (g.coarse_shape, g.fine_shape, g.image_size)
+        assert r.binary == binary
+    with h5py.File(tmp_path / "g.h5", "a") as f:
+        with pytest.raises(InLocError):
+            read_grids(f.require_group("empty"))
+
+
+def test_grids_from_cnn_maps():
+    import torch
+
+    rng = np.random.default_rng(0)
+    conv5 = rng.normal(size=(1, 512, 30, 40)).astype(np.float32)
+    conv3 = np.maximum(rng.normal(size=(256, 60, 80)), 0).astype(np.float32)
+    conv3[:, 0, 0] = 0                                      # a dead (all-zero) cell
+    g = grids_from_cnn_maps(torch.from_numpy(conv3), conv5, (1600, 1200))
+    assert g.coarse_shape == (30, 40) and g.fine_shape == (60, 80)
+    assert np.allclose(g.coarse_xy[1], [(1.5 * 40) - 0.5, 0.5 * 40 - 0.5])       # 40 px cells
+    assert not g.fine_valid[0] and g.fine_valid[1:].all()
+    assert np.allclose(g.coarse[5], conv5[0, :, 0, 5] / np.linalg.norm(conv5[0, :, 0, 5]), atol=1e-6)
+    assert fine_windows(g, np.array([40 * 10 + 10]), 1).shape == (1, 36)       # conv5 3x3 = 6x6 conv3
+
+    class FakeCNN:
+        def forward_all(self, rgb):
+            assert rgb.shape == (480, 640, 3)                 # resized to max_side before the network
+            return {"conv3": conv3, "conv5": conv5, "global": None}
+
+    cfg = get_config().dense
+    cfg.kind = "vgg16"
+    g2 = extract_grids(np.zeros((960, 1280, 3), np.uint8), cfg, cnn=FakeCNN())
+    assert g2.image_size == (1280, 960) and np.allclose(g2.coarse_xy[1], [1.5 * 32 - 0.5, 15.5])
+
+
+# ------------------------------------------------------------------------------ binarization
+def test_binarize_and_hamming_mutual_nn():
+    rng = np.random.default_rng(0)
+    d = rng.normal(size=(300, 128)).astype(np.float32)
+    b = bz.binarize(d)
+    assert b.shape == (300, 16) and b.dtype == np.uint8
+    assert np.array_equal(np.unpackbits(b, axis=1).astype(bool), d > 0)
+    bm = bz.binarize(np.abs(d), "mean")                       # non-negative input: centred per row
+    assert np.array_equal(np.unpackbits(bm, axis=1).astype(bool), np.abs(d) > np.abs(d).mean(1, keepdims=True))
+    with pytest.raises(InLocError):
+        bz.binarize(d, "median")
+    q = bz.binarize(d[:200] + rng.normal(0, 0.3, (200, 128)).astype(np.float32))
+    D = (np.unpackbits(q, axis=1)[:, None, :] != np.unpackbits(b, axis=1)[None]).sum(-1)
+    assert np.array_equal(bz.hamming_distances(q, b), D)
+    ia, ib, dist = bz.hamming_mutual_nn(q, b)
+    mutual = [(i, j) for i, j in enumerate(D.argmin(1)) if D[:, j].argmin() == i]
+    assert list(zip(ia.tolist(), ib.tolist())) == mutual and np.array_equal(dist, D[ia, ib])
+    assert (ia == ib).mean() > 0.95                          # noisy copies find their originals
+    # the faiss path (large arrays) gives the same mutual pairs up to distance ties
+    fa, fd, _ = bz._nn_faiss(q, b)
+    assert np.array_equal(fd, D.min(1)) and np.array_equal(D[np.arange(200), fa], D.min(1))
+
+
+# ------------------------------------------------------------------------------ coarse-to-fine
+@pytest.mark.parametrize("refine", ["none", "parabola", "parabola2"])
+def test_coarse_to_fine_follows_known_homography(pair, refine):
+    cfg = get_config().matching
+    cfg.refine = refine
+    g0, g1 = _grids(pair[0]), _grids(pair[1])
+    m = match_coarse_to_fine(g0, g1, cfg)
+    err = np.linalg.norm(_transfer(H_GT, m.q_xy) - m.db_xy, axis=1)
+    assert len(m) > 1500 and len(m.coarse_pairs) > 300
+    assert (err < 12).mean() > 0.9                           # within ~1.5 fine cells of the truth
+    # quantised to 8 px cells the median error is ~3 px; the parabola fit brings it near 1 px
+    assert np.median(err) < (4.0 if refine == "none" else 2.0)
+    pairs = m.q_idx * len(g1.fine) + m.db_idx
+    assert len(np.unique(pairs)) == len(pairs)              # duplicates removed
+    assert g0.fine_valid[m.q_idx].all() and g1.fine_valid[m.db_idx].all()
+
+
+def test_binary_matching_keeps_most_float_matches(pair):
+    cfg = get_config().matching
+    cfg.refine = "none"
+    mf = match_coarse_to_fine(_grids(pair[0]), _grids(pair[1]), cfg)
+    gb0, gb1 = _grids(pair[0], True), _grids(pair[1], True)
+    mb = match_coarse_to_fine(gb0, gb1, cfg)
+    same = np.isin(mf.q_idx * 10**6 + mf.db_idx, mb.q_idx * 10**6 + mb.db_idx).mean()
+    # measured here: 75 % of the float pairs are found identically by Hamming matching ...
+    assert same > 0.7, same
+    # ... and 89 % have a binary match of the same query cell within 1.5 fine cells
+    best = np.full((len(gb0.fine), 2), np.inf)
+    order = np.lexsort((mb.sim, mb.q_idx))                   # per query cell, the best binary match last
+    best[mb.q_idx[order]] = mb.db_xy[order]
+    near = np.linalg.norm(best[mf.q_idx] - mf.db_xy, axis=1) <= 12
+    assert near.mean() > 0.85, near.mean()
+    ef = np.linalg.norm(_transfer(H_GT, mf.q_xy) - mf.db_xy, axis=1)
+    eb = np.linalg.norm(_transfer(H_GT, mb.q_xy) - mb.db_xy, axis=1)
+    assert (eb < 12).sum() > 0.9 * (ef < 12).sum()          # measured: 97 % as many correct matches
+    gf = _grids(pair[0])
+    ratio = (gf.coarse.nbytes + gf.fine.nbytes) / (gb0.coarse.nbytes + gb0.fine.nbytes)
+    assert ratio == pytest.approx(32)                        # descriptor memory: 32x
+
+
+def test_incompatible_grids_rejected(pair):
+    with pytest.raises(InLocError):
+        match_coarse_to_fine(_grids(pair[0]), _grids(pair[1], True), get_config().matching)
+
+
+def test_no_valid_cells_gives_no_matches(pair):
+    blank = _grids(np.zeros((480, 640, 3), np.uint8))
+    m = match_coarse_to_fine(blank, _grids(pair[1]), get_config().matching)
+    assert len(m) == 0 and m.q_xy.shape == (0, 2)
+    h = verify(m, (640, 480), (640, 480), len(blank.fine), get_config().homography)
+    assert h.n_inliers == 0 and h.reason == "too few tentative matches"
+
+
+# ------------------------------------------------------------------------------ verification, re-ranking
+def test_homography_verification_separates_true_pair_from_confuser(pair):
+    cfg = get_config()
+    g0, g1 = _grids(pair[0]), _grids(pair[1])
+    confuser = _grids(cv2.resize(skimage.data.coffee(), (640, 480)))
+    m_true = match_coarse_to_fine(g0, g1, cfg.matching)
+    m_conf = match_coarse_to_fine(g0, confuser, cfg.matching)
+    h_true = verify(m_true, g0.image_size, g1.image_size, len(g1.fine), cfg.homography)
+    h_conf = verify(m_conf, g0.image_size, confuser.image_size, len(confuser.fine), cfg.homography)
+    assert h_true.n_inliers > 0.8 * len(m_true) and len(h_true.homographies) >= 1
+    H = h_true.homographies[0] / h_true.homographies[0][2, 2]
+    inner = np.array([[100, 100], [540, 100], [540, 380], [100, 380]], float)   # inside the overlap
+    assert np.abs(_transfer(H, inner) - _transfer(H_GT, inner)).max() < 3
+    assert h_conf.n_inliers < 0.1 * h_true.n_inliers
+    # the paper's rule: a first homography with too few inliers scores 0
+    strict = verify(m_true, g0.image_size, g1.image_size, 10**6, cfg.homography)
+    assert strict.n_inliers == 0 and not strict.inlier_mask.any() and "inliers" in strict.reason
+    assert strict.raw_inliers and strict.raw_inliers[0] > 0.8 * len(m_true)
+    off = verify(m_true, g0.image_size, g1.image_size, len(g1.fine),
+                 get_config().replace(**{"homography.enabled": False}).homography)
+    assert off.n_inliers == 0 and off.reason == "disabled"
+
+
+def test_rerank():
+    cfg = get_config().homography
+    cfg.rerank_top = 3
+    order = rerank(np.array([0.9, 0.8, 0.7, 0.6, 0.5]), np.array([0, 50, 0, 400, 50]), cfg)
+    assert order.tolist() == [3, 1, 4]                       # inliers dominate, retrieval breaks ties
+    assert rerank(np.array([0.1, 0.3, 0.2]), np.zeros(3), cfg).tolist() == [1, 2, 0]
+    with pytest.raises(InLocError):
+        rerank(np.zeros(3), np.zeros(4), cfg)

@@ -1,0 +1,285 @@
+"""DensePV: renderer, DenseRootSIFT reference, PV score, acceptance rule."""
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.ndimage import map_coordinates
+from scipy.spatial.transform import Rotation
+
+from inloc.config import AcceptanceConfig, PVConfig, get_config
+from inloc.errors import InLocError
+from inloc.features.dense_sift import dense_sift
+from inloc.geometry import Camera, Pose, look_at
+from inloc.verify import (CandidateEvidence, decide, pv_score, render_points, render_scale, select_best,
+                          verify_candidates)
+from inloc.verify.render import fill_holes
+
+# ------------------------------------------------------------------------ analytic textured room
+ROOM = np.array([5.0, 4.0, 2.5])  # box [0,5] x [0,4] x [0,2.5] m, z up
+_rng = np.random.default_rng(7)
+_NOISE = _rng.random((3, 52, 42, 27)).astype(np.float32)  # value noise on a 10 cm lattice, per channel
+
+
+def texture(p: np.ndarray) -> np.ndarray:
+    """Colour (N,3 uint8) of room surface points: smooth value noise + sharp stripes (non-repetitive)."""
+    c = (p / 0.1).T
+    n = np.stack([map_coordinates(_NOISE[k], c, order=1, mode="nearest") for k in range(3)], 1)
+    sharp = (map_coordinates(_NOISE[0], c * 0.37, order=1, mode="nearest") > 0.5)[:, None]
+    return np.clip(40 + 150 * n + 60 * sharp, 0, 255).astype(np.uint8)
+
+
+def raycast(pose: Pose, cam: Camera) -> np.ndarray:
+    """Exact image of the room interior seen from ``pose`` (camera inside the room)."""
+    c = pose.center
+    d = cam.bearings(cam.pixel_grid().reshape(-1, 2)) @ pose.R  # world directions
+    with np.errstate(divide="ignore"):
+        tt = np.where(d > 0, (ROOM - c) / d, np.where(d < 0, -c / d, np.inf))
+    p = c + d * tt.min(1, keepdims=True)
+    return texture(p).reshape(cam.height, cam.width, 3)
+
+
+def room_points(spacing: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
+    """Coloured points on the 6 faces of the room, on a regular grid."""
+    pts = []
+    for ax in range(3):
+        a, b = [k for k in range(3) if k != ax]
+        ga, gb = np.meshgrid(np.arange(spacing / 2, ROOM[a], spacing), np.arange(spacing / 2, ROOM[b], spacing))
+        for val in (0.0, ROOM[ax]):
+            p = np.zeros((ga.size, 3))
+            p[:, a], p[:, b], p[:, ax] = ga.ravel(), gb.ravel(), val
+            pts.append(p)
+    xyz = np.concatenate(pts).astype(np.float32)
+    return xyz, texture(xyz.astype(float))
+
+
+@pytest.fixture(scope="module")
+def room():
+    xyz, rgb = room_points()
+    cam = Camera.from_fov(320, 240, 60)
+    pose = look_at([1.2, 1.0, 1.3], [4.0, 3.0, 1.1])
+    return xyz, rgb, cam, pose, raycast(pose, cam)
+
+
+def perturb(pose: Pose, dt=(0, 0, 0), rotvec_deg=(0, 0, 0)) -> Pose:
+    """Move the camera centre by ``dt`` (world) and rotate the camera by ``rotvec_deg`` (camera frame)."""
+    dR = Rotation.from_rotvec(np.deg2rad(rotvec_deg)).as_matrix()
+    return Pose.from_center(dR @ pose.R, pose.center + np.asarray(dt, float))
+
+
+# ----------------------------------------------------------------------------------- renderer
+def test_render_reproduces_view_on_masked_pixels(room):
+    xyz, rgb, cam, pose, img = room
+    r = render_points(xyz, rgb, pose, cam)
+    assert r.rgb.shape == img.shape and r.mask.dtype == bool
+    assert r.mask.mean() > 0.9  # 1 cm points, >= ~1 px apart: a few pinholes only
+    err = np.abs(r.rgb.astype(int) - img.astype(int))[r.mask]
+    assert np.median(err) <= 3 and np.mean(err) < 6  # nearest-point colour vs exact ray cast
+    assert np.all(np.isinf(r.depth[~r.mask])) and np.all(r.depth[r.mask] > 0)
+    # depth of the z-buffer = true z-depth of the ray cast surface (within the point spacing)
+    c = pose.center
+    d = cam.bearings(cam.pixel_grid().reshape(-1, 2)) @ pose.R
+    with np.errstate(divide="ignore"):
+        tt = np.where(d > 0, (ROOM - c) / d, np.where(d < 0, -c / d, np.inf)).min(1)
+    zt = (tt * (d @ pose.R.T)[:, 2]).reshape(cam.height, cam.width)
+    assert np.median(np.abs(r.depth[r.mask] - zt[r.mask])) < 0.01
+
+
+def test_render_zbuffer_nearest_wins():
+    cam = Camera(10, 10, 5, 5, 11, 11)
+    xyz = np.array([[0, 0, 5.0], [0, 0, 2.0], [0, 0, 3.0], [0.2, 0, 1.0]], np.float32)
+    rgb = np.array([[255, 0, 0], [0, 255, 0], [0, 0, 255], [9, 9, 9]], np.uint8)
+    r = render_points(xyz, rgb, Pose.identity(), cam)
+    assert r.mask.sum() == 2 and tuple(r.rgb[5, 5]) == (0, 255, 0) and r.depth[5, 5] == 2.0
+    assert tuple(r.rgb[5, 7]) == (9, 9, 9)
+    r3 = render_points(xyz[1:2], rgb[1:2], Pose.identity(), cam, splat=3)
+    assert r3.mask.sum() == 9 and r3.mask[4:7, 4:7].all()
+
+
+def test_render_behind_and_bad_input():
+    cam = Camera(10, 10, 5, 5, 11, 11)
+    r = render_points(np.array([[0, 0, -1.0]], np.float32), np.zeros((1, 3), np.uint8), Pose.identity(), cam)
+    assert not r.mask.any()
+    r = render_points(np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8), Pose.identity(), cam)
+    assert not r.mask.any()
+    with pytest.raises(InLocError):
+        render_points(np.zeros((3, 2)), np.zeros((3, 3), np.uint8), Pose.identity(), cam)
+    with pytest.raises(InLocError):
+        render_points(np.zeros((3, 3)), np.zeros((3, 3), np.uint8), Pose.identity(), cam, splat=0)
+
+
+def test_fill_holes_closes_pinholes():
+    cam = Camera(10, 10, 5, 5, 11, 11)
+    u, v = np.meshgrid(np.arange(11.0), np.arange(11.0))
+    keep = ~((u == 5) & (v == 5))
+    xyz = np.stack([(u - 5) / 10, (v - 5) / 10, np.ones_like(u)], -1)[keep].astype(np.float32)
+    r = render_points(xyz, np.full((len(xyz), 3), 100, np.uint8), Pose.identity(), cam)
+    assert not r.mask[5, 5]
+    f = fill_holes(r)
+    assert f.mask[5, 5] and abs(int(f.rgb[5, 5, 0]) - 100) <= 1 and abs(f.depth[5, 5] - 1) < 1e-5
+
+
+def test_render_scale():
+    cfg = PVConfig()
+    inloc_q = Camera(3136, 3136, 2016, 1512, 4032, 3024)
+    assert render_scale(inloc_q, cfg) == pytest.approx(1 / 8)
+    assert render_scale(Camera(500, 500, 320, 240, 640, 480), cfg) == pytest.approx(504 / 640)
+    assert render_scale(Camera(250, 250, 160, 120, 320, 240), cfg) == 1.0  # never upscale
+    assert render_scale(inloc_q, get_config("paper").pv) == pytest.approx(1 / 8)
+    assert render_scale(inloc_q, PVConfig(render_scale=0.25)) == 0.25
+    with pytest.raises(InLocError):
+        render_scale(inloc_q, PVConfig(render_scale=1.5))
+
+
+# --------------------------------------------------------------------------------- PV score
+def test_gt_pose_scores_higher_than_perturbed(room):
+    xyz, rgb, cam, pose, img = room
+    cfg = PVConfig()
+    cands = [pose, perturb(pose, dt=(0.5, 0, 0)), perturb(pose, dt=(0, 0, 0.5)), perturb(pose, dt=(0, -0.5, 0)),
+             perturb(pose, rotvec_deg=(0, 10, 0)), perturb(pose, rotvec_deg=(10, 0, 0)),
+             perturb(pose, rotvec_deg=(0, 0, 10)), None]
+    res = verify_candidates(img, cam, cands, [(xyz, rgb)] * len(cands), cfg)
+    scores = [r.score for r in res]
+    assert select_best(res) == 0
+    assert all(scores[0] > 1.2 * s for s in scores[1:-1]), scores
+    assert res[-1].score == 0 and res[-1].reason == "no pose"
+    assert res[0].n_desc > 0.8 * res[0].error_map.size and res[0].ok
+    assert res[0].error_map.shape == (len(res[0].ys), len(res[0].xs))
+    # pv_score on one rendering agrees with verify_candidates (same code path)
+    one = pv_score(img, render_points(xyz, rgb, pose, cam), cfg)
+    assert one.score == pytest.approx(res[0].score, rel=1e-6)
+    # the shared-query-grid approximation keeps the ranking
+    shared = verify_candidates(img, cam, cands[:4], [(xyz, rgb)] * 4, PVConfig(shared_query_grid=True))
+    assert select_best(shared) == 0
+
+
+def test_pose_facing_away_scores_zero(room):
+    xyz, rgb, cam, pose, img = room
+    away = look_at([-1.0, 2.0, 1.2], [-5.0, 2.0, 1.2])  # outside the room, looking away from it
+    res = verify_candidates(img, cam, [away], lambda i: (xyz, rgb), PVConfig())
+    assert res[0].score == 0 and res[0].mask_fraction == 0 and "empty mask" in res[0].reason
+    assert select_best(res) is None
+    r = pv_score(img, render_points(xyz, rgb, away, cam), PVConfig())
+    assert r.score == 0
+
+
+def test_verify_candidates_bad_input(room):
+    xyz, rgb, cam, pose, img = room
+    with pytest.raises(InLocError):
+        verify_candidates(img[:100], cam, [pose], [(xyz, rgb)], PVConfig())
+    with pytest.raises(InLocError):
+        verify_candidates(img, cam, [pose, pose], [(xyz, rgb)], PVConfig())
+    with pytest.raises(InLocError):
+        pv_score(img[..., 0], render_points(xyz, rgb, pose, cam), PVConfig())
+
+
+def test_min_mask_fraction(room):
+    xyz, rgb, cam, pose, img = room
+    res = verify_candidates(img, cam, [pose], [(xyz[::40], rgb[::40])], PVConfig(min_mask_fraction=0.5))
+    assert res[0].score == 0 and "min_mask_fraction" in res[0].reason
+
+
+# ------------------------------------------------------------------ DenseRootSIFT vs reference
+def _reference_dense_sift(gray, bin_size, step, sigma, thr):
+    """Slow, literal per-descriptor evaluation of the definition in inloc.features.dense_sift."""
+    g = gray.astype(np.float64)
+    if sigma:
+        rad = (int(round(sigma * 8 + 1)) | 1) // 2  # OpenCV's kernel support for float images
+        x = np.arange(-rad, rad + 1)
+        k = np.exp(-x**2 / (2 * sigma**2))
+        k /= k.sum()
+        pad = np.pad(g, rad, mode="edge")
+        g = np.array([[np.sum(pad[i:i + 2 * rad + 1, j + rad] * k) for j in range(g.shape[1])]
+                      for i in range(g.shape[0])])  # vertical
+        pad = np.pad(g, rad, mode="edge")
+        g = np.array([[np.sum(pad[i + rad, j:j + 2 * rad + 1] * k) for j in range(g.shape[1])]
+                      for i in range(g.shape[0])])  # horizontal
+    H, W = g.shape
+    gx, gy = np.zeros_like(g), np.zeros_like(g)
+    for y in range(H):
+        for x in range(W):
+            gx[y, x] = (g[y, min(x + 1, W - 1)] - g[y, max(x - 1, 0)]) / (2 if 0 < x < W - 1 else 1)
+            gy[y, x] = (g[min(y + 1, H - 1), x] - g[max(y - 1, 0), x]) / (2 if 0 < y < H - 1 else 1)
+    planes = np.zeros((8, H, W))
+    for y in range(H):
+        for x in range(W):
+            a = np.arctan2(gy[y, x], gx[y, x]) % (2 * np.pi) * 8 / (2 * np.pi)
+            b = int(np.floor(a))
+            f = a - b
+            m = np.hypot(gx[y, x], gy[y, x])
+            planes[b % 8, y, x] += m * (1 - f)
+            planes[(b + 1) % 8, y, x] += m * f
+    win = np.exp(-(np.arange(4) - 1.5) ** 2 / (2 * 2.0**2))
+    descs, norms = {}, {}
+    for y0 in range(0, H - 3 * bin_size, step):
+        for x0 in range(0, W - 3 * bin_size, step):
+            d = np.zeros(128)
+            for by in range(4):
+                for bx in range(4):
+                    cy, cx = y0 + by * bin_size, x0 + bx * bin_size
+                    for o in range(8):
+                        acc = 0.0
+                        for py in range(max(0, cy - bin_size + 1), min(H, cy + bin_size)):
+                            for px in range(max(0, cx - bin_size + 1), min(W, cx + bin_size)):
+                                wt = (1 - abs(px - cx) / bin_size) * (1 - abs(py - cy) / bin_size)
+                                acc += wt * planes[o, py, px]
+                        d[(by * 4 + bx) * 8 + o] = acc * win[by] * win[bx]
+            n = np.linalg.norm(d)
+            if n < thr:
+                d[:] = 0
+            else:
+                d = np.minimum(d / n, 0.2)
+                d /= np.linalg.norm(d)
+                d = np.sqrt(d / d.sum())
+            descs[(y0 + 1.5 * bin_size, x0 + 1.5 * bin_size)], norms[(y0 + 1.5 * bin_size, x0 + 1.5 * bin_size)] = d, n
+    return descs, norms
+
+
+@pytest.mark.parametrize("shape,bin_size,step", [((38, 41), 8, 4), ((23, 30), 4, 3)])
+def test_dense_rootsift_matches_reference(shape, bin_size, step):
+    yy, xx = np.mgrid[:shape[0], :shape[1]].astype(np.float32)
+    img = 0.5 + 0.3 * np.sin(xx / 3.1 + yy / 5.3) * np.cos(yy / 2.3) + 0.2 * ((xx // 7 + yy // 5) % 2)
+    img[:, :4] = 0.4  # a flat strip: low-contrast descriptors are zeroed below
+    sigma = bin_size / 6
+    thr = 4.6 if bin_size == 8 else 0.005  # bin 8: between the raw norms of this image, zeroes some
+    ours = dense_sift(img.astype(np.float32), bin_size, step, sigma, thr, root=True)
+    ref, ref_norm = _reference_dense_sift(img, bin_size, step, sigma, thr)
+    assert ours.desc.shape[0] * ours.desc.shape[1] == len(ref) > 0
+    for iy, cy in enumerate(ours.ys):
+        for ix, cx in enumerate(ours.xs):
+            np.testing.assert_allclose(ours.desc[iy, ix], ref[(cy, cx)], atol=2e-5)
+            np.testing.assert_allclose(ours.norm[iy, ix], ref_norm[(cy, cx)], rtol=1e-4)
+    if bin_size == 8:  # the contrast threshold is exercised both ways
+        assert min(ref_norm.values()) < thr < max(ref_norm.values())
+
+
+# --------------------------------------------------------------------------------- acceptance
+def _ev(pose, n=100, ratio=0.5, pv=1.0, name="db"):
+    return CandidateEvidence(pose, n, ratio, pv, 0.5, name)
+
+
+def test_acceptance_rules():
+    p = look_at([1, 1, 1], [3, 2, 1])
+    near = perturb(p, dt=(0.1, 0, 0), rotvec_deg=(0, 2, 0))
+    far = perturb(p, dt=(3, 0, 0))
+    cfg = AcceptanceConfig(min_agreeing=2, min_inliers=15)
+    d = decide([_ev(far, pv=1.0, name="a"), _ev(p, pv=1.5, name="b"), _ev(near, pv=1.2, name="c")], cfg)
+    assert d.accepted and d.best_index == 1 and d.evidence["n_agreeing"] == 2
+    assert d.evidence["agreeing"] == ["b", "c"] and d.evidence["runner_up_pv_score"] == 1.0
+    # a lone winner among scattered poses is rejected unless its own evidence is strong
+    lone = [_ev(p, pv=1.5), _ev(far, pv=1.0), _ev(perturb(p, dt=(0, 3, 0)), pv=0.9)]
+    d = decide(lone, cfg)
+    assert not d.accepted and d.best_index == 0 and "lone pose" in d.reason
+    cfg_strong = AcceptanceConfig(min_agreeing=2, strong_pv_score=1.4)
+    assert decide(lone, cfg_strong).accepted
+    # gates
+    assert "inliers" in decide([_ev(p, n=5)], AcceptanceConfig()).reason
+    assert "ratio" in decide([_ev(p, ratio=0.1)], AcceptanceConfig(min_inlier_ratio=0.2)).reason
+    assert "DensePV" in decide([_ev(p, pv=0.5)], AcceptanceConfig(min_pv_score=0.8)).reason
+    assert "disagreeing" in decide(lone, AcceptanceConfig(min_pv_margin=1.6)).reason
+    # nothing to decide on
+    d = decide([_ev(None), _ev(None)], AcceptanceConfig())
+    assert not d.accepted and d.best_index is None and d.reason
+    # disabled (paper preset): always the best pose
+    assert decide(lone, get_config("paper").acceptance).accepted
+    # without PV scores the best is the candidate with most inliers
+    assert decide([_ev(p, n=20, pv=0), _ev(far, n=50, pv=0)], AcceptanceConfig()).best_index == 1
