@@ -58,7 +58,7 @@ def main() -> None:
     ref = {q.name: q.pose for q in queries}
     floors = {q.name: q.floor for q in queries if q.floor}
     t = time.perf_counter()
-    if not Store(a.db).is_complete():
+    if not Store(a.db).is_complete:
         build_database(spec, cfg, a.db, progress=False)
     t_build = time.perf_counter() - t
     t = time.perf_counter()

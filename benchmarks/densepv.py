@@ -3,6 +3,8 @@
   python benchmarks/densepv.py timing  KITCHEN_DIR [--repeats 5]
   python benchmarks/densepv.py kitchen KITCHEN_DIR --split near|wide --out runs/kitchen_near.json
   python benchmarks/densepv.py layout  INLOC_LAYOUT_DIR --out runs/demo.json [--top-k 30]
+  python benchmarks/densepv.py rescore KITCHEN_DIR|LAYOUT_DIR runs/kitchen_near.json --out runs/x.json \
+      [--set pv.splat=2 ...]        (DensePV again on the stored candidate poses, other PV settings)
   python benchmarks/densepv.py analyse runs/*.json
 
 ``kitchen``/``layout`` run a self-contained DensePE (dense RootSIFT grids -> coarse-to-fine matches ->
@@ -116,7 +118,7 @@ def nearby_points(ds: Dataset, db: list[DatabaseImage], d: DatabaseImage, pose: 
 
 
 def run(ds: Dataset, db: list[DatabaseImage], queries: list[Query], cfg: Config, out: Path,
-        shortlists: dict[str, list[int]] | None = None) -> None:
+        shortlists: dict[str, list[int]] | None = None, split: str | None = None) -> None:
     pe = MiniPE(db, cfg)
     by_name = {d.name: d for d in db}
     cache: dict = {}
@@ -145,7 +147,35 @@ def run(ds: Dataset, db: list[DatabaseImage], queries: list[Query], cfg: Config,
         print(f"  [{qi + 1}/{len(queries)}] {q.name}: PV best err {best and best['err']} "
               f"t={ {k: round(v, 2) for k, v in T.items()} }", flush=True)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"config": cfg.name, "records": recs}, indent=1))
+    out.write_text(json.dumps({"config": cfg.name, "split": split, "pv": cfg.to_dict()["pv"], "records": recs},
+                              indent=1))
+    print(f"wrote {out}")
+
+
+def rescore(ds: Dataset, db: list[DatabaseImage], queries: list[Query], cfg: Config, src_json: Path,
+            out: Path) -> None:
+    """DensePV again on the candidate poses stored by ``run`` (other PV settings, same DensePE)."""
+    data = json.loads(src_json.read_text())
+    by_name, qby = {d.name: d for d in db}, {q.name: q for q in queries}
+    cache: dict = {}
+    for k, rec in enumerate(data["records"]):
+        q = qby[rec["query"]]
+        cands = rec["candidates"]
+        poses = [_pose(c["pose"]) for c in cands]
+        rgb = q.load_image()
+        for src in ("scan", "nearby"):
+            t = time.perf_counter()
+            if src == "scan":
+                pts = lambda i: _scan(ds, by_name[cands[i]["db"]], cache)  # noqa: E731
+            else:
+                pts = lambda i: nearby_points(ds, db, by_name[cands[i]["db"]], poses[i],  # noqa: E731
+                                              cfg.pv.nearby_radius_m, cfg.pv.max_scans, cache)
+            for c, r in zip(cands, verify_candidates(rgb, q.camera, poses, pts, cfg.pv)):
+                c[f"pv_{src}"] = float(r.score)
+            rec["timings"][f"pv_{src}"] = time.perf_counter() - t
+        print(f"  [{k + 1}/{len(data['records'])}] {q.name} rescored", flush=True)
+    data["pv"] = cfg.to_dict()["pv"]
+    out.write_text(json.dumps(data, indent=1))
     print(f"wrote {out}")
 
 
@@ -270,7 +300,7 @@ def timing(root: str, repeats: int) -> None:
 # ------------------------------------------------------------------------------------------ main
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("mode", choices=["timing", "kitchen", "layout", "analyse"])
+    ap.add_argument("mode", choices=["timing", "kitchen", "layout", "analyse", "rescore"])
     ap.add_argument("paths", nargs="+")
     ap.add_argument("--split", default="near", choices=["near", "wide"])
     ap.add_argument("--out", default="runs/densepv.json")
@@ -278,12 +308,27 @@ def main() -> None:
     ap.add_argument("--top-k", type=int, default=30, help="layout: DenseVLAD shortlist size")
     ap.add_argument("--max-queries", type=int, default=None)
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--set", nargs="*", default=[], help="config overrides key=value (JSON value)")
     a = ap.parse_args()
     cfg = get_config(a.config)
+    if a.set:
+        cfg = cfg.replace(**{k: json.loads(v) for k, v in (kv.split("=", 1) for kv in a.set)})
     if a.mode == "timing":
         timing(a.paths[0], a.repeats)
     elif a.mode == "analyse":
         analyse(a.paths)
+    elif a.mode == "rescore":
+        root, src = a.paths
+        if Path(root, "database").is_dir():
+            from inloc.datasets.inloc_layout import read_inloc_layout
+
+            ds = read_inloc_layout(root)
+            db, qs = ds.database, ds.queries
+        else:
+            ds = kitchen_dataset(root)
+            split = json.loads(Path(src).read_text()).get("split") or a.split
+            db, qs = kitchen_split(ds, split)
+        rescore(ds, db, qs, cfg, Path(src), Path(a.out))
     elif a.mode == "kitchen":
         ds = kitchen_dataset(a.paths[0])
         db, qs = kitchen_split(ds, a.split)
@@ -291,7 +336,7 @@ def main() -> None:
         print(f"kitchen {a.split}: {len(db)} database frames, {len(qs)} queries; nearest database camera "
               f"{np.median([min(np.linalg.norm(q.pose.center - d.pose.center) for d in db) for q in qs]):.2f} m "
               "(median)")
-        run(ds, db, qs, cfg, Path(a.out))
+        run(ds, db, qs, cfg, Path(a.out), split=a.split)
     else:
         from inloc.datasets.inloc_layout import read_inloc_layout
         from inloc.retrieval.densevlad import DenseVLAD

@@ -36,7 +36,9 @@ def tiny(tiny_building, tmp_path_factory):
     assert len(db) >= 36 and ds.queries
     cfg = _cfg()
     cache = tmp_path_factory.mktemp("baselines") / "sparse.h5"
-    feats = extract_database_features(db, cfg, cache)
+    # every database image once (the ablation test reuses this cache); the pitch-0 subset below
+    feats = extract_database_features(ds.database, cfg, cache)
+    feats = {d.name: feats[d.name] for d in db}
     bow = BoWRetriever(cfg).fit([feats[d.name].desc for d in db])
     qfeats = [extract_sparse(q.load_image(), cfg.baselines) for q in ds.queries]
     return dict(ds=ds, db=db, cfg=cfg, cache=cache, feats=feats, bow=bow, qfeats=qfeats)
@@ -140,7 +142,9 @@ def test_spatial_verify_separates_inliers(model):
 # ------------------------------------------------------------------------------------ localization
 def test_bow_retrieves_itself_and_the_query_floor(tiny):
     bow, db, feats = tiny["bow"], tiny["db"], tiny["feats"]
-    for i in range(0, len(db), 9):
+    textured = [i for i, d in enumerate(db) if len(feats[d.name]) >= 30]  # blank walls have no SIFT at all
+    assert len(textured) > len(db) // 2
+    for i in textured[::5]:
         idx, sc = bow.search(feats[db[i].name].desc, 3)
         assert idx[0] == i and sc[0] > sc[1]
     queries = tiny["ds"].queries
@@ -150,6 +154,15 @@ def test_bow_retrieves_itself_and_the_query_floor(tiny):
         hits += any(db[j].floor == q.floor and np.linalg.norm(db[j].pose.center - q.pose.center) < 2.5
                     for j in idx)
     assert hits >= len(queries) // 2
+
+
+def test_bow_save_load_roundtrip(tiny, tmp_path):
+    bow, qf = tiny["bow"], tiny["qfeats"][0]
+    bow.save(tmp_path / "bow.npz")
+    back = BoWRetriever.load(tmp_path / "bow.npz", tiny["cfg"])
+    assert np.array_equal(back.scores(qf.desc), bow.scores(qf.desc))
+    with pytest.raises(InLocError, match="bow_he_threshold"):
+        BoWRetriever.load(tmp_path / "bow.npz", tiny["cfg"].replace(**{"baselines.bow_he_threshold": 20}))
 
 
 def test_sparse_pe_localizes_tiny_queries(tiny):
@@ -194,3 +207,32 @@ def test_baseline_errors(tiny):
     empty = SparseFeatures(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32), (320, 240))
     r = Direct2D3D(cfg).fit(tiny["db"][:4], tiny["feats"]).localize(empty, tiny["ds"].queries[0].camera)
     assert r.pose is None and r.reason
+
+
+# ------------------------------------------------------------------------------------ ablation
+def test_ablation_command_writes_every_row(tiny, tiny_building, tiny_db, tmp_path):
+    import shutil
+
+    from inloc.baselines.ablation import ROWS, row_label
+    from inloc.cli import main
+
+    db, out = tmp_path / "db", tmp_path / "ablation"
+    shutil.copytree(tiny_db, db)  # the ablation caches its sparse features inside the database folder
+    cache = db / "baselines" / "sparse_features.h5"
+    cache.parent.mkdir()
+    shutil.copy(tiny["cache"], cache)  # computed once by the fixture: the ablation must reuse it as is
+    stamp = cache.stat().st_mtime_ns
+    small = ["--set", "baselines.bow_vocab_size=128", "--set", "baselines.bow_train_descriptors=10000",
+             "--set", "retrieval.top_k=5", "--set", "homography.rerank_top=3", "--set", "baselines.pose_top=3"]
+    assert main(["ablation", str(db), "--queries", str(tiny_building), "--out", str(out), "--limit", "2",
+                 *small]) == 0
+    assert cache.stat().st_mtime_ns == stamp
+    table = (out / "table.md").read_text()
+    cfg = get_config()
+    for r in ROWS:
+        assert f"| {row_label(r, cfg)} | 2 |" in table
+        assert (out / "results" / f"{r}.txt").is_file()
+    lines = (out / "table.csv").read_text().splitlines()
+    assert [ln.split(",")[0] for ln in lines[1:]] == list(ROWS)
+    assert (out / "curves.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert list((db / "baselines").glob("bow_*.npz"))  # the BoW vocabulary is cached too

@@ -1,6 +1,8 @@
 """DensePE pose: 2D-3D lifting, P3P LO-RANSAC (poselib), failure reasons, end to end on known geometry."""
 from __future__ import annotations
 
+from pathlib import Path
+
 import cv2
 import numpy as np
 import pytest
@@ -136,3 +138,66 @@ def test_densepe_pose_on_textured_plane(plane_views, binary):
     # thousands of them average out, so a few cm / 1 deg leaves margin for the 0.35 m baseline
     assert dp < 0.03 and dr < 1.0, (dp, dr)
     assert est.inlier_ratio > 0.5
+
+
+# ------------------------------------------------------------------------------ the tiny synthetic building
+@pytest.fixture(scope="module")
+def tiny(request):
+    try:
+        root = request.getfixturevalue("tiny_building")
+    except pytest.FixtureLookupError:
+        pytest.skip("tiny_building fixture (tests/conftest.py) not available")
+    from inloc.datasets.inloc_layout import read_inloc_layout
+
+    return read_inloc_layout(root)
+
+
+def _coverage(q, d, cell: int = 20) -> float:
+    """Fraction of the query's cells (GT pose) that receive a database 3D point: the view overlap."""
+    from inloc.geometry import project_points
+
+    X = d.load_xyz()[::4, ::4].reshape(-1, 3)
+    X = X[np.isfinite(X).all(1)]
+    uv, z = project_points(q.pose, q.camera, X)
+    ok = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < q.camera.width) & (uv[:, 1] >= 0) & (uv[:, 1] < q.camera.height)
+    cells = np.unique((uv[ok, 1] // cell) * 10_000 + uv[ok, 0] // cell)
+    return len(cells) / (np.ceil(q.camera.width / cell) * np.ceil(q.camera.height / cell))
+
+
+def test_tiny_building_pose_and_confuser_floor(tiny):
+    cfg = get_config()
+    # the query whose best database view overlaps it most (GT geometry), on a query floor
+    def near(q, d):   # cheap pre-filter before reading XYZ: same floor, close by, similar viewing direction
+        return (d.floor == q.floor and np.linalg.norm(d.pose.center - q.pose.center) < 3.0
+                and d.pose.R[2] @ q.pose.R[2] > 0.7)
+
+    best = max(((_coverage(q, d), qi, di) for qi, q in enumerate(tiny.queries)
+                for di, d in enumerate(tiny.database) if near(q, d)), key=lambda t: t[0])
+    q, d = tiny.queries[best[1]], tiny.database[best[2]]
+    assert best[0] > 0.6
+    gq, gd = extract_grids(q.load_image(), cfg.dense), extract_grids(d.load_image(), cfg.dense)
+    m = match_coarse_to_fine(gq, gd, cfg.matching)
+    h = verify(m, gq.image_size, gd.image_size, len(gd.fine), cfg.homography)
+    est = estimate_pose(m.q_xy, m.db_xy, d.load_xyz(), q.camera, cfg.pnp)
+    assert est.ok, est.reason
+    dp, dr = pose_error(q.pose, est.pose)
+    # exact synthetic intrinsics and XYZ; errors come from match noise (~1 px at 320 px, f ~ 250: 1 px is
+    # ~0.2 deg and ~1 cm at 3 m) over hundreds of inliers -> measured 1-2 cm / < 0.5 deg; bound 5 cm / 1.5 deg
+    assert dp < 0.05 and dr < 1.5, (q.name, d.name, dp, dr)
+    print(f"tiny: {q.name} <-> {d.name}: {len(m)} matches, {h.n_inliers} H-inliers, {est.n_inliers} PnP "
+          f"inliers ({est.inlier_ratio:.2f}), error {dp * 100:.1f} cm / {dr:.2f} deg")
+    # the confuser floors (same look: ceiling tiles, wall paint) give fewer homography inliers than the
+    # right view, for every confuser cutout at the same pitch and a yaw within 30 deg
+    yaw, pitch = (int(v) for v in Path(d.name).stem.rsplit("_", 2)[1:])
+
+    def similar(c):
+        cy, cp = (int(v) for v in Path(c.name).stem.rsplit("_", 2)[1:])
+        return cp == pitch and min(abs(cy - yaw), 360 - abs(cy - yaw)) <= 30
+
+    confusers = [c for c in tiny.database if c.floor not in tiny.query_floors and similar(c)]
+    assert len(confusers) >= 3
+    for c in confusers:
+        gc = extract_grids(c.load_image(), cfg.dense)
+        hc = verify(match_coarse_to_fine(gq, gc, cfg.matching), gq.image_size, gc.image_size, len(gc.fine),
+                    cfg.homography)
+        assert hc.n_inliers < h.n_inliers, (c.name, hc.n_inliers, h.n_inliers)

@@ -35,7 +35,7 @@ def test_layout_reads_back(tiny, tiny_building):
     assert all(q.load_image().shape == (240, 320, 3) for q in ds.queries[:2])
     assert len(ds.scans) == 6
     xyz, rgb = ds.scans["F1/000"].load()
-    assert len(xyz) == (1536 // 2) * (768 // 2) and rgb.dtype == np.uint8
+    assert len(xyz) == 1536 * 768 and rgb.dtype == np.uint8  # one point per panorama pixel
     # the scan -> floor transform is a real one (rotation about z + translation), not the identity
     P = ds.scans["F1/000"].scan_to_floor
     assert abs(P[2, 2] - 1) < 1e-12 and np.linalg.norm(P[:3, 3]) > 1 and abs(P[0, 0] - 1) > 1e-6
@@ -69,24 +69,37 @@ def test_xyzcut_matches_analytic_geometry(tiny):
 
 
 def test_cutout_points_land_on_the_same_surface_in_the_query(tiny):
+    """Cutout 3D points projected with the query's written reference pose land on the surface the
+    query image shows (its depth as rendered at generation) and have the colour the unchanged
+    building has there."""
     ds, b = tiny
     db = ds.db_by_name()
     specs = {s.name: s for s in make_query_specs(b)}
+    cache: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     for q in ds.queries:
-        scan = f"{q.floor}/{specs[q.name].scan_id}"
-        X = np.concatenate([db[n].load_xyz().reshape(-1, 3)[::7] for n in db if db[n].scan == scan])
-        _, depth = render_view(b.scan_scene(q.floor), q.camera, q.pose)  # the unchanged building
-        px, z = project_points(q.pose, q.camera, X)
+        spec = specs[q.name]
+        scan = f"{q.floor}/{spec.scan_id}"
+        if scan not in cache:  # pitch-0 cutouts of the query's scan (the full ring of yaws)
+            names = [n for n in db if db[n].scan == scan and n.endswith("_0.jpg")]
+            cache[scan] = (np.concatenate([db[n].load_xyz().reshape(-1, 3)[::5] for n in names]),
+                           np.concatenate([db[n].load_image().reshape(-1, 3)[::5] for n in names]).astype(float))
+        X, col = cache[scan]
+        depth_q = render_query(b, spec).depth                              # the query as generated
+        rgb_u, depth_u = render_view(b.scan_scene(q.floor), spec.camera, spec.pose)  # unchanged building
+        px, z = project_points(q.pose, q.camera, X)                       # the pose read from the files
         inside = (z > 0.1) & (px[:, 0] > -0.5) & (px[:, 0] < q.camera.width - 0.5) & \
                  (px[:, 1] > -0.5) & (px[:, 1] < q.camera.height - 0.5)
+        assert inside.sum() > 1000, q.name
         iu, iv = np.round(px[inside]).astype(int).T
-        dz = depth[iv, iu] - z[inside]
-        # a surface point seen by the scan is never in front of the surface the query sees (beyond
-        # the error of rounding to a pixel on slanted surfaces), and most points are that very surface
-        assert np.quantile(dz, 0.01) > -0.05, q.name
-        assert np.mean(np.abs(dz) < 0.02) > 0.4, q.name
-        # the written GT pose is exactly the rendered one
-        assert np.allclose(q.pose.matrix(), specs[q.name].pose.matrix(), atol=1e-9)
+        same = np.abs(depth_q[iv, iu] - z[inside]) < 0.02
+        # most points are the very surface the query sees (others: hidden from the query, moved
+        # furniture, people)
+        assert same.mean() > 0.5, q.name
+        # in the unchanged building a point seen by the scan is never in front of the surface the
+        # query sees (it would float in free space; slack: rounding to a pixel on slanted surfaces)
+        assert np.quantile(depth_u[iv, iu] - z[inside], 0.99) < 0.05, q.name
+        assert np.abs(rgb_u[iv, iu][same] - col[inside][same]).mean() < 8, q.name
+        assert np.allclose(q.pose.matrix(), spec.pose.matrix(), atol=1e-9)
 
 
 def test_same_seed_identical_files_different_seed_different_building(tmp_path):

@@ -178,8 +178,55 @@ def test_min_mask_fraction(room):
     assert res[0].score == 0 and "min_mask_fraction" in res[0].reason
 
 
+# -------------------------------------------------------------------- synthetic tiny building
+@pytest.fixture(scope="module")
+def tiny(tiny_building):
+    from inloc.datasets.inloc_layout import read_inloc_layout
+
+    return read_inloc_layout(tiny_building)
+
+
+def _scan_of(ds, q):
+    """The scan of the query's floor whose cutouts' centre is nearest to the query."""
+    cen = {}
+    for d in ds.database:
+        if d.floor == q.floor:
+            cen.setdefault(d.scan, []).append(d.pose.center)
+    return min(cen, key=lambda s: np.linalg.norm(np.mean(cen[s], 0) - q.pose.center))
+
+
+def test_tiny_render_reproduces_cutout(tiny):
+    for d in (tiny.database[4], tiny.database[40]):  # two cutouts of different scans
+        xyz, rgb = tiny.scans[d.scan].load()
+        r = render_points(xyz, rgb, d.pose, d.camera)
+        err = np.abs(r.rgb.astype(int) - d.load_image().astype(int))[r.mask]
+        # the scan keeps fewer points than the cutout has pixels: ~16 % of pixels are hit
+        assert r.mask.mean() > 0.1
+        assert np.median(err) <= 2 and np.mean(err) < 5  # JPEG of the cutout vs exact point colours
+
+
+def test_tiny_gt_scores_higher_than_perturbed(tiny):
+    cfg = PVConfig()
+    for q in tiny.queries:
+        pts = tiny.scans[_scan_of(tiny, q)].load()
+        p = q.pose
+        cands = [p] + [perturb(p, dt=v) for v in 0.5 * np.eye(3)] + [perturb(p, rotvec_deg=v) for v in 10 * np.eye(3)]
+        res = verify_candidates(q.load_image(), q.camera, cands, lambda i: pts, cfg)
+        s = [r.score for r in res]
+        assert select_best(res) == 0 and s[0] > max(s[1:]), (q.name, s)
+
+
+def test_tiny_pose_facing_away(tiny):
+    q = tiny.queries[0]
+    xyz, rgb = tiny.scans[_scan_of(tiny, q)].load()
+    c = xyz.max(0) + 5.0
+    away = look_at(c, c + np.array([10.0, 0, 0]))
+    res = verify_candidates(q.load_image(), q.camera, [away, None], [(xyz, rgb), None], PVConfig())
+    assert [r.score for r in res] == [0.0, 0.0] and res[0].mask_fraction == 0
+
+
 # ------------------------------------------------------------------ DenseRootSIFT vs reference
-def _reference_dense_sift(gray, bin_size, step, sigma, thr):
+def _reference_dense_sift(gray, bin_size, step, sigma, thr, contrast="l2"):
     """Slow, literal per-descriptor evaluation of the definition in inloc.features.dense_sift."""
     g = gray.astype(np.float64)
     if sigma:
@@ -223,26 +270,28 @@ def _reference_dense_sift(gray, bin_size, step, sigma, thr):
                                 wt = (1 - abs(px - cx) / bin_size) * (1 - abs(py - cy) / bin_size)
                                 acc += wt * planes[o, py, px]
                         d[(by * 4 + bx) * 8 + o] = acc * win[by] * win[bx]
-            n = np.linalg.norm(d)
+            n = np.linalg.norm(d) if contrast == "l2" else d.sum() / (3 * bin_size + 1) ** 2
             if n < thr:
                 d[:] = 0
             else:
-                d = np.minimum(d / n, 0.2)
+                d = np.minimum(d / np.linalg.norm(d), 0.2)
                 d /= np.linalg.norm(d)
                 d = np.sqrt(d / d.sum())
             descs[(y0 + 1.5 * bin_size, x0 + 1.5 * bin_size)], norms[(y0 + 1.5 * bin_size, x0 + 1.5 * bin_size)] = d, n
     return descs, norms
 
 
-@pytest.mark.parametrize("shape,bin_size,step", [((38, 41), 8, 4), ((23, 30), 4, 3)])
-def test_dense_rootsift_matches_reference(shape, bin_size, step):
+@pytest.mark.parametrize("shape,bin_size,step,contrast", [((38, 41), 8, 4, "l2"), ((23, 30), 4, 3, "l2"),
+                                                          ((38, 41), 8, 4, "mass")])
+def test_dense_rootsift_matches_reference(shape, bin_size, step, contrast):
     yy, xx = np.mgrid[:shape[0], :shape[1]].astype(np.float32)
     img = 0.5 + 0.3 * np.sin(xx / 3.1 + yy / 5.3) * np.cos(yy / 2.3) + 0.2 * ((xx // 7 + yy // 5) % 2)
     img[:, :4] = 0.4  # a flat strip: low-contrast descriptors are zeroed below
     sigma = bin_size / 6
-    thr = 4.6 if bin_size == 8 else 0.005  # bin 8: between the raw norms of this image, zeroes some
-    ours = dense_sift(img.astype(np.float32), bin_size, step, sigma, thr, root=True)
-    ref, ref_norm = _reference_dense_sift(img, bin_size, step, sigma, thr)
+    # bin 8: thresholds between the contrasts of this image's descriptors (some are zeroed)
+    thr = 0.005 if bin_size != 8 else (4.6 if contrast == "l2" else 0.065)
+    ours = dense_sift(img.astype(np.float32), bin_size, step, sigma, thr, root=True, contrast=contrast)
+    ref, ref_norm = _reference_dense_sift(img, bin_size, step, sigma, thr, contrast)
     assert ours.desc.shape[0] * ours.desc.shape[1] == len(ref) > 0
     for iy, cy in enumerate(ours.ys):
         for ix, cx in enumerate(ours.xs):
@@ -281,5 +330,7 @@ def test_acceptance_rules():
     assert not d.accepted and d.best_index is None and d.reason
     # disabled (paper preset): always the best pose
     assert decide(lone, get_config("paper").acceptance).accepted
-    # without PV scores the best is the candidate with most inliers
+    # without PV scores (or with DensePV disabled) the best is the candidate with most inliers
     assert decide([_ev(p, n=20, pv=0), _ev(far, n=50, pv=0)], AcceptanceConfig()).best_index == 1
+    d = decide([_ev(p, n=20, pv=2.0), _ev(far, n=50, pv=1.0)], AcceptanceConfig(min_pv_score=5), use_pv=False)
+    assert d.best_index == 1 and d.accepted

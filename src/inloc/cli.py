@@ -291,6 +291,7 @@ def _cmd_ablation(sub) -> None:
         queries = _load_queries(a, Store(a.db))
         ref, floors = load_reference(a.reference or a.queries, a.frames)
         queries = [q for q in queries if q.name in ref][: a.limit]
+        ref = {q.name: ref[q.name] for q in queries}  # --limit: evaluate the queries that ran
         res = run_ablation(a.db, queries, ref, a.out, cfg, floors, a.rows)
         print(res.table)
         print(f"-> {res.out_dir}")
@@ -312,6 +313,24 @@ def _cmd_synth(sub) -> None:
         from .datasets.synthetic import generate
 
         print(generate(a.preset, a.seed, a.out, overwrite=a.overwrite, workers=a.workers))
+    p.set_defaults(func=run)
+
+
+def _cmd_evaluate_retrieval(sub) -> None:
+    p = sub.add_parser("evaluate-retrieval", help="recall@N of the configured retriever on an InLoc-layout dataset",
+                       description="Fit the configured global describer (DenseVLAD by default) on the database, "
+                                   "shortlist every query and print recall@N against the co-visibility ground "
+                                   "truth (queries need reference poses).")
+    p.add_argument("dataset", help="InLoc-layout folder (e.g. written by `inloc synth`)")
+    p.add_argument("--top", type=int, help="shortlist length (default: retrieval.top_k)")
+    p.add_argument("--restrict-floor", action="store_true", help="search only the query's floor")
+    p.add_argument("--json", help="also write the full result (ranks per query) to this JSON file")
+    _add_config_args(p)
+
+    def run(a):
+        from .retrieval.evaluate import evaluate_retrieval_cli
+
+        print(evaluate_retrieval_cli(a.dataset, _config_from_args(a), a.top, a.restrict_floor, a.json))
     p.set_defaults(func=run)
 
 

@@ -37,6 +37,7 @@ class DenseVLADConfig:
                                                   # so flat regions do not vote for a word
     vocab_size: int = 128                         # k-means centres (faiss), learned on the database
     train_descriptors: int = 200_000              # descriptors sampled to learn the vocabulary
+    vocab_images: int = 300                       # database images (evenly spread) the vocabulary is learned on
     kmeans_iters: int = 20                        # faiss k-means iterations
     power_norm: float = 0.5                       # signed power normalisation exponent
     whiten: bool = True                           # PCA-whitening learned on the database
@@ -58,9 +59,11 @@ class RetrievalGTConfig:
     """
 
     sample_step: int = 8              # every n-th pixel (both axes) of the database XYZ is tested
-    min_overlap: float = 0.10         # fraction of the sampled valid points that must be visible
-    max_angle_deg: float = 60.0       # angle between the two viewing rays of a point
-    max_scale: float = 2.0            # max ratio of the point's distances to the two camera centres
+    min_overlap: float = 0.5          # fraction of the sampled valid points that must be visible; strict
+                                      # on purpose: on redkitchen (all centres within 2 m) 0.1 / 60 deg / 2x
+                                      # made ~85 % of the database positive, 0.5 / 30 deg / 1.5x ~10 %
+    max_angle_deg: float = 30.0       # angle between the two viewing rays of a point
+    max_scale: float = 1.5            # max ratio of the point's distances to the two camera centres
     fallback_distance_m: float = 1.5  # no-XYZ fallback: camera centres within this distance...
     fallback_angle_deg: float = 45.0  # ...and optical axes within this angle
 
@@ -105,6 +108,8 @@ class MatchingConfig:
     refine: str = "parabola"          # sub-cell refinement of fine matches: "none" | "parabola" (1-D
                                       # parabola fits on the similarity to the 3x3 neighbouring cells)
     chunk: int = 1024                 # coarse matches processed per batch (bounds memory)
+    fine_subsample: int = 1           # k > 1: fine matching on every k-th fine cell, then again at full
+                                      # fine resolution in (2k-1)^2 windows around each match only
 
 
 @dataclass
@@ -112,7 +117,8 @@ class HomographyConfig:
     """Verification of tentative matches by up to two homographies (paper: re-ranking 100 -> 10)."""
 
     enabled: bool = True
-    method: str = "ransac"            # cv2 estimator: "ransac" | "usac" (LO-RANSAC) | "magsac"
+    method: str = "usac"              # cv2 estimator: "usac" (LO-RANSAC, the paper's local optimisation;
+                                      # ~10x faster than "ransac" at 10k iterations, same inliers) | "magsac"
     max_homographies: int = 2
     ransac_iters: int = 10_000
     confidence: float = 0.999
@@ -156,6 +162,8 @@ class PVConfig:
     sift_step: int = 4
     sift_smooth: float = 8 / 6
     contrast_threshold: float = 0.005
+    contrast_measure: str = "mass"          # what the threshold tests: "mass" = VLFeat's dsift norm (sum of
+                                            # raw bins / (3 bin + 1)^2, as vl_phow in the paper) | "l2"
     min_mask_fraction: float = 0.0          # below this fraction of rendered pixels the score is 0
     shared_query_grid: bool = False         # True: query DenseRootSIFT once per query (normalised over the
                                             # whole image) instead of per candidate mask (paper); faster,
@@ -213,8 +221,8 @@ class BaselineConfig:
     direct_top_images: int = 5           # Direct 2D-3D: matches of the images with most matches pooled
     direct_index: str = "Flat"           # faiss index_factory string of the 3D descriptor set
     bow_vocab_size: int = 4096           # k-means words (paper's DisLoc: 200K; capped by data)
-    bow_train_descriptors: int = 200_000
-    bow_kmeans_iters: int = 20
+    bow_train_descriptors: int = 100_000  # k-means sample (CPU cost ~ sample x words x iters)
+    bow_kmeans_iters: int = 10
     bow_he_bits: int = 64                # Hamming-embedding signature length
     bow_he_threshold: int = 24           # max Hamming distance of a match (Jegou et al. 2008: 24 of 64)
     bow_he_sigma: float = 16.0           # match weight exp(-h^2 / sigma^2)

@@ -29,7 +29,7 @@ from .geometry import Camera, Pose
 from .matching.coarse_to_fine import match_coarse_to_fine
 from .matching.homography import rerank, verify
 from .pose.pnp import estimate_pose
-from .retrieval import make_global_describer
+from .retrieval import load_global_describer, make_global_describer
 from .retrieval.index import GlobalIndex
 from .store import Store
 from .verify.acceptance import CandidateEvidence, decide
@@ -191,13 +191,7 @@ def build_database(source: str | Path | SourceSpec | Dataset, config: Config | s
     store.write_json(store.root / "build.json", {"shard_size": shard_size, "n_images": len(db)})
 
     cnn = load_cnn(config)
-    describer = make_global_describer(config)
-    if describer.needs_fit and not store.describer_path.is_file():
-        describer.fit_vocabulary(_iter_images(db, describer.vocabulary_sample(len(db)), progress, "vocabulary"))
-        describer.save(store.describer_path)
-    elif describer.needs_fit:
-        describer = describer.load(store.describer_path)
-
+    describer = _vocabulary_describer(config, store, db, progress)
     n_shards = (len(db) + shard_size - 1) // shard_size
     todo = [i for i in range(n_shards) if not store.shard_path(i).is_file()]
     if max_shards is not None:
@@ -220,10 +214,10 @@ def build_database(source: str | Path | SourceSpec | Dataset, config: Config | s
     if names != [d.name for d in db]:
         raise InLocError("feature shards do not match the dataset (was the dataset changed?); rebuild", store.root)
     raw = np.concatenate(raws)
-    if describer.needs_fit:
-        describer.fit_whitening(raw)
+    if config.retrieval.method == "densevlad" and config.retrieval.densevlad.whiten:
+        describer.fit_whitening(raw[describer._whiten_choice(len(raw))])
         describer.save(store.describer_path)
-    glob = describer.project(raw)
+    glob = describer.whiten(raw) if config.retrieval.method == "densevlad" else raw
     with atomic_path(store.global_path) as tmp:
         import h5py
 
@@ -234,6 +228,21 @@ def build_database(source: str | Path | SourceSpec | Dataset, config: Config | s
     index.save(store.index_path)
     write_text(store.complete_path, time.strftime("%Y-%m-%dT%H:%M:%S") + "\n")
     return store
+
+
+def _vocabulary_describer(config: Config, store: Store, db: Sequence[DatabaseImage], progress: bool):
+    """The global describer ready to give raw descriptors: for DenseVLAD, its vocabulary is learned on
+    (a spread sample of) the database first and saved, so a resumed build reuses it."""
+    describer = make_global_describer(config)
+    if config.retrieval.method != "densevlad":
+        return describer
+    if store.describer_path.is_file():
+        return type(describer).load(store.describer_path)
+    n = min(len(db), config.retrieval.densevlad.vocab_images)
+    sample = np.unique(np.linspace(0, len(db) - 1, n).round().astype(int))
+    describer._fit_vocabulary(list(_iter_images(db, sample, progress, "vocabulary")))
+    describer.save(store.describer_path)
+    return describer
 
 
 def compute_shard(images: Sequence[DatabaseImage], config: Config, describer, cnn=None) -> list[tuple]:
@@ -280,9 +289,8 @@ class Localizer:
         self.floors = np.array([d.floor for d in self.db])
         self.shard_size = int(self.store.read_json(self.store.root / "build.json")["shard_size"])
         self.cnn = load_cnn(cfg)
-        self.describer = make_global_describer(cfg)
-        if self.describer.needs_fit:
-            self.describer = self.describer.load(self.store.describer_path)
+        self.describer = load_global_describer(cfg, self.store.describer_path) \
+            if cfg.retrieval.method == "densevlad" else make_global_describer(cfg)
         self.index = GlobalIndex.load(self.store.index_path)
         self._scan_centres = self._compute_scan_centres()
         self._points_cache: OrderedDict[str, tuple[np.ndarray, np.ndarray]] = OrderedDict()
@@ -423,12 +431,10 @@ class Localizer:
         best = cands[dec.best_index]
         est = estimates[dec.best_index]
         res.pose, res.db_name = best.pose, best.db_name
-        if est.inlier_mask is not None and len(est.inlier_mask):
+        if est.ok and est.lifted is not None:
             m = matches[order[dec.best_index]]
-            valid = est.valid_mask if getattr(est, "valid_mask", None) is not None else slice(None)
             res.inlier_q_xy = est.q_xy[est.inlier_mask]
-            res.inlier_db_xy = m.db_xy[valid][est.inlier_mask] if getattr(est, "valid_mask", None) is not None \
-                else None
+            res.inlier_db_xy = m.db_xy[est.lifted][est.inlier_mask]
         res.status = "localized" if dec.accepted else "rejected"
         res.reason = None if dec.accepted else dec.reason
         return res

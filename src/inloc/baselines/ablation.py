@@ -38,7 +38,8 @@ from ..verify.acceptance import CandidateEvidence, best_candidate
 from ..verify.pv import verify_candidates
 from .bow import BoWRetriever
 from .direct_2d3d import Direct2D3D
-from .sparse_pe import SparsePEResult, extract_database_features, extract_sparse, sparse_pe
+from .sparse_pe import (SparsePEResult, extract_database_features, extract_sparse, features_signature,
+                        sparse_pe)
 
 ROWS = ("direct", "bow_sparse", "bow_sparse_pv", "global_sparse", "global_sparse_pv", "global_dense",
         "global_dense_pv")
@@ -74,6 +75,20 @@ def _shortlist(loc, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     idx, sc = np.asarray(idx).ravel(), np.asarray(sc).ravel()
     keep = idx >= 0
     return idx[keep], sc[keep]
+
+
+def _bow_for(path: Path, cfg: Config, db, db_feats) -> BoWRetriever:
+    """The BoW retriever cached at ``path`` if it fits these parameters and this database, else fit + save."""
+    if path.is_file():
+        try:
+            bow = BoWRetriever.load(path, cfg)
+            if bow.n_images == len(db):
+                return bow
+        except InLocError:
+            pass
+    bow = BoWRetriever(cfg).fit([db_feats[d.name].desc for d in db])
+    bow.save(path)
+    return bow
 
 
 def _pick(poses: Sequence[Pose | None], inliers: Sequence[int], pv: Sequence[float] | None) -> Pose | None:
@@ -122,7 +137,8 @@ def run_ablation(db_dir: str | Path, queries: Sequence[Query], reference: dict[s
     cfg.pv.enabled = "global_dense_pv" in rows  # the Localizer run scores DensePV only if that row is asked
     sparse_rows = {"direct", "bow_sparse", "bow_sparse_pv", "global_sparse", "global_sparse_pv"} & set(rows)
     timing = {r: 0.0 for r in rows}
-    extra: dict = {}
+    errors: list[str] = []
+    extra: dict = {"errors": errors}
 
     # ---- database side, once: sparse features (cached), BoW, 3D descriptor index
     t = time.perf_counter()
@@ -134,7 +150,7 @@ def run_ablation(db_dir: str | Path, queries: Sequence[Query], reference: dict[s
     bow = d23 = None
     if {"bow_sparse", "bow_sparse_pv"} & set(rows):
         t = time.perf_counter()
-        bow = BoWRetriever(cfg).fit([db_feats[d.name].desc for d in loc.db])
+        bow = _bow_for(Path(db_dir) / "baselines" / f"bow_{features_signature(cfg)}.npz", cfg, loc.db, db_feats)
         extra["bow_fit_s"] = time.perf_counter() - t
     if "direct" in rows:
         t = time.perf_counter()
@@ -153,17 +169,25 @@ def run_ablation(db_dir: str | Path, queries: Sequence[Query], reference: dict[s
                 timing[r] += t_feat
         if d23 is not None:
             t = time.perf_counter()
-            est["direct"][q.name] = d23.localize(qf, q.camera).pose
+            try:
+                est["direct"][q.name] = d23.localize(qf, q.camera).pose
+            except InLocError as e:  # one bad query is a failure of that row, not of the run
+                est["direct"][q.name] = None
+                errors.append(f"direct {q.name}: {e}")
             timing["direct"] += time.perf_counter() - t
         for prefix, active in (("bow", bow is not None),
                                ("global", bool({"global_sparse", "global_sparse_pv"} & set(rows)))):
             if not active:
                 continue
             t = time.perf_counter()
-            idx, sc = bow.search(qf.desc, cfg.retrieval.top_k) if prefix == "bow" else _shortlist(loc, rgb)
-            r = sparse_pe(qf, q.camera, idx, loc.db, db_feats, cfg, sc)
-            t_sp = time.perf_counter() - t
-            plain, with_pv, t_pv = _sparse_answers(loc, rgb, q, r, f"{prefix}_sparse_pv" in rows)
+            try:
+                idx, sc = bow.search(qf.desc, cfg.retrieval.top_k) if prefix == "bow" else _shortlist(loc, rgb)
+                r = sparse_pe(qf, q.camera, idx, loc.db, db_feats, cfg, sc)
+                t_sp = time.perf_counter() - t
+                plain, with_pv, t_pv = _sparse_answers(loc, rgb, q, r, f"{prefix}_sparse_pv" in rows)
+            except InLocError as e:
+                errors.append(f"{prefix}_sparse {q.name}: {e}")
+                t_sp, plain, with_pv, t_pv = time.perf_counter() - t, None, None, 0.0
             for name, pose, dt in ((f"{prefix}_sparse", plain, t_sp), (f"{prefix}_sparse_pv", with_pv, t_sp + t_pv)):
                 if name in rows:
                     est[name][q.name] = pose
@@ -173,6 +197,8 @@ def run_ablation(db_dir: str | Path, queries: Sequence[Query], reference: dict[s
             res = loc.localize(q)
             dt = time.perf_counter() - t
             c = res.candidates
+            if res.status == "failed" and not c:
+                errors.append(f"localizer {q.name}: {res.reason}")
             pv_time = res.timings.get("pv", 0.0)
             if "global_dense" in rows:
                 est["global_dense"][q.name] = _pick([x.pose for x in c], [x.n_inliers for x in c], None)
@@ -236,7 +262,9 @@ def write_ablation(res: AblationResult, out_dir: str | Path, cfg: Config) -> Pat
     plot_recall_curves({res.labels[r]: res.reports[r] for r in res.rows}, out / "curves.png")
     for r in res.rows:
         write_results(out / "results" / f"{r}.txt", {k: p for k, p in res.estimates[r].items() if p is not None})
-    errors = {r: [dataclasses.asdict(e) for e in res.reports[r].rows] for r in res.rows}
+    finite = lambda v: v if not isinstance(v, float) or np.isfinite(v) else None  # noqa: E731  (JSON has no inf)
+    errors = {r: [{k: finite(v) for k, v in dataclasses.asdict(e).items()} for e in res.reports[r].rows]
+              for r in res.rows}
     write_text(out / "errors.json", json.dumps({"labels": res.labels, "errors": errors, "extra": res.extra},
                                                indent=1, default=float) + "\n")
     cfg.save(out / "config.json")

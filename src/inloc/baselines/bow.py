@@ -10,20 +10,25 @@ Implemented (vectorised numpy + faiss):
   * intra-image burstiness (Jegou et al. CVPR 2009): all matches of one query descriptor in one database
     image of total weight S contribute sqrt(S) instead of S, so repeated structures (text, fabric, tiles)
     do not dominate the vote;
-  * tf-idf: each match is weighted by idf(word)^2; scores are divided by the L2 norms of the query's
-    and the image's (burstiness-normalised) tf-idf vectors.
+  * tf-idf: each match is weighted by idf(word)^2 (idf = log((N + 1) / df), never 0 on small databases);
+    scores are divided by the L2 norms of the query's and the image's (burstiness-normalised) tf-idf
+    vectors.
 Not implemented: DisLoc's adaptive per-descriptor weights from the local density of descriptor space
 (the "distinctiveness" it is named for), multiple assignment, inter-image burstiness and any spatial
 re-ranking inside retrieval (SparsePE does the spatial verification afterwards).
 """
 from __future__ import annotations
 
+import dataclasses
+import json
+from pathlib import Path
 from typing import Sequence
 
 import faiss
 import numpy as np
 
 from ..config import BaselineConfig, Config
+from ..datasets.imageio import atomic_path
 from ..errors import InLocError
 
 _PAIR_CHUNK = 4_000_000  # (query descriptor, database descriptor) pairs scored at once: bounds memory
@@ -91,9 +96,43 @@ class BoWRetriever:
         pair, tf = np.unique(words * self.n_images + image_of, return_counts=True)
         pw, pimg = pair // self.n_images, pair % self.n_images
         df = np.bincount(pw, minlength=k)
-        self.idf = np.log(self.n_images / np.maximum(df, 1)).astype(np.float64)
+        self.idf = np.log((self.n_images + 1) / np.maximum(df, 1)).astype(np.float64)  # > 0 even in every image
         tf_eff = np.sqrt(tf) if c.bow_burstiness else tf.astype(np.float64)
         self.db_norm = np.sqrt(np.bincount(pimg, weights=(tf_eff * self.idf[pw]) ** 2, minlength=self.n_images))
+        return self
+
+    _STATE = ("centroids", "P", "tau", "inv_image", "inv_sig", "offsets", "idf", "db_norm")
+
+    def save(self, path: str | Path) -> None:
+        """The fitted retriever (vocabulary, HE, inverted file) as one .npz, written atomically."""
+        if self.centroids is None:
+            raise InLocError("BoWRetriever.save called before fit")
+        with atomic_path(path) as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez(fh, n_images=self.n_images, config=json.dumps(dataclasses.asdict(self.cfg)),
+                         **{k: getattr(self, k) for k in self._STATE})
+
+    @classmethod
+    def load(cls, path: str | Path, cfg: Config | BaselineConfig) -> "BoWRetriever":
+        """A retriever saved by ``save``; raises if it was fitted with other BoW parameters."""
+        path = Path(path)
+        if not path.is_file():
+            raise InLocError("BoW retriever file not found", path)
+        self = cls(cfg)
+        try:
+            with np.load(path) as z:
+                saved = json.loads(str(z["config"]))
+                for k in saved:
+                    if k.startswith("bow_") and saved[k] != getattr(self.cfg, k):
+                        raise InLocError(f"BoW retriever was fitted with {k}={saved[k]}", path)
+                for k in self._STATE:
+                    setattr(self, k, z[k])
+                self.n_images = int(z["n_images"])
+        except (OSError, ValueError, KeyError) as e:
+            raise InLocError(f"corrupt BoW retriever file ({e})", path) from None
+        self.n_words = len(self.centroids)
+        self._quantizer = faiss.IndexFlatL2(128)
+        self._quantizer.add(np.ascontiguousarray(self.centroids, np.float32))
         return self
 
     def _assign(self, X: np.ndarray) -> np.ndarray:

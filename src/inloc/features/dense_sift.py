@@ -16,6 +16,8 @@ Definition (per descriptor: 4x4 spatial bins of ``bin_size`` px, 8 orientations,
      window size);
   5. raw descriptor norm < ``contrast_threshold`` -> descriptor zeroed (the norm is reported); else L2
      normalise, clamp at 0.2, L2 normalise; RootSIFT: ``sqrt(d / (|d|_1 + 1e-12))``.
+     ``contrast="mass"``: the contrast is VLFeat's ``norm`` (what ``vl_phow``'s ContrastThreshold tests):
+     the sum of the raw entries divided by ``(3 * bin_size + 1)^2``, instead of the raw L2 norm.
 Grid: bin centres of the first descriptor at pixel 0 (VLFeat's default bounds); descriptor centres at
 ``1.5 * bin_size + k * step`` along each axis, as many as fit so that the last bin centre is inside.
 """
@@ -108,7 +110,7 @@ def normalize_sift(raw: np.ndarray, contrast_threshold: float = 0.0,
 
 
 def dense_sift(gray: np.ndarray, bin_size: int, step: int, smooth_sigma: float | None = None,
-               contrast_threshold: float = 0.0, root: bool = True) -> DenseDescriptors:
+               contrast_threshold: float = 0.0, root: bool = True, contrast: str = "l2") -> DenseDescriptors:
     """Dense (Root)SIFT of a float gray image (see the module docstring for the exact definition)."""
     gray = np.asarray(gray, np.float32)
     if gray.ndim != 2:
@@ -129,6 +131,13 @@ def dense_sift(gray: np.ndarray, bin_size: int, step: int, smooth_sigma: float |
             xs = slice(bx * bin_size, bx * bin_size + (nx - 1) * step + 1, step)
             raw[:, :, by, bx, :] = planes[:, ys, xs].transpose(1, 2, 0) * (w[by] * w[bx])
     raw = raw.reshape(ny, nx, N_BINS * N_BINS * N_ORI)
-    desc, norm = normalize_sift(raw, contrast_threshold, root)
+    if contrast == "mass":  # VLFeat vl_dsift frame norm; zeroing is the same rule on another measure
+        desc, _ = normalize_sift(raw, 0.0, root)
+        norm = raw.sum(-1) / np.float32((N_BINS - 1) * bin_size + 1) ** 2
+        desc[norm < max(contrast_threshold, 1e-12)] = 0
+    elif contrast == "l2":
+        desc, norm = normalize_sift(raw, contrast_threshold, root)
+    else:
+        raise ValueError(f"dense_sift: contrast must be 'l2' or 'mass', got {contrast!r}")
     half = (N_BINS - 1) / 2 * bin_size
     return DenseDescriptors(desc, x0 + half, y0 + half, norm)

@@ -345,7 +345,8 @@ def random_weights(fmt: Literal["matlab", "pytorch"], path: str | Path, seed: in
         avg = np.broadcast_to(rng.uniform(100, 140, 3).astype(np.float32), (4, 4, 3)).copy()
         lay = np.empty(len(layers), dtype=object)
         lay[:] = layers
-        scipy.io.savemat(str(path), appendmat=False, mdict={"net": {"layers": lay, "meta": {"normalization": {"averageImage": avg}}}})
+        net = {"layers": lay, "meta": {"normalization": {"averageImage": avg}}}
+        scipy.io.savemat(str(path), {"net": net}, appendmat=False)
     elif fmt == "pytorch":
         sd: dict[str, torch.Tensor] = {}
         it = iter(convs)

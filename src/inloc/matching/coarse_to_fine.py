@@ -4,7 +4,8 @@
 2. for each coarse match, mutual NN among the valid fine cells whose centres lie under the
    (2n+1)^2 coarse neighbourhood of the matched cell, on each side (3x3 coarse = 6x6 fine cells at a
    2:1 stride ratio); the windows of all coarse matches are processed as one batched tensor;
-3. duplicate fine pairs removed;
+3. duplicate fine pairs removed; optionally (``fine_subsample``) steps 2-3 run on a subsampled fine grid
+   and once more at full fine resolution only in small windows around the matches found;
 4. optional sub-cell refinement ("parabola"): match positions are otherwise quantised to fine-cell
    centres; a 1-D parabola through the similarities of a cell to the matched cell's two neighbours
    along x (and y) locates the similarity peak between cells. "parabola" moves the database point
@@ -183,9 +184,50 @@ def refine_subcell(q: DenseGrids, db: DenseGrids, qi: np.ndarray, di: np.ndarray
     raise InLocError(f"unknown match refinement {mode!r} (use 'none', 'parabola' or 'parabola2')")
 
 
+# ------------------------------------------------------------------------------ finer last level
+def subsample_fine(g: DenseGrids, k: int) -> tuple[DenseGrids, np.ndarray]:
+    """The grids with every k-th fine cell along each axis, and the kept cells' full-grid indices."""
+    gh, gw = g.fine_shape
+    idx = (np.arange(0, gh, k)[:, None] * gw + np.arange(0, gw, k)[None, :])
+    shape = idx.shape
+    idx = idx.ravel()
+    return DenseGrids(g.coarse, g.coarse_xy, g.coarse_shape, g.coarse_valid, g.fine[idx], g.fine_xy[idx],
+                      shape, g.fine_valid[idx], g.image_size), idx
+
+
+def local_windows(g: DenseGrids, idx: np.ndarray, r: int) -> np.ndarray:
+    """(M, (2r+1)^2) valid fine-cell indices within +-r cells of cells ``idx``; -1 outside / invalid."""
+    gh, gw = g.fine_shape
+    o = np.arange(-r, r + 1)
+    rr = (idx // gw)[:, None, None] + o[None, :, None]
+    cc = (idx % gw)[:, None, None] + o[None, None, :]
+    W = np.where((rr >= 0) & (rr < gh) & (cc >= 0) & (cc < gw), rr * gw + cc, -1).reshape(len(idx), -1)
+    return np.where((W >= 0) & g.fine_valid[np.maximum(W, 0)], W, -1)
+
+
+def _windowed_matches(q: DenseGrids, db: DenseGrids, Wq_all: np.ndarray, Wd_all: np.ndarray,
+                      cfg: MatchingConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mutual NN inside each pair of windows, batched; unique (query cell, db cell) pairs."""
+    out_q, out_d, out_s = [], [], []
+    for s in range(0, len(Wq_all), max(1, cfg.chunk)):  # memory-bounded batches of windows
+        Wq, Wd = Wq_all[s:s + cfg.chunk], Wd_all[s:s + cfg.chunk]
+        a, b, sim = _fine_mutual(_window_sims(q, db, Wq, Wd), Wq, Wd, cfg.mutual)
+        out_q.append(a)
+        out_d.append(b)
+        out_s.append(sim)
+    qi, di, sim = np.concatenate(out_q), np.concatenate(out_d), np.concatenate(out_s)
+    _, first = np.unique(qi * len(db.fine) + di, return_index=True)
+    return qi[first], di[first], sim[first].astype(np.float32)
+
+
 # ------------------------------------------------------------------------------ entry point
 def match_coarse_to_fine(q: DenseGrids, db: DenseGrids, cfg: MatchingConfig) -> Matches:
-    """Dense coarse-to-fine matches between query grids ``q`` and database grids ``db``."""
+    """Dense coarse-to-fine matches between query grids ``q`` and database grids ``db``.
+
+    With ``cfg.fine_subsample = k > 1`` the fine level is matched on every k-th fine cell, then once more
+    at full fine resolution inside (2k-1)^2-cell windows around each match (a finer last level only
+    where there are matches: a stride-4 grid at about the cost of a stride-8 one).
+    """
     if q.binary != db.binary or q.coarse.shape[1] != db.coarse.shape[1] or q.fine.shape[1] != db.fine.shape[1]:
         raise InLocError(f"incompatible grids: query {q.coarse.dtype}{q.coarse.shape[1:]} / "
                          f"{q.fine.shape[1:]}, database {db.coarse.dtype}{db.coarse.shape[1:]} / "
@@ -193,20 +235,15 @@ def match_coarse_to_fine(q: DenseGrids, db: DenseGrids, cfg: MatchingConfig) -> 
     cp = coarse_mutual_nn(q, db)
     if len(cp) == 0:
         return _empty(cp)
+    k = max(1, int(cfg.fine_subsample))
+    qs, q_map = subsample_fine(q, k) if k > 1 else (q, None)
+    ds, d_map = subsample_fine(db, k) if k > 1 else (db, None)
     n = cfg.coarse_neighbourhood
-    Wq_all = fine_windows(q, cp[:, 0], n)
-    Wd_all = fine_windows(db, cp[:, 1], n)
-    out_q, out_d, out_s = [], [], []
-    for s in range(0, len(cp), max(1, cfg.chunk)):  # memory-bounded batches of coarse matches
-        Wq, Wd = Wq_all[s:s + cfg.chunk], Wd_all[s:s + cfg.chunk]
-        a, b, sim = _fine_mutual(_window_sims(q, db, Wq, Wd), Wq, Wd, cfg.mutual)
-        out_q.append(a)
-        out_d.append(b)
-        out_s.append(sim)
-    qi, di, sim = np.concatenate(out_q), np.concatenate(out_d), np.concatenate(out_s)
+    qi, di, sim = _windowed_matches(qs, ds, fine_windows(qs, cp[:, 0], n), fine_windows(ds, cp[:, 1], n), cfg)
+    if k > 1 and len(qi):
+        qi, di = q_map[qi], d_map[di]
+        qi, di, sim = _windowed_matches(q, db, local_windows(q, qi, k - 1), local_windows(db, di, k - 1), cfg)
     if len(qi) == 0:
         return _empty(cp)
-    _, first = np.unique(qi * len(db.fine) + di, return_index=True)
-    qi, di, sim = qi[first], di[first], sim[first].astype(np.float32)
     q_xy, db_xy = refine_subcell(q, db, qi, di, sim, cfg.refine)
     return Matches(q_xy, db_xy, sim, cp, qi, di)

@@ -83,12 +83,14 @@ def retrieval_recall(shortlists: Mapping[str, Sequence[str]], dataset: Dataset,
     """recall@N over queries that have a reference pose and at least one positive in the database.
 
     Returns ``{"recall": {N: fraction}, "recall_all": {N: fraction over all posed queries},
-    "n_queries", "n_no_positive", "first_positive_rank": {qname: 1-based rank or None}}``.
+    "random": {N: expected recall of a random shortlist}, "n_queries", "n_no_positive",
+    "first_positive_rank": {qname: 1-based rank or None}}``.
     """
     gt = gt or CovisibilityGT(dataset, cfg)
     index_of = {d.name: i for i, d in enumerate(dataset.database)}
     queries = {q.name: q for q in dataset.queries if q.pose is not None}
     ranks: dict[str, int | None] = {}
+    chance: list[list[float]] = []
     n_no_pos = 0
     for name, short in shortlists.items():
         if name not in queries:
@@ -102,13 +104,15 @@ def retrieval_recall(shortlists: Mapping[str, Sequence[str]], dataset: Dataset,
             raise InLocError(f"shortlist of {name} names unknown database images, e.g. {unknown[0]!r}")
         hits = np.flatnonzero(pos[[index_of[s] for s in short]]) if len(short) else np.zeros(0, int)
         ranks[name] = int(hits[0]) + 1 if len(hits) else None
+        chance.append([random_recall(int(pos.sum()), len(pos), int(N)) for N in Ns])
     n_eval = len(ranks)
     n_all = n_eval + n_no_pos
     rec = {int(N): (sum(r is not None and r <= N for r in ranks.values()) / n_eval if n_eval else 0.0)
            for N in Ns}
     rec_all = {N: (r * n_eval / n_all if n_all else 0.0) for N, r in rec.items()}
-    return {"recall": rec, "recall_all": rec_all, "n_queries": n_eval, "n_no_positive": n_no_pos,
-            "first_positive_rank": ranks}
+    chance_mean = np.mean(chance, axis=0) if chance else np.zeros(len(Ns))
+    return {"recall": rec, "recall_all": rec_all, "random": dict(zip(rec, map(float, chance_mean))),
+            "n_queries": n_eval, "n_no_positive": n_no_pos, "first_positive_rank": ranks}
 
 
 def random_recall(n_positive: int, n_db: int, N: int) -> float:
@@ -121,25 +125,31 @@ def random_recall(n_positive: int, n_db: int, N: int) -> float:
     return float(1 - np.prod((n_db - n_positive - k) / (n_db - k)))
 
 
+def describe_database(dataset: Dataset, describer, progress: Callable | None = None) -> np.ndarray:
+    """(N, D) database descriptors; fits the describer first (on the same images) when it needs it."""
+    dataset.require_database()
+    images = _LazyImages(dataset.database)
+    if hasattr(describer, "fit_describe") and not getattr(describer, "fitted", True):
+        return describer.fit_describe(images)
+    wrap = progress or (lambda it, **kw: it)
+    return np.stack([describer.describe(im) for im in wrap(images, desc="database")])
+
+
 def shortlist_dataset(dataset: Dataset, cfg: Config, top_k: int | None = None,
                       restrict_to_query_floor: bool = False, describer=None,
+                      database_descriptors: np.ndarray | None = None,
                       progress: Callable | None = None) -> dict[str, list[str]]:
-    """Fit/describe the database with the configured retriever, index it, shortlist every query."""
+    """Describe (and fit) the database with the configured retriever, index it, shortlist every query."""
     from . import make_global_describer
     from .index import GlobalIndex
 
-    dataset.require_database()
     desc = describer or make_global_describer(cfg)
-    wrap = progress or (lambda it, **kw: it)
-    images = _LazyImages(dataset.database)
-    if hasattr(desc, "fit_describe") and not getattr(desc, "fitted", True):
-        D = desc.fit_describe(images)
-    else:
-        D = np.stack([desc.describe(im) for im in wrap(images, desc="database")])
+    D = database_descriptors if database_descriptors is not None else describe_database(dataset, desc, progress)
     index = GlobalIndex(D.shape[1])
     index.add(D)
     floors = np.array([d.floor for d in dataset.database])
     k = top_k or cfg.retrieval.top_k
+    wrap = progress or (lambda it, **kw: it)
     out: dict[str, list[str]] = {}
     for q in wrap(dataset.queries, desc="queries"):
         allowed = (floors == q.floor) if (restrict_to_query_floor and q.floor) else None
@@ -162,3 +172,29 @@ class _LazyImages:
 
     def __iter__(self):
         return (d.load_image() for d in self.db)
+
+
+def evaluate_retrieval_cli(root: str, cfg: Config, top_k: int | None = None, restrict_floor: bool = False,
+                           json_out: str | None = None) -> str:
+    """`inloc evaluate-retrieval`: read an InLoc layout, shortlist, score; returns the printed table."""
+    import json
+    import time
+
+    from ..datasets.imageio import write_text
+    from ..datasets.inloc_layout import read_inloc_layout
+
+    ds = read_inloc_layout(root)
+    if not any(q.pose is not None for q in ds.queries):
+        raise InLocError("no query has a reference pose: nothing to evaluate", root)
+    t0 = time.perf_counter()
+    short = shortlist_dataset(ds, cfg, top_k, restrict_floor)
+    secs = time.perf_counter() - t0
+    r = retrieval_recall(short, ds, cfg=cfg.retrieval.gt)
+    lines = [f"{cfg.retrieval.method}: {len(ds.database)} database images, {r['n_queries']} queries with a "
+             f"positive ({r['n_no_positive']} without), {secs:.1f} s",
+             "N       " + " ".join(f"{N:>6d}" for N in r["recall"]),
+             "recall  " + " ".join(f"{v:6.3f}" for v in r["recall"].values()),
+             "random  " + " ".join(f"{v:6.3f}" for v in r["random"].values())]
+    if json_out:
+        write_text(json_out, json.dumps({**r, "shortlists": short}, indent=1) + "\n")
+    return "\n".join(lines)

@@ -83,10 +83,18 @@ class GlobalIndex:
                 raise InLocError(f"allowed mask has shape {allowed.shape}, index holds {n} items")
             ids = np.flatnonzero(allowed).astype(np.int64)
             n_allowed = len(ids)
-            params = faiss.SearchParameters(sel=faiss.IDSelectorBatch(ids))
+            if self.binary:
+                params = faiss.SearchParameters(sel=faiss.IDSelectorBatch(ids))
         kk = int(min(k, n_allowed))
         if kk <= 0:
             I, S = np.zeros((len(x), 0), np.int64), np.zeros((len(x), 0), np.float32)
+        elif allowed is not None and not self.binary:
+            # faiss' flat IP search with an ID selector skips BLAS (3x slower than no restriction in
+            # benchmarks/RESULTS.md): brute-force over the allowed rows instead
+            D, I = faiss.knn(x, np.ascontiguousarray(self.descriptors()[ids]), kk,
+                             metric=faiss.METRIC_INNER_PRODUCT)
+            I = ids[I]
+            S = D.astype(np.float32)
         else:
             D, I = self._index.search(x, kk, params=params)
             I = I.astype(np.int64)

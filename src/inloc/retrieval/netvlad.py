@@ -23,7 +23,8 @@ class NetVLADDescriber:
 
     def __init__(self, weights: str | Path | None = None, fmt: str = "auto", max_side: int = 1600,
                  bf16: bool = False, channels_last: bool = False, model: NetVLADModel | None = None) -> None:
-        self.model = model or load_netvlad(weights, fmt, bf16=bf16, channels_last=channels_last)  # type: ignore[arg-type]
+        self.model = model or load_netvlad(weights, fmt,  # type: ignore[arg-type]
+                                           bf16=bf16, channels_last=channels_last)
         self.max_side = int(max_side)
 
     @property

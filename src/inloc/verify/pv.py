@@ -5,7 +5,8 @@ Per candidate (exactly the authors' code, see shared/reference/inloc-parameters.
      (``render.render_scale``: 1/8 for 4032x3024 queries, ~504x378 pixels for smaller ones, never > 1);
   2. query and rendering to grayscale, each normalised by the mean and std of its pixels inside the
      rendering's mask; pixels outside the mask set to 0;
-  3. DenseRootSIFT on both (bin 8 px, step 4 px, Gaussian smoothing 8/6, fast mode, contrast 0.005);
+  3. DenseRootSIFT on both (bin 8 px, step 4 px, Gaussian smoothing 8/6, fast mode, descriptors whose
+     VLFeat contrast ("mass", see ``inloc.features.dense_sift``) is below 0.005 zeroed);
   4. score = 1 / median over descriptors whose centre lies in the mask of ||d_query - d_render||_2;
      0 for a failed pose, an empty mask or no descriptor centre in the mask.
 The candidate with the highest score is the answer (``select_best``).
@@ -61,7 +62,8 @@ def normalize_masked(gray: np.ndarray, mask: np.ndarray) -> np.ndarray:
 
 def pv_descriptors(gray_norm: np.ndarray, cfg: PVConfig) -> DenseDescriptors:
     """DenseRootSIFT with DensePV's parameters."""
-    return dense_sift(gray_norm, cfg.sift_bin, cfg.sift_step, cfg.sift_smooth, cfg.contrast_threshold, root=True)
+    return dense_sift(gray_norm, cfg.sift_bin, cfg.sift_step, cfg.sift_smooth, cfg.contrast_threshold, root=True,
+                      contrast=cfg.contrast_measure)
 
 
 def _resize_to(rgb: np.ndarray, width: int, height: int) -> np.ndarray:

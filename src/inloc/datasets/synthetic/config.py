@@ -22,15 +22,16 @@ class QueryChanges:
     move_dist_m: float = 0.6                     # ... by up to this much (x, y each)
     p_remove: float = 0.15                       # fraction of movable furniture removed
     n_add_per_room: int = 1                      # new furniture items per room
-    p_occluder: float = 0.6                      # probability a query has people in front of it
+    p_occluder: float = 0.5                      # probability a query has people in front of it
     max_occluders: int = 2                       # people-sized boxes per query (1..max when present)
+    occluder_dist_m: tuple[float, float] = (1.5, 3.5)  # their distance from the camera
     noise_sigma: float = 3.0                     # Gaussian sensor noise, 8-bit units
     jpeg_quality: tuple[int, int] = (70, 92)     # query JPEG quality range
 
 
 MILD = QueryChanges(gain=(0.85, 1.15), color_temp=0.05, light_jitter_m=0.2, light_power_jitter=0.15,
                     p_move=0.2, move_dist_m=0.3, p_remove=0.1, n_add_per_room=1, p_occluder=0.5,
-                    max_occluders=1, noise_sigma=2.0, jpeg_quality=(85, 95))
+                    max_occluders=1, occluder_dist_m=(1.8, 3.5), noise_sigma=2.0, jpeg_quality=(85, 95))
 NONE = QueryChanges(gain=(1.0, 1.0), color_temp=0.0, light_jitter_m=0.0, light_power_jitter=0.0, p_move=0.0,
                     move_dist_m=0.0, p_remove=0.0, n_add_per_room=0, p_occluder=0.0, max_occluders=0,
                     noise_sigma=0.0, jpeg_quality=(95, 95))
@@ -50,7 +51,9 @@ class SynthConfig:
     scan_height_m: tuple[float, float] = (1.4, 1.6)
     floor_offset_m: float = 30.0                 # each floor's frame is shifted by up to this (x, y)
     # scans: equirectangular panorama (W x W/2) -> 36 cutouts; the point cloud keeps every
-    # cloud_stride-th panorama pixel in each direction (stride 1 = one point per pixel)
+    # cloud_stride-th panorama pixel in each direction (stride 1 = one point per pixel: 2M points and
+    # 0.18 deg spacing at W=2048, i.e. ~1.4 DensePV pixels of a 504x378 render of a 65 deg query at
+    # equal distance: use splat 2 or the "nearby" scans to close the remaining holes)
     pano_width: int = 2048
     cloud_stride: int = 1
     cutout_size: tuple[int, int] = (640, 480)
@@ -83,12 +86,12 @@ class SynthConfig:
 
 PRESETS: dict[str, SynthConfig] = {
     # unit-test fixture: 3 floors x 2 rooms, 6 scans = 216 cutouts at 320x240, 6 queries near the scans
-    "tiny": SynthConfig(name="tiny", rooms_per_side=1, pano_width=1536, cloud_stride=2, cutout_size=(320, 240),
+    "tiny": SynthConfig(name="tiny", rooms_per_side=1, pano_width=1536, cloud_stride=1, cutout_size=(320, 240),
                         n_queries=6, query_size=(320, 240), query_dist_m=(0.5, 1.5), query_pitch_deg=10.0,
                         query_roll_deg=3.0, query_min_overlap=0.6, query_min_textured=0.25,
                         changes=MILD),
     # make demo: 3 floors x 4 rooms, 12 scans = 432 cutouts at 640x480, 40 queries
-    "demo": SynthConfig(name="demo", cloud_stride=2),
+    "demo": SynthConfig(name="demo"),
     # InLoc scale: 5 floors x 28 rooms x 2 scans = 280 scans = 10080 cutouts, 356 queries
     "large": SynthConfig(name="large", n_confuser_floors=3, rooms_per_side=14, scans_per_room=2,
                          room_width_m=(5.0, 8.0), room_depth_m=(5.0, 7.0), n_queries=356, cloud_stride=2),

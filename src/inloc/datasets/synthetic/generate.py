@@ -23,10 +23,10 @@ import numpy as np
 from ...errors import InLocError
 from ...geometry import Camera, Pose
 from ..inloc_layout import InLocWriter
-from ..panorama import cutout_camera, cutout_rotation, panorama_to_cutouts, pano_bearings
+from ..panorama import cutout_camera, cutout_rotation, panorama_to_cutouts
 from .config import SynthConfig, get_preset
 from .geometry import FloorPlan, Item, make_floor, make_layout, make_materials, person_box, query_time_furniture
-from .render import OCCLUDER, Scene, cast, render_pano, render_view_full
+from .render import OCCLUDER, Scene, pano_dirs, cast, render_pano, render_view_full
 from .textures import Material, linear_to_srgb8
 
 
@@ -67,6 +67,7 @@ def build_building(preset: str | SynthConfig, seed: int) -> Building:
     """The whole building (geometry, materials, lights, scan spots, query-time furniture) from a seed."""
     cfg = get_preset(preset)
     mats, idx = make_materials(_rng(seed, 0))
+    aspects = {m.name: m.tex.shape[0] / m.tex.shape[1] for m in mats}
     floors = []
     base_layout = None
     for k, name in enumerate(floor_names(cfg)):
@@ -76,7 +77,7 @@ def build_building(preset: str | SynthConfig, seed: int) -> Building:
         lay = make_layout(cfg, lay_rng) if (is_q or base_layout is None) else base_layout
         base_layout = base_layout or lay
         off = np.r_[_rng(seed, 2, k).uniform(-cfg.floor_offset_m, cfg.floor_offset_m, 2), 0.0]
-        floors.append(make_floor(name, lay, cfg, idx, _rng(seed, 3, k), is_q, off))
+        floors.append(make_floor(name, lay, cfg, idx, _rng(seed, 3, k), is_q, off, aspects))
     qf = {f.name: query_time_furniture(f, cfg.changes, idx, _rng(seed, 4, k))
           for k, f in enumerate(floors) if f.has_queries}
     return Building(cfg, int(seed), mats, idx, floors, qf)
@@ -166,11 +167,11 @@ def make_query_specs(b: Building) -> list[QuerySpec]:
         people = []
         if ch.max_occluders > 0 and rng.random() < ch.p_occluder:
             fwd = pose.R[2, :2] / (np.linalg.norm(pose.R[2, :2]) + 1e-12)
-            half = np.deg2rad(cfg.query_fov_deg) * 0.3
+            half = np.deg2rad(cfg.query_fov_deg) * 0.45
             for _ in range(rng.integers(1, ch.max_occluders + 1)):
                 for _try in range(20):
                     ang = np.arctan2(fwd[1], fwd[0]) + rng.uniform(-half, half)
-                    xy = pose.center[:2] + rng.uniform(1.0, 2.5) * np.array([np.cos(ang), np.sin(ang)])
+                    xy = pose.center[:2] + rng.uniform(*ch.occluder_dist_m) * np.array([np.cos(ang), np.sin(ang)])
                     x0, y0, x1, y1 = f.interior(scan.room, 0.3)
                     if x0 <= xy[0] <= x1 and y0 <= xy[1] <= y1:
                         people.append(person_box(xy, rng, b.mat_index))
@@ -219,10 +220,13 @@ def scan_pano(b: Building, floor: str, scan_id: str):
     return r.rgb, rng
 
 
-def scan_cloud(rgb: np.ndarray, rng: np.random.Generator | np.ndarray, stride: int):
+def pano_xyz(rng: np.ndarray) -> np.ndarray:
+    """HxWx3 float32 scan-frame points of a range panorama (NaN where no range)."""
+    return pano_dirs(rng.shape[1]) * rng[..., None]
+
+
+def scan_cloud(rgb: np.ndarray, xyz: np.ndarray, stride: int):
     """The scan's coloured point cloud (scan frame) from its panorama, every ``stride``-th pixel."""
-    H, W = rng.shape
-    xyz = pano_bearings(W, H).astype(np.float32) * rng[..., None]
     xyz, col = xyz[::stride, ::stride].reshape(-1, 3), rgb[::stride, ::stride].reshape(-1, 3)
     ok = np.all(np.isfinite(xyz), axis=1)
     return xyz[ok], col[ok]
@@ -240,33 +244,44 @@ def generate(preset: str | SynthConfig, seed: int, out: str | Path, overwrite: b
     b = build_building(cfg, seed)
     cam = cutout_camera(cfg.cutout_size[0], cfg.cutout_size[1], cfg.cutout_fov_deg)
     scans = [(f, s) for f in b.floors for s in f.scans]
-    with InLocWriter(out, overwrite=overwrite) as w, ThreadPoolExecutor(max(1, workers)) as pool:
-        # the .mat writes are zlib-bound and zlib releases the GIL: write cutouts on threads while
-        # the next panorama renders; the database sidecars are put back into a fixed order below
+    specs = make_query_specs(b)  # before any rendering: an unplaceable query fails fast
+    with InLocWriter(out, overwrite=overwrite) as w, ThreadPoolExecutor(max(1, workers)) as pool, \
+            ThreadPoolExecutor(1) as ahead:
+        # the .mat writes are zlib-bound and zlib releases the GIL: cutouts are written on threads
+        # while the next panorama renders; the database sidecars are put back into a fixed order below
         pending, order = [], []
-        for f, s in tqdm(scans, desc=f"synth {cfg.name}: scans", disable=not progress, unit="scan"):
-            rgb, rng = scan_pano(b, f.name, s.scan_id)
-            P = s.P_after
-            w.add_scan(f.name, f.name, s.scan_id, P, *scan_cloud(rgb, rng, cfg.cloud_stride))
+        nxt = ahead.submit(scan_pano, b, scans[0][0].name, scans[0][1].scan_id)
+        for k, (f, s) in enumerate(tqdm(scans, desc=f"synth {cfg.name}: scans", disable=not progress, unit="scan")):
+            rgb, rng = nxt.result()
+            if k + 1 < len(scans):
+                nxt = ahead.submit(scan_pano, b, scans[k + 1][0].name, scans[k + 1][1].scan_id)
+            P, xyz = s.P_after, pano_xyz(rng)
+            w.add_scan(f.name, f.name, s.scan_id, P)  # the alignment first: cutouts need it
+            pending.append(pool.submit(w.add_scan, f.name, f.name, s.scan_id, P,
+                                       *scan_cloud(rgb, xyz, cfg.cloud_stride)))
             floor_to_scan = Pose(P[:3, :3], P[:3, 3]).inverse()
-            for c in panorama_to_cutouts(rgb, rng, cam):
+            for c in panorama_to_cutouts(rgb, xyz, cam):
                 pending.append(pool.submit(w.add_cutout, f.name, f.name, s.scan_id, c.yaw, c.pitch, c.rgb, c.xyz,
                                            cam, c.pose_in_scan @ floor_to_scan))
-            while len(pending) > 72:  # bound memory: at most ~two scans in flight
+            while len(pending) > 74:  # bound memory: at most ~two scans in flight
                 order.append(pending.pop(0).result())
         order += [p.result() for p in pending]
+        order = [n for n in order if n is not None]  # add_scan returns None
         w.db_cams = {n: w.db_cams[n] for n in order}
         w.db_poses = {n: w.db_poses[n] for n in order}
-        specs = make_query_specs(b)
         meta = []
         with tempfile.TemporaryDirectory(dir=w.stage) as tmp:
-            for s in tqdm(specs, desc=f"synth {cfg.name}: queries", disable=not progress, unit="query"):
+            def one(s: QuerySpec):
                 rq = render_query(b, s)
                 p = Path(tmp) / s.name
                 p.write_bytes(encode_jpeg(rq.rgb, s.jpeg_quality))
+                return p, float(rq.occluder_mask.mean())
+
+            for s, (p, occ) in tqdm(zip(specs, pool.map(one, specs)), total=len(specs), unit="query",
+                                    desc=f"synth {cfg.name}: queries", disable=not progress):
                 w.add_query(s.name, None, s.camera, s.pose, s.floor, src_path=p)
                 meta.append({"name": s.name, "floor": s.floor, "scan": s.scan_id, "distance_m": round(s.distance_m, 4),
-                             "people": len(s.people), "occluded_fraction": round(float(rq.occluder_mask.mean()), 4),
+                             "people": len(s.people), "occluded_fraction": round(occ, 4),
                              "gain": round(s.gain, 4), "color": [round(v, 4) for v in s.color],
                              "jpeg_quality": s.jpeg_quality, "noise_sigma": s.noise_sigma})
         side = w.stage / "synthetic"

@@ -326,7 +326,7 @@ class _FloorBuilder:
         m = self.M["wood_dark"] if self.rng.random() < 0.5 else self.M["metal"]
         return _item(FURNITURE, [([x, y, 0.0], [x + w, y + d, h])], [[m] * 6], "cabinet", r, True)
 
-    def furnish(self, r: int, scan_xy: list[np.ndarray], photos: list[str]) -> None:
+    def furnish(self, r: int, scan_xy: list[np.ndarray], photos: list[str], aspects: dict[str, float]) -> None:
         rng, M = self.rng, self.M
         occupied = [(p[0] - 0.8, p[1] - 0.8, p[0] + 0.8, p[1] + 0.8) for p in scan_xy]
         used: dict = {}
@@ -351,7 +351,7 @@ class _FloorBuilder:
             side = sides[rng.integers(4)]
             name = photos[rng.integers(len(photos))]
             w = rng.uniform(0.7, 1.5)
-            hgt = w * 0.75
+            hgt = w * float(np.clip(aspects.get(name, 0.75), 0.5, 1.2))  # the print's own aspect ratio
             zc = rng.uniform(1.3, 1.7)
             iv = self.free_interval(r, side, w, zc - hgt / 2, zc + hgt / 2, used)
             if iv:
@@ -405,7 +405,7 @@ class _FloorBuilder:
 
 
 def make_floor(name: str, lay: Layout, cfg: SynthConfig, materials: dict[str, int], rng: np.random.Generator,
-               has_queries: bool, offset: np.ndarray) -> FloorPlan:
+               has_queries: bool, offset: np.ndarray, aspects: dict[str, float] | None = None) -> FloorPlan:
     """One floor: structure, scans (about one per room), furniture, lights; shifted by ``offset``."""
     b = _FloorBuilder(name, lay, cfg, materials, rng, has_queries)
     b.build_structure()
@@ -423,11 +423,12 @@ def make_floor(name: str, lay: Layout, cfg: SynthConfig, materials: dict[str, in
         for i in range(k):
             fx = (i + 0.5) / k if along_x else 0.5
             fy = (i + 0.5) / k if not along_x else 0.5
-            jx, jy = rng.uniform(-0.12, 0.12, 2) * [(x1 - x0) / (k if along_x else 1), (y1 - y0) / (1 if along_x else k)]
+            jx, jy = rng.uniform(-0.12, 0.12, 2) * [(x1 - x0) / (k if along_x else 1),
+                                                    (y1 - y0) / (1 if along_x else k)]
             p = np.array([x0 + fx * (x1 - x0) + jx, y0 + fy * (y1 - y0) + jy, rng.uniform(*cfg.scan_height_m)])
             spots.append(p)
             scans.append(ScanSpot(f"{len(scans):03d}", r, p, float(rng.uniform(0, 2 * np.pi))))
-        b.furnish(r, spots, photos)
+        b.furnish(r, spots, photos, aspects or {})
     lp, lpow, lroom = b.lights()
     d = np.asarray(offset, float)
     shift = lambda it: replace(it, lo=it.lo + d, hi=it.hi + d)  # noqa: E731

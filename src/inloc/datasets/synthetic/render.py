@@ -237,8 +237,11 @@ def render_view(scene: Scene, camera: Camera, pose: Pose) -> tuple[np.ndarray, n
 
 
 @lru_cache(maxsize=2)
-def _pano_dirs(width: int) -> np.ndarray:
-    return pano_bearings(width, width // 2).astype(np.float32)
+def pano_dirs(width: int) -> np.ndarray:
+    """Cached (read-only) float32 bearings of a width x width/2 panorama, scan frame."""
+    d = pano_bearings(width, width // 2).astype(np.float32)
+    d.flags.writeable = False
+    return d
 
 
 def render_pano(scene: Scene, scan_to_floor: np.ndarray, width: int) -> tuple[Rendered, np.ndarray]:
@@ -247,7 +250,7 @@ def render_pano(scene: Scene, scan_to_floor: np.ndarray, width: int) -> tuple[Re
     if width % 2:
         raise InLocError(f"panorama width must be even, got {width}")
     P = np.asarray(scan_to_floor, float)
-    dirs = _pano_dirs(width) @ P[:3, :3].T.astype(np.float32)
+    dirs = pano_dirs(width) @ P[:3, :3].T.astype(np.float32)
     r = render_rays(scene, P[:3, 3], dirs)
     rng = np.where(np.isfinite(r.t), r.t, np.nan).astype(np.float32)
     return r, rng

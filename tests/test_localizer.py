@@ -1,0 +1,133 @@
+"""End-to-end: build a database of the tiny synthetic building, localize its queries, CLI, resume."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from inloc.config import get_config
+from inloc.datasets.inloc_layout import read_inloc_layout
+from inloc.datasets.model import Dataset, Query
+from inloc.errors import InLocError
+from inloc.evaluation.metrics import evaluate
+from inloc.localizer import Localizer, LocalizationResult, build_database, read_log
+
+
+def _recall(estimates, ds, m=0.25, deg=10.0) -> float:
+    rep = evaluate(estimates, ds.reference_poses(), None, get_config().evaluation)
+    return rep.overall.recall[(m, deg)]
+
+
+def test_default_localizes_majority_and_beats_retrieval(tiny_building, tiny_db, tiny_results):
+    ds = read_inloc_layout(tiny_building)
+    db = ds.db_by_name()
+    loc_est = {r.query: (r.pose if r.localized else None) for r in tiny_results}
+    top1 = {r.query: db[r.shortlist[0][0]].pose for r in tiny_results if r.shortlist}
+    r_loc, r_top1 = _recall(loc_est, ds), _recall(top1, ds)
+    # tiny queries stand 0.5-1.5 m from the scans, so the top-1 database pose is (almost) never within
+    # 0.25 m, while dense matching + PnP recovers the pose: a clear majority must be right.
+    assert r_loc > 0.5, [(r.query, r.status, r.reason) for r in tiny_results]
+    assert r_loc > r_top1
+    for r in tiny_results:
+        assert r.status in ("localized", "rejected", "failed")
+        assert set(r.timings) >= {"retrieval", "matching", "pnp", "pv", "total"} or r.status == "failed"
+        if r.localized:
+            assert r.candidates and r.db_name and r.inlier_q_xy is not None and len(r.inlier_q_xy) > 0
+
+
+def test_result_json_round_trip(tiny_results):
+    r = tiny_results[0]
+    back = LocalizationResult.from_json(json.loads(json.dumps(r.to_json())))
+    assert back.query == r.query and back.status == r.status and back.db_name == r.db_name
+    assert len(back.candidates) == len(r.candidates)
+    if r.pose is not None:
+        assert np.allclose(back.pose.matrix(), r.pose.matrix(), atol=1e-9)
+
+
+def test_corrupt_query_fails_alone(tiny_building, tiny_db, tmp_path):
+    ds = read_inloc_layout(tiny_building)
+    good = ds.queries[0]
+    bad_path = tmp_path / "broken.jpg"
+    bad_path.write_bytes(good.image_path.read_bytes()[:500])  # truncated JPEG
+    queries = [Query("broken.jpg", bad_path, good.camera), Query(good.name, good.image_path, good.camera)]
+    out = tmp_path / "res.txt"
+    res = Localizer(tiny_db).localize_batch(queries, out, progress=False)
+    assert res[0].status == "failed" and "broken.jpg" in res[0].reason
+    assert res[1].status in ("localized", "rejected")
+    names = [line.split()[0] for line in out.read_text().splitlines()]
+    assert "broken.jpg" not in names
+    log = read_log(out.with_suffix(".log.jsonl"))
+    assert [r.query for r in log] == ["broken.jpg", good.name]
+    assert out.with_suffix(".config.json").is_file()
+
+
+def test_wrong_intrinsics_size_is_a_failure_record(tiny_building, tiny_db):
+    ds = read_inloc_layout(tiny_building)
+    q = ds.queries[0]
+    cam = q.camera.scaled(q.camera.width * 2, q.camera.height * 2)
+    r = Localizer(tiny_db).localize(Query(q.name, q.image_path, cam))
+    assert r.status == "failed" and "intrinsics" in r.reason
+
+
+def test_resumed_build_equals_uninterrupted(tiny_building, tmp_path):
+    full = read_inloc_layout(tiny_building)
+    sub = Dataset("sub", full.database[:24], [], full.scans)
+    cfg = get_config().replace(**{"retrieval.densevlad.vocab_size": 16})
+    a = build_database(sub, cfg, tmp_path / "a", shard_size=8, progress=False)
+    b = build_database(sub, cfg, tmp_path / "b", shard_size=8, progress=False, max_shards=1)
+    assert not b.is_complete and b.shard_path(0).is_file() and not b.shard_path(1).is_file()
+    with pytest.raises(InLocError, match="unfinished"):
+        Localizer(b.root, dataset=sub)
+    b = build_database(sub, cfg, tmp_path / "b", shard_size=8, progress=False)
+    assert b.is_complete
+    with h5py.File(a.global_path) as fa, h5py.File(b.global_path) as fb:
+        assert np.array_equal(fa["global"][()], fb["global"][()])
+    for i in range(3):
+        na, ra = a.read_shard_globals(i)
+        nb, rb = b.read_shard_globals(i)
+        assert na == nb and np.array_equal(ra, rb)
+    assert not list((tmp_path / "b").rglob("*.tmp"))
+
+
+def test_build_refuses_other_feature_settings(tiny_building, tmp_path):
+    full = read_inloc_layout(tiny_building)
+    sub = Dataset("sub", full.database[:8], [], full.scans)
+    cfg = get_config().replace(**{"retrieval.densevlad.vocab_size": 8})
+    build_database(sub, cfg, tmp_path / "a", shard_size=8, progress=False, max_shards=0)
+    with pytest.raises(InLocError, match="different feature settings"):
+        build_database(sub, cfg.replace(**{"dense.fine_bin": 6}), tmp_path / "a", progress=False)
+
+
+def test_empty_database_is_an_error(tmp_path):
+    with pytest.raises(InLocError, match="empty"):
+        build_database(Dataset("empty", []), "default", tmp_path / "x", progress=False)
+
+
+def _cli(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "inloc.cli", *args], capture_output=True, text=True, timeout=600)
+
+
+def test_cli_localize_evaluate_report(tiny_building, tiny_db, tmp_path):
+    out = tmp_path / "res.txt"
+    q = _cli("localize", str(tiny_db), "--queries", str(tiny_building), "--out", str(out))
+    assert q.returncode == 0, q.stderr
+    assert out.is_file() and out.with_suffix(".log.jsonl").is_file()
+    e = _cli("evaluate", "--results", str(out), "--reference", str(tiny_building))
+    assert e.returncode == 0, e.stderr
+    assert "0.25" in e.stdout
+    r = _cli("report", str(tiny_db), "--log", str(out.with_suffix(".log.jsonl")), "--reference",
+             str(tiny_building), "--out", str(tmp_path / "report"))
+    assert r.returncode == 0, r.stderr
+    page = (tmp_path / "report" / "index.html").read_text()
+    assert page.count("<tr class=") == len(read_inloc_layout(tiny_building).queries)
+    assert (tmp_path / "report" / "img" / "recall.png").is_file()
+
+
+def test_cli_build_bad_source(tmp_path):
+    r = _cli("build", str(tmp_path), "--out", str(tmp_path / "db"))
+    assert r.returncode == 2 and "not a dataset" in r.stderr
