@@ -65,7 +65,10 @@ def main() -> None:
     res = run_ablation(a.db, queries, ref, a.out, cfg, floors, a.rows, dataset=ds, progress=False)
     print(res.table)
     print(f"\n{len(queries)} queries; build {t_build:.0f} s; ablation {time.perf_counter() - t:.0f} s; "
-          f"database-side baselines: " + ", ".join(f"{k} {v:.1f} s" for k, v in res.extra.items()))
+          "database-side baselines: " + ", ".join(f"{k} {v:.1f} s" for k, v in res.extra.items()
+                                                   if isinstance(v, float)))
+    for e in res.extra["errors"]:
+        print("error:", e)
     print(f"-> {res.out_dir}")
 
 

@@ -3,6 +3,7 @@
   python benchmarks/densepe.py timing  KITCHEN_DIR [--pairs 100 --pnps 10]
   python benchmarks/densepe.py kitchen KITCHEN_DIR [--settings 16/8,16/8+parabola,...] [--out runs/x.json]
   python benchmarks/densepe.py rerank  KITCHEN_DIR [--every 3]
+  python benchmarks/densepe.py layout  INLOC_LAYOUT_DIR [--settings ...] [--max-queries 40]
 
 ``timing``: one query against ``--pairs`` database frames (640x480, grids precomputed as at build time):
 coarse-to-fine matching + homography verification per pair, then ``--pnps`` PnPs; float vs binary;
@@ -12,6 +13,8 @@ centre is >= 0.75 m from every query; queries = frames 300-449 every 5th. For ea
 frames with the most GT co-visibility (share of the query's registered depth points that project inside
 the database frame; no occlusion test) get one PnP each; the pose with most inliers is kept. Recall =
 share of queries with position error within 0.10 / 0.25 m (rotation is reported as the median).
+``layout``: DensePE alone on an InLoc layout with reference poses (the synthetic demo building): oracle
+shortlist = the 10 same-floor cutouts covering most of the query (GT), one PnP each, best by inliers.
 ``rerank``: the same split, every database frame matched and verified, top 10 by homography inliers
 vs the top 10 by GT co-visibility (share of good views, pose recall with one PnP per candidate).
 Timings on a shared 2-core CPU are noisy: medians are printed.
@@ -32,17 +35,20 @@ from inloc.geometry import pose_error
 from inloc.matching import match_coarse_to_fine, rerank, verify
 from inloc.pose import estimate_pose
 
+G168 = {"coarse_bin": 16, "coarse_stride": 16, "fine_bin": 8, "fine_stride": 8}
 SETTINGS = {
     # name: (dense overrides, matching overrides, pnp overrides)
-    "16/8": ({}, {"refine": "none"}, {}),
-    "16/8+parabola": ({}, {"refine": "parabola"}, {}),
-    "16/8+parabola2": ({}, {"refine": "parabola2"}, {}),
-    "16/8+parabola+bilinear": ({}, {"refine": "parabola"}, {"xyz_interpolation": "bilinear"}),
-    "16/8+parabola binary": ({"binarize": True}, {"refine": "parabola"}, {}),
-    "16/8x4 sub2": ({"fine_stride": 4}, {"refine": "none", "fine_subsample": 2}, {}),
-    "16/8x4 sub2+parabola": ({"fine_stride": 4}, {"refine": "parabola", "fine_subsample": 2}, {}),
-    "24x16/6x4": ({"coarse_bin": 24, "fine_bin": 6, "fine_stride": 4}, {"refine": "none"}, {}),
-    "24x16/6x4+parabola": ({"coarse_bin": 24, "fine_bin": 6, "fine_stride": 4}, {"refine": "parabola"}, {}),
+    "16/8": (dict(G168), {"refine": "none"}, {}),
+    "16/8+parabola": (dict(G168), {"refine": "parabola"}, {}),
+    "16/8+parabola2": (dict(G168), {"refine": "parabola2"}, {}),
+    "16/8+parabola+bilinear": (dict(G168), {"refine": "parabola"}, {"xyz_interpolation": "bilinear"}),
+    "16/8+parabola binary": (dict(G168, binarize=True), {"refine": "parabola"}, {}),
+    "16/8x4 sub2": (dict(G168, fine_stride=4), {"refine": "none", "fine_subsample": 2}, {}),
+    "16/8x4 sub2+parabola": (dict(G168, fine_stride=4), {"refine": "parabola", "fine_subsample": 2}, {}),
+    "16/8 binary": (dict(G168, binarize=True), {"refine": "none"}, {}),
+    "24x16/6x4": ({"coarse_bin": 24, "coarse_stride": 16, "fine_bin": 6, "fine_stride": 4}, {"refine": "none"}, {}),
+    "24x16/6x4+parabola": ({"coarse_bin": 24, "coarse_stride": 16, "fine_bin": 6, "fine_stride": 4},
+                           {"refine": "parabola"}, {}),
 }
 
 
@@ -70,7 +76,7 @@ def cmd_timing(a) -> None:
     xyz = [d.load_xyz() for d in db[: a.pnps]]
     rgbs = [d.load_image() for d in db]
     for binary in (False, True):
-        cfg = make_config("16/8+parabola")
+        cfg = make_config(a.setting)
         cfg.dense.binarize = binary
         grids = [extract_grids(r, cfg.dense) for r in rgbs]
         t_ext, t_pair, t_pnp, tq, cpu = [], [], [], [], []
@@ -170,7 +176,7 @@ def cmd_rerank(a) -> None:
     db_all = kitchen(a.root, range(600, 1000, 2))
     qc = np.stack([q.pose.center for q in qall])
     db = [d for d in db_all if np.linalg.norm(qc - d.pose.center, axis=1).min() >= a.min_dist]
-    cfg = make_config("16/8")
+    cfg = make_config("16/8")   # (the setting the measurement below was made with)
     gdb = [extract_grids(d.load_image(), cfg.dense) for d in db]
     xyz: dict[int, np.ndarray] = {}
     rows = []
@@ -205,6 +211,49 @@ def cmd_rerank(a) -> None:
           f"(<=0.10 m {np.mean(R[:, 4] <= 0.10):.2f} vs {np.mean(R[:, 5] <= 0.10):.2f})")
 
 
+def cmd_layout(a) -> None:
+    """DensePE alone on an InLoc layout with reference poses (e.g. the synthetic demo building)."""
+    from inloc.datasets.inloc_layout import read_inloc_layout
+    from inloc.geometry import project_points
+
+    ds = read_inloc_layout(a.root)
+    queries = [q for q in ds.queries if q.pose is not None][: a.max_queries]
+    for name in a.settings.split(","):
+        cfg = make_config(name)
+        errs, times = [], []
+        for q in queries:
+            # oracle shortlist: same floor, within 4 m, facing alike, ranked by GT coverage of the query
+            near = [d for d in ds.database if d.floor == q.floor and d.pose.R[2] @ q.pose.R[2] > 0.3
+                    and np.linalg.norm(d.pose.center - q.pose.center) < 4.0]
+            cov, xyzs = [], []
+            for d in near:
+                X = d.load_xyz()
+                P = X[::8, ::8].reshape(-1, 3)
+                P = P[np.isfinite(P).all(1)]
+                uv, z = project_points(q.pose, q.camera, P)
+                ok = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < q.camera.width) & (uv[:, 1] >= 0) \
+                    & (uv[:, 1] < q.camera.height)
+                cov.append(len(np.unique((uv[ok, 1] // 32) * 10_000 + uv[ok, 0] // 32)))
+                xyzs.append(X)
+            top = np.argsort(-np.array(cov))[: a.top]
+            t0 = time.perf_counter()
+            gq = extract_grids(q.load_image(), cfg.dense)
+            best = None
+            for i in top:
+                g = extract_grids(near[i].load_image(), cfg.dense)   # (stored at build time in the pipeline)
+                m = match_coarse_to_fine(gq, g, cfg.matching)
+                e = estimate_pose(m.q_xy, m.db_xy, xyzs[i], q.camera, cfg.pnp)
+                if e.ok and (best is None or e.n_inliers > best.n_inliers):
+                    best = e
+            times.append(time.perf_counter() - t0)
+            errs.append(pose_error(q.pose, best.pose) if best else (np.inf, np.inf))
+        E = np.array(errs)
+        print(f"{name:24s} {len(E)} queries: within 0.10 / 0.25 / 0.5 m (and 10 deg) "
+              + " / ".join(f"{100 * np.mean((E[:, 0] <= t) & (E[:, 1] <= 10)):.1f} %" for t in (0.10, 0.25, 0.5))
+              + f"; median {100 * np.median(E[:, 0]):.1f} cm / {np.median(E[:, 1]):.2f} deg; "
+              f"{np.median(times):.2f} s/query wall incl. db grids", flush=True)
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--threads", type=int, default=2)
@@ -214,6 +263,7 @@ def main() -> None:
     t.add_argument("--pairs", type=int, default=100)
     t.add_argument("--pnps", type=int, default=10)
     t.add_argument("--repeats", type=int, default=3)
+    t.add_argument("--setting", default="16/8", choices=sorted(SETTINGS))
     k = sub.add_parser("kitchen")
     k.add_argument("root")
     k.add_argument("--settings", default=",".join(SETTINGS))
@@ -224,9 +274,17 @@ def main() -> None:
     r.add_argument("root")
     r.add_argument("--every", type=int, default=3, help="use every n-th query")
     r.add_argument("--min-dist", type=float, default=0.75)
+    lay = sub.add_parser("layout")
+    lay.add_argument("root")
+    lay.add_argument("--settings", default="16/8,16/8+parabola,24x16/6x4")
+    lay.add_argument("--top", type=int, default=10)
+    lay.add_argument("--max-queries", type=int, default=40)
     a = p.parse_args()
     torch.set_num_threads(a.threads)
-    {"timing": cmd_timing, "kitchen": cmd_kitchen, "rerank": cmd_rerank}[a.cmd](a)
+    import faiss
+
+    faiss.omp_set_num_threads(a.threads)   # else faiss' OpenMP pool spins against torch's on a busy box
+    {"timing": cmd_timing, "kitchen": cmd_kitchen, "rerank": cmd_rerank, "layout": cmd_layout}[a.cmd](a)
 
 
 if __name__ == "__main__":

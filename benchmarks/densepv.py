@@ -95,7 +95,7 @@ class MiniPE:
         for k in order:
             d = self.db[idx[k]]
             est = estimate_pose(ms[k].q_xy, ms[k].db_xy, d.load_xyz(), cam, cfg.pnp)
-            out.append({"db": d.name, "db_index": idx[k], "n_h": int(nh[k]), "pose": est.pose,
+            out.append({"db": d.name, "db_index": int(idx[k]), "n_h": int(nh[k]), "pose": est.pose,
                         "n_inliers": int(est.n_inliers), "ratio": float(est.inlier_ratio)})
         T["pnp"] = time.perf_counter() - t
         return out, T
@@ -148,7 +148,7 @@ def run(ds: Dataset, db: list[DatabaseImage], queries: list[Query], cfg: Config,
               f"t={ {k: round(v, 2) for k, v in T.items()} }", flush=True)
     out.parent.mkdir(parents=True, exist_ok=True)
     out.write_text(json.dumps({"config": cfg.name, "split": split, "pv": cfg.to_dict()["pv"], "records": recs},
-                              indent=1))
+                              indent=1, default=lambda o: o.item() if hasattr(o, "item") else str(o)))
     print(f"wrote {out}")
 
 
@@ -207,14 +207,21 @@ def evidence(rec: dict, src: str) -> list[CandidateEvidence]:
 
 
 def analyse(paths: list[str], correct=(0.5, 10.0)) -> None:
+    def R(**kw) -> AcceptanceConfig:  # explicit rules: only what is named is on
+        return AcceptanceConfig(**{"min_agreeing": 1, "min_pv_margin": 1.0, **kw})
+
     rules = {
-        "argmax (paper)": AcceptanceConfig(enabled=False),
-        "inliers>=15": AcceptanceConfig(min_inliers=15),
-        "ratio>=0.25": AcceptanceConfig(min_inliers=15, min_inlier_ratio=0.25),
-        "agree>=2": AcceptanceConfig(min_inliers=15, min_agreeing=2),
-        "agree>=2|ratio>=0.25": AcceptanceConfig(min_inliers=15, min_agreeing=2, strong_inlier_ratio=0.25),
-        "agree>=2|ratio>=0.2": AcceptanceConfig(min_inliers=15, min_agreeing=2, strong_inlier_ratio=0.2),
-        "agree>=3|ratio>=0.25": AcceptanceConfig(min_inliers=15, min_agreeing=3, strong_inlier_ratio=0.25),
+        "argmax (paper)": R(enabled=False),
+        "inliers>=15": R(min_inliers=15),
+        "inl>=15 ratio>=0.08": R(min_inliers=15, min_inlier_ratio=0.08),
+        "inl>=15 ratio>=0.25": R(min_inliers=15, min_inlier_ratio=0.25),
+        "agree>=2": R(min_inliers=15, min_agreeing=2),
+        "agree>=3": R(min_inliers=15, min_agreeing=3),
+        "agree>=2|ratio>=0.25": R(min_inliers=15, min_agreeing=2, strong_inlier_ratio=0.25),
+        "agree>=3|ratio>=0.25": R(min_inliers=15, min_agreeing=3, strong_inlier_ratio=0.25),
+        "agree>=2 margin>=1.1": R(min_inliers=15, min_agreeing=2, min_pv_margin=1.1),
+        "agree>=2 margin>=1.2": R(min_inliers=15, min_agreeing=2, min_pv_margin=1.2),
+        "margin>=1.2": R(min_inliers=15, min_pv_margin=1.2),
         "default": get_config().acceptance,
     }
     for p in paths:
@@ -235,25 +242,37 @@ def analyse(paths: list[str], correct=(0.5, 10.0)) -> None:
         oracle = [min((c["err"] for c in r["candidates"] if c["err"]), key=lambda e: e[0], default=None)
                   for r in recs]
         print(f"  oracle (best of top-10):       {_fmt(recall(oracle))}")
-        print(f"  acceptance (PV {'nearby'}, correct = {correct[0]} m & {correct[1]} deg): "
-              "kept-correct / correct, rejected-wrong / wrong")
-        for name, rule in rules.items():
-            kc = c_all = rw = w_all = 0
-            for r in recs:
-                d = decide(evidence(r, "nearby"), rule)
-                if d.best_index is None:
-                    w_all += 1
-                    rw += 1
-                    continue
-                e = r["candidates"][d.best_index]["err"]
-                good = e[0] <= correct[0] and e[1] <= correct[1]
-                c_all += good
-                w_all += not good
-                kc += good and d.accepted
-                rw += (not good) and (not d.accepted)
-            print(f"    {name:24s} kept {kc}/{c_all}  rejected {rw}/{w_all}")
+        for src in ("nearby", "scan"):
+            print(f"  acceptance (PV {src}; correct = {correct[0]} m & {correct[1]} deg). As run: kept correct / "
+                  "correct, rejected wrong / wrong. 'Unmapped': the query's correct candidates removed (its place "
+                  "is not in the map), every answer is wrong: rejected / queries")
+            for name, rule in rules.items():
+                (kc, c_all, rw, w_all), (ru, n_u) = acceptance_counts(recs, rule, src, correct)
+                print(f"    {name:26s} kept {kc:3d}/{c_all:<3d} rejected {rw:3d}/{w_all:<3d}  unmapped: rejected "
+                      f"{ru:3d}/{n_u}")
         tim = {k: float(np.median([r["timings"][k] for r in recs])) for k in recs[0]["timings"]}
         print("  median timings (s): " + ", ".join(f"{k} {v:.2f}" for k, v in tim.items()))
+
+
+def _good(e, correct) -> bool:
+    return e is not None and e[0] <= correct[0] and e[1] <= correct[1]
+
+
+def acceptance_counts(recs: list, rule: AcceptanceConfig, src: str, correct) -> tuple:
+    """((kept correct, correct, rejected wrong, wrong), (rejected, n)) as run and with the place unmapped."""
+    kc = c_all = rw = w_all = ru = n_u = 0
+    for r in recs:
+        d = decide(evidence(r, src), rule)
+        good = d.best_index is not None and _good(r["candidates"][d.best_index]["err"], correct)
+        c_all += good
+        w_all += not good
+        kc += good and d.accepted
+        rw += (not good) and (not d.accepted)
+        bad = [c for c in r["candidates"] if c["pose"] is not None and not _good(c["err"], correct)]
+        if bad:
+            n_u += 1
+            ru += not decide(evidence({"candidates": bad}, src), rule).accepted
+    return (kc, c_all, rw, w_all), (ru, n_u)
 
 
 def _fmt(r: dict) -> str:
@@ -273,28 +292,27 @@ def timing(root: str, repeats: int) -> None:
     big_cam = q.camera.scaled(4032, 3024)
     big = cv2.resize(img, (4032, 3024), interpolation=cv2.INTER_CUBIC)
     print(f"points rendered per candidate: {len(xyz)} (8 fused RGB-D frames)")
+    def clock(f) -> tuple[float, float]:
+        w, c = time.perf_counter(), time.process_time()
+        f()
+        return time.perf_counter() - w, time.process_time() - c
+
     for name, im, cam in (("640x480", img, q.camera), ("4032x3024", big, big_cam)):
         rc = render_camera(cam, cfg)
         poses = [q.pose] * 10
-        tr, t1, t10 = [], [], []
+        shared = cfg.__class__(**{**cfg.__dict__, "shared_query_grid": True})
+        rows = {"render": [], "1 candidate": [], "query, 10 candidates": [], "query, 10, shared_query_grid": []}
         for _ in range(repeats):
-            t = time.perf_counter()
-            render_points(xyz, rgb, q.pose, rc)
-            tr.append(time.perf_counter() - t)
-            t = time.perf_counter()
-            verify_candidates(im, cam, poses[:1], [(xyz, rgb)], cfg)
-            t1.append(time.perf_counter() - t)
-            t = time.perf_counter()
-            verify_candidates(im, cam, poses, [(xyz, rgb)] * 10, cfg)
-            t10.append(time.perf_counter() - t)
-            t = time.perf_counter()
-        print(f"query {name} -> render {rc.width}x{rc.height}: render {np.median(tr):.3f} s, "
-              f"1 candidate {np.median(t1):.3f} s, query with 10 candidates {np.median(t10):.2f} s "
-              f"(median of {repeats})")
-        sh = cfg.__class__(**{**cfg.__dict__, "shared_query_grid": True})
-        t = time.perf_counter()
-        verify_candidates(im, cam, poses, [(xyz, rgb)] * 10, sh)
-        print(f"    shared_query_grid=True: query with 10 candidates {time.perf_counter() - t:.2f} s (1 run)")
+            rows["render"].append(clock(lambda: render_points(xyz, rgb, q.pose, rc)))
+            rows["1 candidate"].append(clock(lambda: verify_candidates(im, cam, poses[:1], [(xyz, rgb)], cfg)))
+            rows["query, 10 candidates"].append(
+                clock(lambda: verify_candidates(im, cam, poses, [(xyz, rgb)] * 10, cfg)))
+            rows["query, 10, shared_query_grid"].append(
+                clock(lambda: verify_candidates(im, cam, poses, [(xyz, rgb)] * 10, shared)))
+        print(f"query {name} -> render {rc.width}x{rc.height} (median of {repeats}; wall s / CPU s):")
+        for k, v in rows.items():
+            a = np.array(v)
+            print(f"    {k:30s} {np.median(a[:, 0]):7.3f} / {np.median(a[:, 1]):7.3f}")
 
 
 # ------------------------------------------------------------------------------------------ main
@@ -307,6 +325,7 @@ def main() -> None:
     ap.add_argument("--config", default="default")
     ap.add_argument("--top-k", type=int, default=30, help="layout: DenseVLAD shortlist size")
     ap.add_argument("--max-queries", type=int, default=None)
+    ap.add_argument("--store", default=None, help="layout: reuse the DenseVLAD of this built database")
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--set", nargs="*", default=[], help="config overrides key=value (JSON value)")
     a = ap.parse_args()
@@ -344,12 +363,22 @@ def main() -> None:
         ds = read_inloc_layout(a.paths[0])
         qs = [q for q in ds.queries if q.pose is not None][: a.max_queries]
         t = time.perf_counter()
-        dv = DenseVLAD(cfg.retrieval.densevlad)
-        G = dv.fit_describe(d.load_image() for d in ds.database)
+        if a.store:  # reuse a built database's DenseVLAD (inloc build): no vocabulary / whitening fit
+            import h5py
+
+            names = [r["name"] for r in json.loads(Path(a.store, "names.json").read_text())]
+            if names != [d.name for d in ds.database]:
+                raise SystemExit(f"{a.store} was built on another database")
+            dv = DenseVLAD.load(Path(a.store, "describer.h5"))
+            with h5py.File(Path(a.store, "global.h5"), "r") as f:
+                G = np.asarray(f["global"])
+        else:
+            dv = DenseVLAD(cfg.retrieval.densevlad)
+            G = dv.fit_describe(d.load_image() for d in ds.database)
         sl = {}
         for q in qs:
             s = G @ dv.describe(q.load_image()).ravel()
-            sl[q.name] = list(np.argsort(-s)[: a.top_k])
+            sl[q.name] = [int(i) for i in np.argsort(-s)[: a.top_k]]
         print(f"DenseVLAD shortlists (top {a.top_k}) in {time.perf_counter() - t:.0f} s")
         run(ds, ds.database, qs, cfg, Path(a.out), sl)
 

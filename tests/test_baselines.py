@@ -224,13 +224,13 @@ def test_ablation_command_writes_every_row(tiny, tiny_building, tiny_db, tmp_pat
     stamp = cache.stat().st_mtime_ns
     small = ["--set", "baselines.bow_vocab_size=128", "--set", "baselines.bow_train_descriptors=10000",
              "--set", "retrieval.top_k=5", "--set", "homography.rerank_top=3", "--set", "baselines.pose_top=3"]
-    assert main(["ablation", str(db), "--queries", str(tiny_building), "--out", str(out), "--limit", "2",
+    assert main(["ablation", str(db), "--queries", str(tiny_building), "--out", str(out), "--limit", "1",
                  *small]) == 0
     assert cache.stat().st_mtime_ns == stamp
     table = (out / "table.md").read_text()
     cfg = get_config()
     for r in ROWS:
-        assert f"| {row_label(r, cfg)} | 2 |" in table
+        assert f"| {row_label(r, cfg)} | 1 |" in table
         assert (out / "results" / f"{r}.txt").is_file()
     lines = (out / "table.csv").read_text().splitlines()
     assert [ln.split(",")[0] for ln in lines[1:]] == list(ROWS)

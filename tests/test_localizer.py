@@ -100,7 +100,7 @@ def test_build_refuses_other_feature_settings(tiny_building, tmp_path):
     cfg = get_config().replace(**{"retrieval.densevlad.vocab_size": 8})
     build_database(sub, cfg, tmp_path / "a", shard_size=8, progress=False, max_shards=0)
     with pytest.raises(InLocError, match="different feature settings"):
-        build_database(sub, cfg.replace(**{"dense.fine_bin": 6}), tmp_path / "a", progress=False)
+        build_database(sub, cfg.replace(**{"dense.fine_bin": cfg.dense.fine_bin + 2}), tmp_path / "a", progress=False)
 
 
 def test_empty_database_is_an_error(tmp_path):

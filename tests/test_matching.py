@@ -29,10 +29,14 @@ def pair():
     return img, warped
 
 
+G168 = {"coarse_bin": 16, "coarse_stride": 16, "fine_bin": 8, "fine_stride": 8}   # the fast grids
+
+
 def _grids(img, binary=False, **dense):
+    """Grids of ``img``: the 16/8 grids (the fractions below were measured on them) unless overridden."""
     cfg = get_config()
     cfg.dense.binarize = binary
-    for k, v in dense.items():
+    for k, v in {**G168, **dense}.items():
         setattr(cfg.dense, k, v)
     return extract_grids(img, cfg.dense)
 
@@ -55,6 +59,7 @@ def test_grids_geometry_and_original_pixels():
     assert not gf.coarse_valid[left].any() and gf.coarse_valid[gf.coarse_xy[:, 0] > 360].mean() > 0.8
     with pytest.raises(InLocError):
         extract_grids(np.zeros((480, 640)), get_config().dense)
+    assert extract_grids(img, get_config().dense).axes("fine")[2] == pytest.approx(8)   # default: stride 4
     with pytest.raises(InLocError):
         _grids(img, kind="vgg16")                # no network given
     with pytest.raises(InLocError):
@@ -142,6 +147,14 @@ def test_binarize_and_hamming_mutual_nn():
 
 
 # ------------------------------------------------------------------------------ coarse-to-fine
+def test_default_grids_follow_known_homography(pair):
+    cfg = get_config()
+    g0, g1 = extract_grids(pair[0], cfg.dense), extract_grids(pair[1], cfg.dense)
+    m = match_coarse_to_fine(g0, g1, cfg.matching)
+    err = np.linalg.norm(_transfer(H_GT, m.q_xy) - m.db_xy, axis=1)
+    assert len(m) > 5000 and (err < 12).mean() > 0.9 and np.median(err) < 2.5
+
+
 @pytest.mark.parametrize("refine", ["none", "parabola", "parabola2"])
 def test_coarse_to_fine_follows_known_homography(pair, refine):
     cfg = get_config().matching
@@ -156,6 +169,19 @@ def test_coarse_to_fine_follows_known_homography(pair, refine):
     pairs = m.q_idx * len(g1.fine) + m.db_idx
     assert len(np.unique(pairs)) == len(pairs)              # duplicates removed
     assert g0.fine_valid[m.q_idx].all() and g1.fine_valid[m.db_idx].all()
+
+
+def test_finer_last_level_around_matches(pair):
+    cfg = get_config().matching
+    cfg.fine_subsample = 2                       # match at stride 8, then at stride 4 around each match
+    g0, g1 = _grids(pair[0], fine_stride=4), _grids(pair[1], fine_stride=4)
+    m = match_coarse_to_fine(g0, g1, cfg)
+    err = np.linalg.norm(_transfer(H_GT, m.q_xy) - m.db_xy, axis=1)
+    assert len(m) > 6000 and (err < 12).mean() > 0.9      # ~4x the stride-8 matches
+    assert np.median(err) < 2.5                           # quantised to 4 px cells: ~1.8 px measured
+    gh, gw = g0.fine_shape
+    odd = ((m.q_idx // gw) % 2 == 1) | ((m.q_idx % gw) % 2 == 1)
+    assert odd.mean() > 0.5                               # the full-resolution cells are used
 
 
 def test_binary_matching_keeps_most_float_matches(pair):

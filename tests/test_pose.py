@@ -122,11 +122,10 @@ def plane_views():
                         [centre, centre + [0.1, 0.05, 0.0]])
 
 
-@pytest.mark.parametrize("binary", [False, True])
-def test_densepe_pose_on_textured_plane(plane_views, binary):
+@pytest.mark.parametrize("preset", ["default", "fast"])       # fast: binary 16/8 grids
+def test_densepe_pose_on_textured_plane(plane_views, preset):
     (db_img, db_xyz, _), (q_img, _, q_gt) = plane_views
-    cfg = get_config()
-    cfg.dense.binarize = binary
+    cfg = get_config(preset)
     gq, gd = extract_grids(q_img, cfg.dense), extract_grids(db_img, cfg.dense)
     m = match_coarse_to_fine(gq, gd, cfg.matching)
     h = verify(m, gq.image_size, gd.image_size, len(gd.fine), cfg.homography)

@@ -321,16 +321,28 @@ def test_acceptance_rules():
     cfg_strong = AcceptanceConfig(min_agreeing=2, strong_pv_score=1.4)
     assert decide(lone, cfg_strong).accepted
     # gates
-    assert "inliers" in decide([_ev(p, n=5)], AcceptanceConfig()).reason
-    assert "ratio" in decide([_ev(p, ratio=0.1)], AcceptanceConfig(min_inlier_ratio=0.2)).reason
-    assert "DensePV" in decide([_ev(p, pv=0.5)], AcceptanceConfig(min_pv_score=0.8)).reason
-    assert "disagreeing" in decide(lone, AcceptanceConfig(min_pv_margin=1.6)).reason
+    assert "inliers" in decide([_ev(p, n=5)], AcceptanceConfig(min_agreeing=1, min_pv_margin=1.0)).reason
+    assert "ratio" in decide([_ev(p, ratio=0.1)], AcceptanceConfig(min_agreeing=1, min_inlier_ratio=0.2)).reason
+    assert "DensePV" in decide([_ev(p, pv=0.5)], AcceptanceConfig(min_agreeing=1, min_pv_score=0.8)).reason
+    assert "disagreeing" in decide(lone, AcceptanceConfig(min_agreeing=1, min_pv_margin=1.6)).reason
     # nothing to decide on
-    d = decide([_ev(None), _ev(None)], AcceptanceConfig())
+    d = decide([_ev(None), _ev(None)], AcceptanceConfig(min_agreeing=1, min_pv_margin=1.0))
     assert not d.accepted and d.best_index is None and d.reason
     # disabled (paper preset): always the best pose
     assert decide(lone, get_config("paper").acceptance).accepted
     # without PV scores (or with DensePV disabled) the best is the candidate with most inliers
-    assert decide([_ev(p, n=20, pv=0), _ev(far, n=50, pv=0)], AcceptanceConfig()).best_index == 1
-    d = decide([_ev(p, n=20, pv=2.0), _ev(far, n=50, pv=1.0)], AcceptanceConfig(min_pv_score=5), use_pv=False)
+    assert decide([_ev(p, n=20, pv=0), _ev(far, n=50, pv=0)], AcceptanceConfig(min_agreeing=1, min_pv_margin=1.0)).best_index == 1
+    d = decide([_ev(p, n=20, pv=2.0), _ev(far, n=50, pv=1.0)], AcceptanceConfig(min_agreeing=1, min_pv_score=5), use_pv=False)
     assert d.best_index == 1 and d.accepted
+
+
+def test_acceptance_defaults_reject_scattered_wrong_poses():
+    """Default rule: several agreeing views are accepted, a lone winner among scattered poses is not."""
+    p = look_at([1, 1, 1], [3, 2, 1])
+    cfg = get_config().acceptance
+    agree = [_ev(p, pv=2.0), _ev(perturb(p, dt=(0.1, 0, 0)), pv=1.9), _ev(perturb(p, dt=(2, 0, 0)), pv=1.4)]
+    assert decide(agree, cfg).accepted
+    scattered = [_ev(p, pv=2.0), _ev(perturb(p, dt=(2, 0, 0)), pv=1.9), _ev(perturb(p, dt=(0, 2, 0)), pv=1.4)]
+    assert not decide(scattered, cfg).accepted
+    close_rival = [_ev(p, pv=2.0), _ev(perturb(p, dt=(0.1, 0, 0)), pv=1.9), _ev(perturb(p, dt=(2, 0, 0)), pv=1.95)]
+    assert "disagreeing" in decide(close_rival, cfg).reason

@@ -37,7 +37,8 @@ class DenseVLADConfig:
                                                   # so flat regions do not vote for a word
     vocab_size: int = 128                         # k-means centres (faiss), learned on the database
     train_descriptors: int = 200_000              # descriptors sampled to learn the vocabulary
-    vocab_images: int = 300                       # database images (evenly spread) the vocabulary is learned on
+    vocab_images: int = 120                       # database images (evenly spread) the vocabulary is learned on
+                                                  # (~1700 descriptors each for 200k: enough for 128 words)
     kmeans_iters: int = 20                        # faiss k-means iterations
     power_norm: float = 0.5                       # signed power normalisation exponent
     whiten: bool = True                           # PCA-whitening learned on the database
@@ -83,16 +84,28 @@ class RetrievalConfig:
 
 @dataclass
 class DenseFeatureConfig:
-    """Coarse + fine dense feature grids for DensePE."""
+    """Coarse + fine dense feature grids for DensePE.
+
+    Defaults (measured, benchmarks/RESULTS.md "DensePE"): RootSIFT coarse 24 px bins / stride 16, fine
+    6 px / stride 4 at 640 px, no sub-cell refinement: the most accurate setting on all three test beds,
+    synthetic demo building 80 / 85 % within 0.10 / 0.25 m (16/8: 60 / 75 %), real wide-baseline redkitchen
+    27 / 67 % (16/8: 23 / 63 %; both dense and sparse SIFT poses there disagree with the reference poses by
+    ~2-5 deg), tiny building 4.6 cm median (16/8: 6.6 cm), for ~2.8x the CPU per pair (~120 vs ~43 ms
+    match + homography) and 3.5x the memory (9.9 vs 2.8 MB float per database image). 16/16 + 8/8 is the
+    fast choice. Parabola sub-cell refinement (``matching.refine``) sharpens matches where geometry is exact
+    (3.2 -> 1.1 px median on a warped photo, tiny 6.6 -> 5.9 cm) but did not help on the real frames; the
+    stride-4 last level only around matches (``matching.fine_subsample = 2``) neither. Binarization keeps
+    ~75 % of the float matches exactly (97 % as many correct ones) at 1/32 of the descriptor memory.
+    """
 
     kind: str = "rootsift"        # "rootsift" (training-free) | "vgg16" (conv5/conv3 of NetVLAD)
     max_side: int = 640           # working resolution (long side) of the dense grids
     upsample: bool = True         # smaller images are upsampled to max_side too: the same relative grid
                                   # for queries and cutouts (320x240 synthetic views: ~1-2 cm vs 4-12 cm)
-    coarse_bin: int = 16          # rootsift: coarse cell size (px) and stride
+    coarse_bin: int = 24          # rootsift: coarse cell size (px) and stride (16/16 + 8/8: ~3x cheaper)
     coarse_stride: int = 16
-    fine_bin: int = 8             # rootsift: fine cell size (px) and stride
-    fine_stride: int = 8
+    fine_bin: int = 6             # rootsift: fine cell size (px) and stride
+    fine_stride: int = 4
     smooth_ratio: float = 1 / 6   # gaussian sigma = bin * smooth_ratio before gradients
     min_contrast: float = 0.005   # cells with raw descriptor norm / bin^2 (gradient energy per bin area,
                                   # bin-size independent) below this are dropped (~7 % of a kitchen frame)
@@ -105,8 +118,9 @@ class DenseFeatureConfig:
 class MatchingConfig:
     coarse_neighbourhood: int = 1     # fine search under the (2n+1)^2 coarse cells around a match
     mutual: bool = True
-    refine: str = "parabola"          # sub-cell refinement of fine matches: "none" | "parabola" (1-D
-                                      # parabola fits on the similarity to the 3x3 neighbouring cells)
+    refine: str = "none"              # sub-cell refinement of fine matches: "none" | "parabola" (1-D
+                                      # parabola fits on the similarity to the 3x3 neighbouring cells,
+                                      # db side) | "parabola2" (both sides); see DenseFeatureConfig
     chunk: int = 1024                 # coarse matches processed per batch (bounds memory)
     fine_subsample: int = 1           # k > 1: fine matching on every k-th fine cell, then again at full
                                       # fine resolution in (2k-1)^2 windows around each match only
@@ -127,6 +141,10 @@ class HomographyConfig:
                                       # (400 of 200x150 conv3 cells at 1600x1200)
     min_tentatives: int = 10
     rerank_top: int = 10              # candidates kept for pose estimation
+    rerank_level: str = "coarse"      # matches verified to re-rank the shortlist: "fine" = coarse-to-fine
+                                      # for every shortlisted image (paper); "coarse" = coarse mutual NN only
+                                      # (~10x cheaper per pair: the fine level is matched for the top
+                                      # rerank_top only, where the pose needs it)
     retrieval_weight: float = 1.0     # re-rank score = weight * retrieval score + inliers
 
 
@@ -172,7 +190,27 @@ class PVConfig:
 
 @dataclass
 class AcceptanceConfig:
-    """When is the best pose trusted? Queries failing this are reported 'rejected' with evidence."""
+    """When is the best pose trusted? Queries failing this are reported 'rejected' with evidence.
+
+    Rule (``inloc.verify.acceptance.decide``): the best candidate (highest DensePV score) needs
+    ``min_inliers`` PnP inliers, ``min_inlier_ratio``, ``min_pv_score``; its PV score must exceed
+    ``min_pv_margin`` x the best score of a candidate whose pose DISAGREES with it; and at least
+    ``min_agreeing`` candidates (itself included; distinct database images) must reach the same pose
+    (``agree_position_m`` / ``agree_rotation_deg``) unless its own PV score or inlier ratio is "strong".
+    Defaults measured (benchmarks/densepv.py, benchmarks/RESULTS.md "DensePV"), correct = 0.5 m & 10 deg:
+    redkitchen near split (35 queries) and wide-baseline split (database >= 0.75 m from every query, 20
+    queries): every correct answer kept (35/35, 20/20); with the query's correct candidates removed
+    (its place unmapped) every remaining answer rejected (6/6, 16/16). Synthetic demo building (24
+    queries, 12 right / 12 wrong answers): 9/12 right kept, 11/12 wrong and 22/24 unmapped rejected.
+    No single inlier-ratio cut did both (>= 0.08 rejected 4/12 wrong demo answers; >= 0.25 kept 1/20
+    right ones at wide baseline); agreement alone left 7/16 kitchen unmapped answers accepted (wrong
+    poses of neighbouring database images agree with each other); the PV margin removes them.
+    Chosen defaults: min_pv_margin 1.2 + strong_inlier_ratio 0.25 (a lone winner is accepted when its
+    inlier ratio is high), which kept 11/12 right / rejected 10/12 wrong on the demo (19/20 kept at wide
+    baseline); the stricter min_pv_margin 1.1 without strong ratio (9/12 kept, 11/12 rejected) rejected
+    3 of the 6 right answers of the tiny building, whose scans are few (lone winners are common). Absolute PV scores are not comparable across data
+    (sensor, texture, point density), so no absolute PV threshold is used by default.
+    """
 
     enabled: bool = True
     min_inliers: int = 15
@@ -180,13 +218,13 @@ class AcceptanceConfig:
     min_pv_score: float = 0.0
     agree_position_m: float = 0.5           # candidates whose poses agree within this distance...
     agree_rotation_deg: float = 10.0        # ...and angle vote for each other
-    min_agreeing: int = 1                   # votes needed (1 = the best pose alone)
+    min_agreeing: int = 2                   # votes needed (1 = the best pose alone); DensePV: 2, see above
     # added by DensePV (combined rule, see inloc.verify.acceptance): a lone winner (support below
     # min_agreeing) is still accepted when its own evidence is strong; and the winner's PV score must beat
     # the best DISAGREEING candidate's by this factor (1.0 = off: the argmax always passes)
     strong_pv_score: float = float("inf")
-    strong_inlier_ratio: float = float("inf")
-    min_pv_margin: float = 1.0
+    strong_inlier_ratio: float = 0.25
+    min_pv_margin: float = 1.2
 
 
 @dataclass
@@ -307,6 +345,7 @@ def _paper() -> Config:
     c.retrieval.method = "netvlad"
     c.dense.kind = "vgg16"
     c.dense.max_side = 1600
+    c.homography.rerank_level = "fine"
     # pv.render_scale stays auto: it gives exactly the paper's 1/8 (504x378) for 4032x3024 queries and
     # the same pixel count for smaller ones
     c.pv.point_source = "scan"    # the ONE scan behind the candidate's database image
@@ -319,6 +358,9 @@ def _fast() -> Config:
     c.retrieval.top_k = 30
     c.homography.rerank_top = 5
     c.dense.binarize = True
+    # the 16/16 + 8/8 grids: ~3x cheaper per pair than the default 24x16 / 6x4 (RESULTS.md "DensePE")
+    c.dense.coarse_bin, c.dense.fine_bin, c.dense.fine_stride = 16, 8, 8
+    c.retrieval.densevlad.step = 6  # 0.17 vs 0.38 s per 640x480 image; same redkitchen R@5/R@10 (RESULTS.md)
     return c
 
 

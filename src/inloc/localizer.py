@@ -26,7 +26,7 @@ from .datasets.source import SourceSpec, load_source, make_spec
 from .errors import InLocError
 from .features.grids import extract_grids, grids_from_cnn_maps
 from .geometry import Camera, Pose
-from .matching.coarse_to_fine import match_coarse_to_fine
+from .matching.coarse_to_fine import Matches, coarse_matches, match_coarse_to_fine
 from .matching.homography import rerank, verify
 from .pose.pnp import estimate_pose
 from .retrieval import load_global_describer, make_global_describer
@@ -379,19 +379,28 @@ class Localizer:
 
         # dense matching + homography verification of every shortlisted image
         t_match = t_h = 0.0
-        matches, n_h = [], np.zeros(len(idx), int)
+        coarse_only = cfg.homography.rerank_level == "coarse"
+        matches: dict[int, Matches] = {}
+        n_h = np.zeros(len(idx), int)
         for k, i in enumerate(idx):
             t = time.perf_counter()
-            dbg = self.store.read_grids(int(i), self.shard_size)
-            m = match_coarse_to_fine(qgrids, dbg, cfg.matching)
+            dbg = self.store.read_grids(int(i), self.shard_size, coarse_only=coarse_only)
+            m = coarse_matches(qgrids, dbg) if coarse_only else match_coarse_to_fine(qgrids, dbg, cfg.matching)
             t_match += time.perf_counter() - t
             t = time.perf_counter()
-            h = verify(m, qgrids.image_size, dbg.image_size, len(dbg.fine), cfg.homography)
+            cells = len(dbg.coarse) if coarse_only else len(dbg.fine)
+            n_h[k] = verify(m, qgrids.image_size, dbg.image_size, cells, cfg.homography).n_inliers
             t_h += time.perf_counter() - t
-            matches.append(m)
-            n_h[k] = h.n_inliers
-        T["matching"], T["homography"] = t_match, t_h
+            if not coarse_only:
+                matches[k] = m
         order = np.asarray(rerank(scores, n_h, cfg.homography))[: cfg.homography.rerank_top]
+        if coarse_only:  # the fine level, for the candidates that get a pose
+            t = time.perf_counter()
+            for k in order:
+                matches[int(k)] = match_coarse_to_fine(qgrids, self.store.read_grids(int(idx[k]), self.shard_size),
+                                                       cfg.matching)
+            t_match += time.perf_counter() - t
+        T["matching"], T["homography"] = t_match, t_h
 
         # one P3P-LO-RANSAC per re-ranked candidate
         t = time.perf_counter()
@@ -399,7 +408,7 @@ class Localizer:
         estimates = []
         for k in order:
             d = self.db[int(idx[k])]
-            m = matches[k]
+            m = matches[int(k)]
             est = estimate_pose(m.q_xy, m.db_xy, d.load_xyz(), cam, cfg.pnp)
             estimates.append(est)
             cands.append(CandidateResult(
@@ -432,7 +441,7 @@ class Localizer:
         est = estimates[dec.best_index]
         res.pose, res.db_name = best.pose, best.db_name
         if est.ok and est.lifted is not None:
-            m = matches[order[dec.best_index]]
+            m = matches[int(order[dec.best_index])]
             res.inlier_q_xy = est.q_xy[est.inlier_mask]
             res.inlier_db_xy = m.db_xy[est.lifted][est.inlier_mask]
         res.status = "localized" if dec.accepted else "rejected"

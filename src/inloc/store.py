@@ -113,10 +113,10 @@ class Store:
                 raise InLocError(f"cannot read HDF5 file ({e})", self.shard_path(i)) from None
         return handles[i]
 
-    def read_grids(self, index: int, shard_size: int) -> DenseGrids:
+    def read_grids(self, index: int, shard_size: int, coarse_only: bool = False) -> DenseGrids:
         """Dense grids of the database image at ``index`` (index order = names.json)."""
         f = self._shard_handle(index // shard_size)
-        return read_grids(f[f"{index % shard_size:06d}"]["grids"])
+        return read_grids(f[f"{index % shard_size:06d}"]["grids"], coarse_only)
 
     def close(self) -> None:
         for f in self.__dict__.pop("_handles", {}).values():

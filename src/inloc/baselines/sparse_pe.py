@@ -5,11 +5,13 @@ by RootSIFT. No maintained Python package offers that detector, so we use OpenCV
 covariant only) as RootSIFT: expect somewhat fewer repeatable matches under strong viewpoint change than
 the paper's features. As in the paper no ratio test is applied by default (``match_ratio = None``);
 tentatives are mutual nearest neighbours. Spatial verification fits a fundamental matrix (or a homography)
-with RANSAC to every shortlisted image, the shortlist is re-ranked by the number of verified matches, and
-the same ``inloc.pose.pnp.estimate_pose`` as DensePE runs on the top ``pose_top`` candidates; the answer
-(without DensePV) is the pose with most P3P inliers.
+with OpenCV's USAC (LO-RANSAC) to every shortlisted image, the shortlist is re-ranked by the number of
+verified matches, and the same ``inloc.pose.pnp.estimate_pose`` as DensePE runs on the top ``pose_top``
+candidates; the answer (without DensePV) is the pose with most P3P inliers.
 
-Database features are computed once (``extract_database_features``) and cached in one HDF5 file.
+Database features (keypoints, RootSIFT and the world point under each keypoint) are computed once
+(``extract_database_features``) and cached in one HDF5 file, so neither SparsePE nor Direct 2D-3D reads
+a database XYZ image at query time.
 """
 from __future__ import annotations
 
@@ -330,5 +332,6 @@ def sparse_pe(query: SparseFeatures, query_camera: Camera, shortlist: Sequence[i
 
 
 __all__ = ["SparseFeatures", "rootsift", "extract_sparse", "features_signature", "save_features",
-           "load_features", "database_features", "extract_database_features", "estimate_pose_points", "match_descriptors", "VerifyResult",
-           "spatial_verify", "SparseCandidate", "SparsePEResult", "verify_shortlist", "sparse_pe"]
+           "load_features", "database_features", "extract_database_features", "estimate_pose_points",
+           "match_descriptors", "VerifyResult", "spatial_verify", "SparseCandidate", "SparsePEResult",
+           "verify_shortlist", "sparse_pe"]

@@ -11,7 +11,7 @@ import numpy as np
 
 from ..errors import InLocError
 
-_FAISS_MIN_PAIRS = 4_000_000   # above this many pairs the faiss binary index beats numpy popcount
+_FAISS_MIN_PAIRS = 10_000      # above this many pairs faiss' binary index beats numpy (30x at 1000^2)
 _CHUNK_BYTES = 64 << 20        # memory bound of one numpy XOR block
 
 
@@ -27,8 +27,16 @@ def binarize(desc: np.ndarray, threshold: str = "zero") -> np.ndarray:
     return np.packbits(d > 0, axis=1)
 
 
+def _words(x: np.ndarray) -> np.ndarray:
+    """Packed bytes viewed as uint64 words when the code length allows (8x fewer XOR / popcount ops)."""
+    if x.shape[-1] % 8 == 0:
+        return np.ascontiguousarray(x).view(np.uint64)
+    return x
+
+
 def hamming_distances(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """All-pairs Hamming distances (Na, Nb) int32 between packed codes (broadcasts leading dims)."""
+    a, b = _words(a), _words(b)
     return np.bitwise_count(np.bitwise_xor(a[..., :, None, :], b[..., None, :, :])).sum(-1, dtype=np.int32)
 
 

@@ -172,13 +172,19 @@ def write_grids(group, grids: DenseGrids) -> None:
     group.attrs["image_size"] = np.asarray(grids.image_size, np.int64)
 
 
-def read_grids(group) -> DenseGrids:
-    """Inverse of :func:`write_grids`."""
+def read_grids(group, coarse_only: bool = False) -> DenseGrids:
+    """Inverse of :func:`write_grids`. ``coarse_only`` skips reading the (large) fine level: the
+    result has an empty fine grid (re-ranking many candidates needs only the coarse one)."""
     missing = [n for n in _ARRAYS if n not in group]
     if missing or "coarse_shape" not in group.attrs:
         raise InLocError(f"dense grids incomplete (missing {missing or ['attributes']})",
                          f"{group.file.filename}:{group.name}")
-    a = {n: group[n][()] for n in _ARRAYS}
+    names = _ARRAYS[:3] if coarse_only else _ARRAYS
+    a = {n: group[n][()] for n in names}
+    if coarse_only:
+        d = group["fine"].shape[1]
+        a.update(fine=np.zeros((0, d), group["fine"].dtype), fine_xy=np.zeros((0, 2), np.float32),
+                 fine_valid=np.zeros(0, bool))
     return DenseGrids(a["coarse"], a["coarse_xy"], tuple(group.attrs["coarse_shape"]), a["coarse_valid"],
-                      a["fine"], a["fine_xy"], tuple(group.attrs["fine_shape"]), a["fine_valid"],
-                      tuple(group.attrs["image_size"]))
+                      a["fine"], a["fine_xy"], (0, 0) if coarse_only else tuple(group.attrs["fine_shape"]),
+                      a["fine_valid"], tuple(group.attrs["image_size"]))

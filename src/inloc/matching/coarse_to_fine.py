@@ -79,6 +79,15 @@ def coarse_mutual_nn(q: DenseGrids, db: DenseGrids) -> np.ndarray:
     return np.stack([qi[a], di[b]], axis=1).astype(np.int64)
 
 
+def coarse_matches(q: DenseGrids, db: DenseGrids) -> Matches:
+    """The coarse level alone as Matches (cell centres): cheap evidence for re-ranking a long shortlist."""
+    pairs = coarse_mutual_nn(q, db)
+    if len(pairs) == 0:
+        return _empty(pairs)
+    qi, di = pairs[:, 0], pairs[:, 1]
+    return Matches(q.coarse_xy[qi], db.coarse_xy[di], np.ones(len(pairs), np.float32), pairs, qi, di)
+
+
 # ------------------------------------------------------------------------------ fine windows
 def _axis_windows(c: np.ndarray, f: np.ndarray, cs: float, fs: float, n: int) -> np.ndarray:
     """Per coarse coordinate, the K fine indices whose centres lie in [c - R, c + R), -1 outside."""
@@ -138,7 +147,7 @@ def _sims_to(g_feat: np.ndarray, ref: np.ndarray, idx: np.ndarray, binary: bool)
     """Similarity of descriptors ``ref`` (M, D) to cells ``idx`` (M, k) of ``g_feat``; -inf where idx < 0."""
     F = g_feat[np.maximum(idx, 0)]
     if binary:
-        s = 1.0 - np.bitwise_count(F ^ ref[:, None, :]).sum(-1) / (ref.shape[1] * 8)
+        s = 1.0 - hamming_distances(ref[:, None, :], F)[:, 0, :] / (ref.shape[1] * 8)
     else:
         s = np.einsum("mkd,md->mk", F, ref)
     return np.where(idx >= 0, s, -np.inf)
