@@ -182,7 +182,9 @@ class PVConfig:
     contrast_threshold: float = 0.005
     contrast_measure: str = "mass"          # what the threshold tests: "mass" = VLFeat's dsift norm (sum of
                                             # raw bins / (3 bin + 1)^2, as vl_phow in the paper) | "l2"
-    min_mask_fraction: float = 0.0          # below this fraction of rendered pixels the score is 0
+    min_mask_fraction: float = 0.1          # below this fraction of rendered pixels the score is 0: a pose
+                                            # that sees almost none of the map cannot be verified, and its
+                                            # few descriptors gave wrong poses top scores (0 in `paper`)
     shared_query_grid: bool = False         # True: query DenseRootSIFT once per query (normalised over the
                                             # whole image) instead of per candidate mask (paper); faster,
                                             # approximate at mask borders
@@ -349,6 +351,7 @@ def _paper() -> Config:
     # pv.render_scale stays auto: it gives exactly the paper's 1/8 (504x378) for 4032x3024 queries and
     # the same pixel count for smaller ones
     c.pv.point_source = "scan"    # the ONE scan behind the candidate's database image
+    c.pv.min_mask_fraction = 0.0
     c.acceptance.enabled = False  # the paper always answers with the best pose
     return c
 
