@@ -125,6 +125,11 @@ def test_cli_localize_evaluate_report(tiny_building, tiny_db, tmp_path):
     assert r.returncode == 0, r.stderr
     page = (tmp_path / "report" / "index.html").read_text()
     assert page.count("<tr class=") == len(read_inloc_layout(tiny_building).queries)
+    n_posed = sum(r.pose is not None for r in read_log(out.with_suffix(".log.jsonl")))
+    assert n_posed > 0 and "cannot draw" not in page
+    for col in ("query", "matches", "synth", "error"):  # every panel of every posed query is drawn
+        assert page.count(f"_{col}.png") >= n_posed, col
+        assert len(list((tmp_path / "report" / "img").glob(f"*_{col}.png"))) >= n_posed
     assert (tmp_path / "report" / "img" / "recall.png").is_file()
 
 

@@ -14,7 +14,6 @@ import cv2
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.cm as cm  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ..datasets.imageio import write_rgb, write_text  # noqa: E402
@@ -58,7 +57,7 @@ def error_map_image(err: np.ndarray, size: tuple[int, int]) -> np.ndarray:
     if err.size == 0 or not np.isfinite(err).any():
         return np.zeros((h, w, 3), np.uint8)
     e = np.nan_to_num(np.clip(err / max(np.nanpercentile(err, 99), 1e-6), 0, 1), nan=0.0)
-    rgb = (cm.get_cmap("jet")(e)[..., :3] * 255).astype(np.uint8)
+    rgb = (matplotlib.colormaps["jet"](e)[..., :3] * 255).astype(np.uint8)
     rgb[~np.isfinite(err)] = 0
     return cv2.resize(rgb, (w, h), interpolation=cv2.INTER_NEAREST)
 
@@ -130,7 +129,7 @@ def write_report(results: list["LocalizationResult"], loc: "Localizer", referenc
         cell = lambda k: f'<img src="{panels[k]}">' if k in panels else "&ndash;"  # noqa: E731
         rows.append(
             f"<tr class='{r.status}'><td><b>{html.escape(r.query)}</b><br>{r.status}"
-            f"<br>{html.escape(r.reason or '')}<br>{err}<br><small>{ev}<br>db: {html.escape(r.db_name or '-')}"
+            f"<br>{html.escape(r.reason or '')}<br>{err}<br>{html.escape(panels.get('note', ''))}<br><small>{ev}<br>db: {html.escape(r.db_name or '-')}"
             f"</small></td><td>{cell('query')}</td><td>{cell('matches')}</td><td>{cell('synth')}</td>"
             f"<td>{cell('error')}</td></tr>")
     page = f"""<!doctype html><html><head><meta charset="utf-8"><title>inloc report</title>
