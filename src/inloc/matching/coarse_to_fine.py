@@ -117,14 +117,19 @@ def fine_windows(g: DenseGrids, coarse_idx: np.ndarray, n: int) -> np.ndarray:
 def _window_sims(q: DenseGrids, db: DenseGrids, Wq: np.ndarray, Wd: np.ndarray) -> torch.Tensor:
     """(M, Kq, Kd) similarities between the fine cells of paired windows; invalid = _NEG."""
     if q.binary:
-        D = hamming_distances(q.fine[np.maximum(Wq, 0)], db.fine[np.maximum(Wd, 0)])
-        S = torch.from_numpy(1.0 - D.astype(np.float32) / (q.fine.shape[1] * 8))
+        # Hamming similarity 1 - h/bits = (1 + <a, b>/bits) / 2 for +-1 vectors: unpacking the bits lets
+        # the same batched matmul as the float path do the work (numpy XOR + popcount was 2-5x slower)
+        bits = q.fine.shape[1] * 8
+        fq = torch.from_numpy(np.unpackbits(q.fine, axis=1).astype(np.float32) * 2 - 1)
+        fd = torch.from_numpy(np.unpackbits(db.fine, axis=1).astype(np.float32) * 2 - 1)
     else:
         fq = torch.from_numpy(q.fine)
         fd = torch.from_numpy(db.fine)
-        A = fq[torch.from_numpy(np.maximum(Wq, 0))]
-        B = fd[torch.from_numpy(np.maximum(Wd, 0))]
-        S = torch.bmm(A, B.transpose(1, 2))
+    A = fq[torch.from_numpy(np.maximum(Wq, 0))]
+    B = fd[torch.from_numpy(np.maximum(Wd, 0))]
+    S = torch.bmm(A, B.transpose(1, 2))
+    if q.binary:
+        S = 0.5 + S * (0.5 / bits)
     bad = torch.from_numpy((Wq < 0)[:, :, None] | (Wd < 0)[:, None, :])
     return S.masked_fill(bad, _NEG)
 
