@@ -310,7 +310,7 @@ def test_acceptance_rules():
     p = look_at([1, 1, 1], [3, 2, 1])
     near = perturb(p, dt=(0.1, 0, 0), rotvec_deg=(0, 2, 0))
     far = perturb(p, dt=(3, 0, 0))
-    cfg = AcceptanceConfig(min_agreeing=2, min_inliers=15)
+    cfg = AcceptanceConfig(min_agreeing=2, min_inliers=15, strong_inlier_ratio=float("inf"))
     d = decide([_ev(far, pv=1.0, name="a"), _ev(p, pv=1.5, name="b"), _ev(near, pv=1.2, name="c")], cfg)
     assert d.accepted and d.best_index == 1 and d.evidence["n_agreeing"] == 2
     assert d.evidence["agreeing"] == ["b", "c"] and d.evidence["runner_up_pv_score"] == 1.0
@@ -318,7 +318,7 @@ def test_acceptance_rules():
     lone = [_ev(p, pv=1.5), _ev(far, pv=1.0), _ev(perturb(p, dt=(0, 3, 0)), pv=0.9)]
     d = decide(lone, cfg)
     assert not d.accepted and d.best_index == 0 and "lone pose" in d.reason
-    cfg_strong = AcceptanceConfig(min_agreeing=2, strong_pv_score=1.4)
+    cfg_strong = AcceptanceConfig(min_agreeing=2, strong_pv_score=1.4, strong_inlier_ratio=float("inf"))
     assert decide(lone, cfg_strong).accepted
     # gates
     assert "inliers" in decide([_ev(p, n=5)], AcceptanceConfig(min_agreeing=1, min_pv_margin=1.0)).reason
@@ -342,7 +342,11 @@ def test_acceptance_defaults_reject_scattered_wrong_poses():
     cfg = get_config().acceptance
     agree = [_ev(p, pv=2.0), _ev(perturb(p, dt=(0.1, 0, 0)), pv=1.9), _ev(perturb(p, dt=(2, 0, 0)), pv=1.4)]
     assert decide(agree, cfg).accepted
-    scattered = [_ev(p, pv=2.0), _ev(perturb(p, dt=(2, 0, 0)), pv=1.9), _ev(perturb(p, dt=(0, 2, 0)), pv=1.4)]
+    scattered = [_ev(p, pv=2.0, ratio=0.1), _ev(perturb(p, dt=(2, 0, 0)), pv=1.5, ratio=0.1),
+                 _ev(perturb(p, dt=(0, 2, 0)), pv=1.4, ratio=0.1)]
     assert not decide(scattered, cfg).accepted
+    # ... unless its own inlier ratio is strong (acceptance.strong_inlier_ratio)
+    strong = [_ev(p, pv=2.0, ratio=0.5)] + scattered[1:]
+    assert decide(strong, cfg).accepted
     close_rival = [_ev(p, pv=2.0), _ev(perturb(p, dt=(0.1, 0, 0)), pv=1.9), _ev(perturb(p, dt=(2, 0, 0)), pv=1.95)]
     assert "disagreeing" in decide(close_rival, cfg).reason

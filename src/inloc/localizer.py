@@ -132,8 +132,8 @@ def _check_same_config(store: Store, config: Config) -> None:
     if store.config_path.is_file():
         old = store.read_config().to_dict()
         new = config.to_dict()
-        keys = ("retrieval", "dense", "image")
-        if any(old[k] != new[k] for k in keys):
+        feat = lambda d: (d["retrieval"]["method"], d["retrieval"]["densevlad"], d["dense"], d["image"])  # noqa: E731
+        if feat(old) != feat(new):  # query-time settings (top_k, thresholds) may change freely
             raise InLocError("an unfinished or finished build with different feature settings is here; "
                              "use another --out or delete it", store.root)
 
