@@ -12,7 +12,6 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from pathlib import Path
 
 from inloc.baselines.ablation import ROWS, run_ablation
 from inloc.config import get_config

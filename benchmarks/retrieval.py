@@ -143,7 +143,7 @@ def _run_recall(ds, variants: list[str], threads: int, restrict: bool = False) -
         r = retrieval_recall(short, ds, gt=gt)
         n_img = len(ds.database) + len(ds.queries)
         print(f"DenseVLAD {name:14s} recall@" + " ".join(f"{N}:{v:.3f}" for N, v in r["recall"].items())
-              + f" | random@" + " ".join(f"{N}:{v:.3f}" for N, v in r["random"].items())
+              + " | random@" + " ".join(f"{N}:{v:.3f}" for N, v in r["random"].items())
               + f" | {r['n_queries']} queries ({r['n_no_positive']} without positive) | "
                 f"{secs:.0f} s total, {secs / n_img:.3f} s/image incl. fit")
 

@@ -10,7 +10,7 @@ import skimage.data
 from inloc.config import get_config
 from inloc.errors import InLocError
 from inloc.features import binarize as bz
-from inloc.features.grids import DenseGrids, extract_grids, grids_from_cnn_maps, read_grids, write_grids
+from inloc.features.grids import extract_grids, grids_from_cnn_maps, read_grids, write_grids
 from inloc.matching import match_coarse_to_fine, rerank, verify
 from inloc.matching.coarse_to_fine import fine_windows
 

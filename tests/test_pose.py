@@ -11,7 +11,7 @@ import skimage.data
 from inloc.config import get_config
 from inloc.errors import InLocError
 from inloc.features.grids import extract_grids
-from inloc.geometry import Camera, Pose, look_at, pose_error
+from inloc.geometry import Camera, look_at, pose_error
 from inloc.matching import match_coarse_to_fine, verify
 from inloc.pose import estimate_pose, lift_points
 from inloc.pose.pnp import pose_from_poselib
