@@ -129,11 +129,7 @@ def run(ds: Dataset, db: list[DatabaseImage], queries: list[Query], cfg: Config,
         poses = [c["pose"] for c in cands]
         for src in ("scan", "nearby"):
             t = time.perf_counter()
-            if src == "scan":
-                pts = lambda i: _scan(ds, by_name[cands[i]["db"]], cache)  # noqa: E731
-            else:
-                pts = lambda i: nearby_points(ds, db, by_name[cands[i]["db"]], poses[i],  # noqa: E731
-                                              cfg.pv.nearby_radius_m, cfg.pv.max_scans, cache)
+            pts = _points_fn(src, ds, db, by_name, cands, poses, cfg, cache)
             res = verify_candidates(rgb, q.camera, poses, pts, cfg.pv)
             T[f"pv_{src}"] = time.perf_counter() - t
             for c, r in zip(cands, res):
@@ -152,6 +148,14 @@ def run(ds: Dataset, db: list[DatabaseImage], queries: list[Query], cfg: Config,
     print(f"wrote {out}")
 
 
+def _points_fn(src: str, ds, db, by_name, cands, poses, cfg, cache):
+    """Per-candidate point source for verify_candidates: the candidate's own scan, or nearby scans fused."""
+    if src == "scan":
+        return lambda i: _scan(ds, by_name[cands[i]["db"]], cache)
+    return lambda i: nearby_points(ds, db, by_name[cands[i]["db"]], poses[i], cfg.pv.nearby_radius_m,
+                                   cfg.pv.max_scans, cache)
+
+
 def rescore(ds: Dataset, db: list[DatabaseImage], queries: list[Query], cfg: Config, src_json: Path,
             out: Path) -> None:
     """DensePV again on the candidate poses stored by ``run`` (other PV settings, same DensePE)."""
@@ -165,11 +169,7 @@ def rescore(ds: Dataset, db: list[DatabaseImage], queries: list[Query], cfg: Con
         rgb = q.load_image()
         for src in ("scan", "nearby"):
             t = time.perf_counter()
-            if src == "scan":
-                pts = lambda i: _scan(ds, by_name[cands[i]["db"]], cache)  # noqa: E731
-            else:
-                pts = lambda i: nearby_points(ds, db, by_name[cands[i]["db"]], poses[i],  # noqa: E731
-                                              cfg.pv.nearby_radius_m, cfg.pv.max_scans, cache)
+            pts = _points_fn(src, ds, db, by_name, cands, poses, cfg, cache)
             for c, r in zip(cands, verify_candidates(rgb, q.camera, poses, pts, cfg.pv)):
                 c[f"pv_{src}"] = float(r.score)
             rec["timings"][f"pv_{src}"] = time.perf_counter() - t
