@@ -93,11 +93,7 @@ def recall_at(shortlists: dict, positives: dict, db_names: set, Ns) -> dict:
 
 def shortlist(loc, q) -> list[str]:
     """Retrieval only: the Localizer's top-k database names for one query."""
-    from inloc.localizer import describe_image
-
-    _, g = describe_image(q.load_image(), loc.config, loc.describer, loc.cnn, raw=False)
-    idx, _ = loc.index.search(g, min(loc.config.retrieval.top_k, len(loc.db)))
-    return [loc.names[i] for i in np.asarray(idx).ravel() if i >= 0]
+    return [name for _, name, _ in loc.shortlist(q)]
 
 
 def measure(loc, queries, recall_queries=()) -> dict:

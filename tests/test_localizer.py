@@ -135,3 +135,23 @@ def test_cli_localize_evaluate_report(tiny_building, tiny_db, tmp_path):
 def test_cli_build_bad_source(tmp_path):
     r = _cli("build", str(tmp_path), "--out", str(tmp_path / "db"))
     assert r.returncode == 2 and "not a dataset" in r.stderr
+
+
+def test_store_fine_xyz_and_shortlist_match_the_slow_paths(tiny_building, tiny_db, tiny_results):
+    from inloc.pose import lift_points
+
+    loc = Localizer(tiny_db)
+    for i in (0, len(loc.db) - 1):                                 # stored points = XYZ map at the fine cells
+        g = loc.store.read_grids(i, loc.shard_size)
+        X, ok = lift_points(g.fine_xy, loc.db[i].load_xyz())
+        Xs = loc.store.read_fine_xyz(i, loc.shard_size)
+        assert np.array_equal(np.isfinite(Xs).all(1), ok) and np.allclose(Xs[ok], X[ok])
+    ds = read_inloc_layout(tiny_building)
+    q = ds.queries[0]
+    r = tiny_results[0]
+    assert [(n, pytest.approx(s, abs=1e-5)) for _, n, s in loc.shortlist(q)] == r.shortlist
+    # without the stored points (an older store) PnP reads the XYZ maps: the same poses
+    loc._fine_points = lambda i, m: None
+    slow = loc.localize(Query(q.name, q.image_path, q.camera))
+    assert slow.status == r.status and slow.db_name == r.db_name
+    assert [c.n_inliers for c in slow.candidates] == [c.n_inliers for c in r.candidates]

@@ -13,7 +13,7 @@ from inloc.errors import InLocError
 from inloc.features.grids import extract_grids
 from inloc.geometry import Camera, look_at, pose_error
 from inloc.matching import match_coarse_to_fine, verify
-from inloc.pose import estimate_pose, lift_points
+from inloc.pose import estimate_pose, estimate_pose_points, lift_points
 from inloc.pose.pnp import pose_from_poselib
 
 CAM = Camera(500.0, 500.0, 319.5, 239.5, 640, 480)
@@ -200,3 +200,23 @@ def test_tiny_building_pose_and_confuser_floor(tiny):
         hc = verify(match_coarse_to_fine(gq, gc, cfg.matching), gq.image_size, gc.image_size, len(gc.fine),
                     cfg.homography)
         assert hc.n_inliers < h.n_inliers, (c.name, hc.n_inliers, h.n_inliers)
+
+
+def test_pose_from_explicit_points_equals_xyz_map_lookup():
+    rng = np.random.default_rng(3)
+    gt, X, uv = _random_scene(rng, 200)
+    uv = uv + rng.normal(0, 0.5, uv.shape)
+    X = X.copy()
+    X[::7] = np.nan                                                 # points without 3D are dropped
+    xyz = X.reshape(20, 10, 3).astype(np.float32)
+    db_xy = np.stack(np.unravel_index(np.arange(len(X)), (20, 10))[::-1], 1).astype(float)
+    cfg = get_config().pnp
+    a = estimate_pose(uv, db_xy, xyz, CAM, cfg)
+    b = estimate_pose_points(uv, X.astype(np.float32), CAM, cfg)
+    assert a.ok and b.ok
+    assert np.array_equal(a.lifted, b.lifted) and a.lifted.sum() == len(X) - len(X[::7])
+    assert a.n_inliers == b.n_inliers
+    assert np.allclose(a.pose.matrix(), b.pose.matrix(), atol=1e-6)
+    assert pose_error(gt, b.pose)[0] < 0.02
+    with pytest.raises(InLocError):
+        estimate_pose_points(uv, X[:-1], CAM, cfg)

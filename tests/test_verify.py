@@ -12,6 +12,8 @@ from inloc.features.dense_sift import dense_sift
 from inloc.geometry import Camera, Pose, look_at
 from inloc.verify import (CandidateEvidence, decide, pv_score, render_points, render_scale, select_best,
                           verify_candidates)
+from inloc.datasets.model import ArrayPoints, DatabaseImage, Scan
+from inloc.verify.points import CandidatePoints, ScanCache, fuse
 from inloc.verify.render import fill_holes
 
 # ------------------------------------------------------------------------ analytic textured room
@@ -147,6 +149,9 @@ def test_gt_pose_scores_higher_than_perturbed(room):
     # pv_score on one rendering agrees with verify_candidates (same code path)
     one = pv_score(img, render_points(xyz, rgb, pose, cam), cfg)
     assert one.score == pytest.approx(res[0].score, rel=1e-6)
+    # scoring candidates on 2 threads gives exactly the same results
+    par = verify_candidates(img, cam, cands, [(xyz, rgb)] * len(cands), cfg, threads=2)
+    assert [r.score for r in par] == scores and [r.reason for r in par] == [r.reason for r in res]
     # the shared-query-grid approximation keeps the ranking
     shared = verify_candidates(img, cam, cands[:4], [(xyz, rgb)] * 4, PVConfig(shared_query_grid=True))
     assert select_best(shared) == 0
@@ -350,3 +355,38 @@ def test_acceptance_defaults_reject_scattered_wrong_poses():
     assert decide(strong, cfg).accepted
     close_rival = [_ev(p, pv=2.0), _ev(perturb(p, dt=(0.1, 0, 0)), pv=1.9), _ev(perturb(p, dt=(2, 0, 0)), pv=1.95)]
     assert "disagreeing" in decide(close_rival, cfg).reason
+
+
+# ----------------------------------------------------------------------------- point sources
+def _scan(name: str, floor: str, n: int, offset: float) -> Scan:
+    xyz = np.arange(3 * n, dtype=np.float32).reshape(n, 3) + offset
+    return Scan(name, floor, ArrayPoints(xyz, np.full((n, 3), int(offset) % 256, np.uint8)))
+
+
+def test_fuse_keeps_proportional_prefixes_of_shuffled_scans():
+    scans = {"a": _scan("a", "F1", 3000, 0), "b": _scan("b", "F1", 1000, 1e5)}
+    cache = ScanCache(scans, capacity=1)
+    a, b = cache.get("a"), cache.get("b")
+    assert len(cache._cache) == 1                                 # LRU bound
+    assert sorted(map(tuple, a[0])) == sorted(map(tuple, scans["a"].load()[0]))  # a permutation
+    assert not np.array_equal(a[0], scans["a"].load()[0])
+    assert np.array_equal(ScanCache(scans, 4).get("a")[0], a[0])  # deterministic
+    xyz, rgb = fuse([a, b], 2000)
+    assert len(xyz) == 2000 and (xyz[:, 0] < 1e5).sum() == 1500  # 3:1 as the scans
+    assert np.array_equal(xyz[:1500], a[0][:1500]) and len(rgb) == 2000
+    assert len(fuse([a, b], 10**6)[0]) == 4000 and len(fuse([], 10)[0]) == 0
+
+
+def test_candidate_points_nearby_scans_of_the_same_floor():
+    cam = Camera.from_fov(32, 24, 60)
+    mk = lambda n, scan, floor, x: DatabaseImage(n, None, cam, look_at([x, 0, 0], [x, 5, 0]), floor, scan, None)  # noqa: E731
+    db = [mk("a0", "a", "F1", 0.0), mk("b0", "b", "F1", 1.0), mk("c0", "c", "F1", 4.0), mk("d0", "d", "F2", 0.5)]
+    scans = {s: _scan(s, f, 100, 1000 * k) for k, (s, f) in enumerate([("a", "F1"), ("b", "F1"), ("c", "F1"),
+                                                                       ("d", "F2")])}
+    cfg = PVConfig(point_source="nearby", nearby_radius_m=1.5, max_points=10**6)
+    pts = CandidatePoints(scans, db, cfg)
+    xyz, _ = pts(db[0], db[0].pose)                               # a + b (c is 4 m away, d another floor)
+    assert len(xyz) == 200 and set(np.unique(xyz[:, 0] // 1000)) == {0, 1}
+    assert len(CandidatePoints(scans, db, PVConfig(point_source="scan"))(db[0], db[0].pose)[0]) == 100
+    with pytest.raises(InLocError, match="point_source"):
+        CandidatePoints(scans, db, PVConfig(point_source="bogus"))(db[0], db[0].pose)

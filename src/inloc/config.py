@@ -283,7 +283,7 @@ class Config:
     acceptance: AcceptanceConfig = field(default_factory=AcceptanceConfig)
     evaluation: EvalConfig = field(default_factory=EvalConfig)
     baselines: BaselineConfig = field(default_factory=BaselineConfig)  # issue 8
-    num_threads: int = 2
+    num_threads: int = 2  # threads for the per-candidate stages (PnP, DensePV); results do not depend on it
 
     # ---------------------------------------------------------------------------------- I/O
     def to_dict(self) -> dict[str, Any]:

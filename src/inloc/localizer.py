@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import time
 import traceback
-from collections import OrderedDict
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Iterable, Sequence
@@ -28,11 +27,13 @@ from .features.grids import extract_grids, grids_from_cnn_maps
 from .geometry import Camera, Pose
 from .matching.coarse_to_fine import Matches, coarse_matches, match_coarse_to_fine
 from .matching.homography import rerank, verify
-from .pose.pnp import estimate_pose
+from .pose.pnp import estimate_pose, estimate_pose_points, lift_points
 from .retrieval import load_global_describer, make_global_describer
 from .retrieval.index import GlobalIndex
 from .store import Store
+from .threads import thread_map
 from .verify.acceptance import CandidateEvidence, decide
+from .verify.points import CandidatePoints
 from .verify.pv import verify_candidates
 
 STATUSES = ("localized", "rejected", "failed")
@@ -246,13 +247,16 @@ def _vocabulary_describer(config: Config, store: Store, db: Sequence[DatabaseIma
 
 
 def compute_shard(images: Sequence[DatabaseImage], config: Config, describer, cnn=None) -> list[tuple]:
-    """Feature records (name, dense grids, raw global descriptor) of a run of database images."""
+    """Feature records (name, dense grids, raw global descriptor, world points at the fine cell centres)
+    of a run of database images (``Store.write_shard``)."""
     if cnn is None and (config.retrieval.method == "netvlad" or config.dense.kind == "vgg16"):
         cnn = load_cnn(config)
     out = []
     for d in images:
         g, glob = describe_image(d.load_image(), config, describer, cnn, raw=True)
-        out.append((d.name, g, glob))
+        X, ok = lift_points(g.fine_xy, d.load_xyz(), "nearest")
+        X[~ok] = np.nan
+        out.append((d.name, g, glob, X.astype(np.float32)))
     return out
 
 
@@ -292,49 +296,41 @@ class Localizer:
         self.describer = load_global_describer(cfg, self.store.describer_path) \
             if cfg.retrieval.method == "densevlad" else make_global_describer(cfg)
         self.index = GlobalIndex.load(self.store.index_path)
-        self._scan_centres = self._compute_scan_centres()
-        self._points_cache: OrderedDict[str, tuple[np.ndarray, np.ndarray]] = OrderedDict()
-
-    # ------------------------------------------------------------------------------ helpers
-    def _compute_scan_centres(self) -> dict[str, tuple[str, np.ndarray]]:
-        acc: dict[str, list[np.ndarray]] = {}
-        floor: dict[str, str] = {}
-        for d in self.db:
-            if d.scan is not None:
-                acc.setdefault(d.scan, []).append(d.pose.center)
-                floor[d.scan] = d.floor
-        return {s: (floor[s], np.mean(c, axis=0)) for s, c in acc.items()}
-
-    def _scan_points(self, scan: str) -> tuple[np.ndarray, np.ndarray]:
-        if scan in self._points_cache:
-            self._points_cache.move_to_end(scan)
-            return self._points_cache[scan]
-        if scan not in self.dataset.scans:
-            raise InLocError(f"scan {scan!r} has no point cloud in the dataset (DensePV needs it)")
-        pts = self.dataset.scans[scan].load()
-        self._points_cache[scan] = pts
-        while len(self._points_cache) > self.config.pv.cache_scans:
-            self._points_cache.popitem(last=False)
-        return pts
+        self._points = CandidatePoints(dataset.scans, self.db, cfg.pv)
 
     def points_for(self, db_image: DatabaseImage, pose: Pose | None) -> tuple[np.ndarray, np.ndarray]:
         """The coloured points DensePV renders for a candidate (config ``pv.point_source``)."""
-        cfg = self.config.pv
-        scans = [db_image.scan] if db_image.scan else []
-        if cfg.point_source == "nearby" and pose is not None:
-            c = pose.center
-            near = sorted((float(np.linalg.norm(cen - c)), s) for s, (fl, cen) in self._scan_centres.items()
-                          if fl == db_image.floor and s != db_image.scan)
-            scans += [s for dist, s in near if dist <= cfg.nearby_radius_m][: max(0, cfg.max_scans - len(scans))]
-        if not scans:
-            return np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8)
-        parts = [self._scan_points(s) for s in scans]
-        xyz = np.concatenate([p[0] for p in parts])
-        rgb = np.concatenate([p[1] for p in parts])
-        if len(xyz) > cfg.max_points:  # deterministic subsample bounds the rendering cost
-            keep = np.random.default_rng(0).choice(len(xyz), cfg.max_points, replace=False)
-            xyz, rgb = xyz[keep], rgb[keep]
-        return xyz, rgb
+        return self._points(db_image, pose)
+
+    def search(self, global_descriptor: np.ndarray, floor: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """Top-k database indices and retrieval scores for a query's global descriptor (``floor``, or the
+        config's ``retrieval.restrict_to_floor``, restricts the search to that floor)."""
+        floor = floor or self.config.retrieval.restrict_to_floor
+        allowed = None if floor is None else (self.floors == floor)
+        idx, scores = self.index.search(global_descriptor, min(self.config.retrieval.top_k, len(self.db)),
+                                        allowed=allowed)
+        idx, scores = np.asarray(idx).ravel(), np.asarray(scores).ravel()
+        keep = idx >= 0
+        return idx[keep], scores[keep]
+
+    def shortlist(self, query: Query | np.ndarray, floor: str | None = None) -> list[tuple[int, str, float]]:
+        """Retrieval only: the top-k (database index, name, score) for a query (or its RGB image), the
+        shortlist ``localize`` starts from. Baselines use it to share the retrieval stage."""
+        rgb = query.load_image() if isinstance(query, Query) else np.asarray(query)
+        if self.cnn is not None and self.config.retrieval.method == "netvlad":
+            glob = np.asarray(self.cnn.forward_all(rgb)["global"], np.float32)
+        else:
+            glob = self.describer.describe(rgb)
+        idx, scores = self.search(glob, floor)
+        return [(int(i), self.names[i], float(s)) for i, s in zip(idx, scores)]
+
+    def _fine_points(self, i: int, m: Matches) -> np.ndarray | None:
+        """The matches' 3D points from the store's fine-cell XYZ when that equals the XYZ-map lookup
+        (unrefined matches sit on fine cell centres; nearest lookup), else None."""
+        if m.db_idx is None or self.config.matching.refine != "none" or self.config.pnp.xyz_interpolation != "nearest":
+            return None
+        X = self.store.read_fine_xyz(i, self.shard_size)
+        return None if X is None or len(X) <= (int(m.db_idx.max()) if len(m.db_idx) else -1) else X[m.db_idx]
 
     # ------------------------------------------------------------------------------ localize
     def localize(self, query: Query, floor: str | None = None) -> LocalizationResult:
@@ -365,12 +361,7 @@ class Localizer:
         T["features"] = time.perf_counter() - t
 
         t = time.perf_counter()
-        floor = floor or cfg.retrieval.restrict_to_floor
-        allowed = None if floor is None else (self.floors == floor)
-        idx, scores = self.index.search(qglob, min(cfg.retrieval.top_k, len(self.db)), allowed=allowed)
-        idx, scores = np.asarray(idx).ravel(), np.asarray(scores).ravel()
-        keep = idx >= 0
-        idx, scores = idx[keep], scores[keep]
+        idx, scores = self.search(qglob, floor)
         T["retrieval"] = time.perf_counter() - t
         shortlist = [(self.names[i], float(s)) for i, s in zip(idx, scores)]
         if len(idx) == 0:
@@ -404,26 +395,26 @@ class Localizer:
 
         # one P3P-LO-RANSAC per re-ranked candidate
         t = time.perf_counter()
-        cands: list[CandidateResult] = []
-        estimates = []
-        for k in order:
-            d = self.db[int(idx[k])]
-            m = matches[int(k)]
-            est = estimate_pose(m.q_xy, m.db_xy, d.load_xyz(), cam, cfg.pnp)
-            estimates.append(est)
-            cands.append(CandidateResult(
-                d.name, int(k), float(scores[k]), int(len(m.q_xy)), int(n_h[k]),
-                float(cfg.homography.retrieval_weight * scores[k] + n_h[k]), est.pose, int(est.n_inliers),
-                float(est.inlier_ratio), est.reason))
+        def pose_of(k: int):
+            m, i = matches[int(k)], int(idx[k])
+            X = self._fine_points(i, m)
+            if X is not None:
+                return estimate_pose_points(m.q_xy, X, cam, cfg.pnp)
+            return estimate_pose(m.q_xy, m.db_xy, self.db[i].load_xyz(), cam, cfg.pnp)
+
+        estimates = thread_map(pose_of, list(order), cfg.num_threads)
+        cands = [CandidateResult(self.db[int(idx[k])].name, int(k), float(scores[k]), int(len(matches[int(k)].q_xy)),
+                                 int(n_h[k]), float(cfg.homography.retrieval_weight * scores[k] + n_h[k]), est.pose,
+                                 int(est.n_inliers), float(est.inlier_ratio), est.reason)
+                 for k, est in zip(order, estimates)]
         T["pnp"] = time.perf_counter() - t
 
         # DensePV
         t = time.perf_counter()
         if cfg.pv.enabled:
             poses = [c.pose for c in cands]
-            pts = [self.points_for(self.db[int(idx[k])], c.pose) if c.pose is not None else None
-                   for k, c in zip(order, cands)]
-            pvs = verify_candidates(rgb, cam, poses, pts, cfg.pv)
+            pvs = verify_candidates(rgb, cam, poses, lambda j: self.points_for(self.db[int(idx[order[j]])], poses[j]),
+                                    cfg.pv, cfg.num_threads)
             for c, pv in zip(cands, pvs):
                 c.pv_score = float(pv.score)
         T["pv"] = time.perf_counter() - t

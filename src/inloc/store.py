@@ -76,16 +76,20 @@ class Store:
         return list(self.read_json(self.names_path))
 
     # feature shards ------------------------------------------------------------------------------
-    def write_shard(self, i: int, records: list[tuple[str, DenseGrids | None, np.ndarray]]) -> None:
-        """records: (image name, dense grids, raw global descriptor) per image of the shard."""
+    def write_shard(self, i: int, records: list[tuple]) -> None:
+        """records: (image name, dense grids, raw global descriptor[, fine-cell world points]) per image of
+        the shard. The optional (Nf, 3) float32 points (NaN = no 3D) are the database XYZ at the fine cell
+        centres: PnP reads them instead of decoding the whole XYZ map (or re-registering an RGB-D depth)."""
         path = self.shard_path(i)
         with atomic_path(path) as tmp, h5py.File(tmp, "w") as f:
-            for j, (name, grids, raw) in enumerate(records):
+            for j, (name, grids, raw, *rest) in enumerate(records):
                 g = f.create_group(f"{j:06d}")
                 g.attrs["name"] = name
                 g.create_dataset("global_raw", data=np.asarray(raw, np.float32))
                 if grids is not None:
                     write_grids(g.create_group("grids"), grids)
+                if rest and rest[0] is not None:
+                    g.create_dataset("fine_xyz", data=np.asarray(rest[0], np.float32))
 
     @contextmanager
     def _open(self, path: Path) -> Iterator[h5py.File]:
@@ -117,6 +121,11 @@ class Store:
         """Dense grids of the database image at ``index`` (index order = names.json)."""
         f = self._shard_handle(index // shard_size)
         return read_grids(f[f"{index % shard_size:06d}"]["grids"], coarse_only)
+
+    def read_fine_xyz(self, index: int, shard_size: int) -> np.ndarray | None:
+        """World points at the fine cell centres of image ``index``, or None (a store built without them)."""
+        g = self._shard_handle(index // shard_size)[f"{index % shard_size:06d}"]
+        return g["fine_xyz"][()] if "fine_xyz" in g else None
 
     def close(self) -> None:
         for f in self.__dict__.pop("_handles", {}).values():

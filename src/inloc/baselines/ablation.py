@@ -67,14 +67,8 @@ class AblationResult:
 
 def _shortlist(loc, rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """The Localizer's own retrieval shortlist (top_k database indices, scores) for one query image."""
-    from ..localizer import describe_image
-
-    cfg = loc.config
-    _, qglob = describe_image(rgb, cfg, loc.describer, loc.cnn, raw=False)
-    idx, sc = loc.index.search(qglob, min(cfg.retrieval.top_k, len(loc.db)))
-    idx, sc = np.asarray(idx).ravel(), np.asarray(sc).ravel()
-    keep = idx >= 0
-    return idx[keep], sc[keep]
+    short = loc.shortlist(rgb)
+    return np.array([i for i, _, _ in short], np.int64), np.array([s for _, _, s in short], np.float32)
 
 
 def _bow_for(path: Path, cfg: Config, db, db_feats) -> BoWRetriever:

@@ -23,7 +23,8 @@ from ..datasets.model import DatabaseImage
 from ..errors import InLocError
 from ..geometry import Camera, Pose
 from ..pose.pnp import PoseEstimate, lift_points
-from .sparse_pe import SparseFeatures, estimate_pose_points
+from ..pose.pnp import estimate_pose_points
+from .sparse_pe import SparseFeatures
 
 
 @dataclass

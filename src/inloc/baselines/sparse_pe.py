@@ -15,7 +15,6 @@ a database XYZ image at query time.
 """
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import time
@@ -27,12 +26,12 @@ import cv2
 import h5py
 import numpy as np
 
-from ..config import BaselineConfig, Config, PnPConfig
+from ..config import BaselineConfig, Config
 from ..datasets.imageio import atomic_path
 from ..datasets.model import DatabaseImage
 from ..errors import InLocError
 from ..geometry import Camera, Pose
-from ..pose.pnp import PoseEstimate, estimate_pose, lift_points
+from ..pose.pnp import PoseEstimate, estimate_pose, estimate_pose_points, lift_points
 
 CACHE_VERSION = 1
 
@@ -162,16 +161,6 @@ def extract_database_features(database: Sequence[DatabaseImage], cfg: Config,
         if cache is not None:
             save_features(cache, have, sig)
     return {d.name: have[d.name] for d in database}
-
-
-def estimate_pose_points(q_xy: np.ndarray, X: np.ndarray, query_camera: Camera, cfg: PnPConfig
-                         ) -> PoseEstimate:
-    """``estimate_pose`` on explicit 2D-3D correspondences (NaN points are dropped by it): the points are
-    handed over as a 1-row XYZ image read at exact integer pixels with nearest lookup."""
-    X = np.asarray(X, np.float64).reshape(-1, 3)
-    db_xy = np.stack([np.arange(len(X), dtype=np.float64), np.zeros(len(X))], axis=1)
-    pnp = dataclasses.replace(cfg, xyz_interpolation="nearest")
-    return estimate_pose(q_xy, db_xy, X.reshape(1, -1, 3) if len(X) else np.zeros((1, 1, 3)), query_camera, pnp)
 
 
 # ------------------------------------------------------------------------------------ matching

@@ -77,23 +77,37 @@ def pose_from_poselib(p) -> Pose:
 def estimate_pose(q_xy: np.ndarray, db_xy: np.ndarray, db_xyz: np.ndarray, query_camera: Camera,
                   cfg: PnPConfig) -> PoseEstimate:
     """P3P LO-RANSAC pose of the query from matches to one database image with world XYZ ``db_xyz``."""
-    t0 = time.perf_counter()
-    q_xy = np.asarray(q_xy, np.float64).reshape(-1, 2)
     db_xy = np.asarray(db_xy, np.float64).reshape(-1, 2)
     db_xyz = np.asarray(db_xyz)
-    if len(q_xy) != len(db_xy):
-        raise InLocError(f"estimate_pose: {len(q_xy)} query points but {len(db_xy)} database points")
+    if len(np.asarray(q_xy).reshape(-1, 2)) != len(db_xy):
+        raise InLocError(f"estimate_pose: {len(np.asarray(q_xy).reshape(-1, 2))} query points but "
+                         f"{len(db_xy)} database points")
     if db_xyz.ndim != 3 or db_xyz.shape[2] != 3:
         raise InLocError(f"estimate_pose: database XYZ must be HxWx3, got shape {db_xyz.shape}")
+    X, lifted = lift_points(db_xy, db_xyz, cfg.xyz_interpolation)
+    X[~lifted] = np.nan
+    return estimate_pose_points(q_xy, X, query_camera, cfg)
+
+
+def estimate_pose_points(q_xy: np.ndarray, X: np.ndarray, query_camera: Camera, cfg: PnPConfig) -> PoseEstimate:
+    """P3P LO-RANSAC pose from explicit 2D-3D correspondences; points with a NaN coordinate are dropped
+    (``lifted`` marks the kept ones)."""
+    t0 = time.perf_counter()
+    q_xy = np.asarray(q_xy, np.float64).reshape(-1, 2)
+    X = np.asarray(X, np.float64).reshape(-1, 3)
+    if len(q_xy) != len(X):
+        raise InLocError(f"estimate_pose: {len(q_xy)} query points but {len(X)} 3D points")
     M = len(q_xy)
 
-    def fail(reason: str, qx=np.zeros((0, 2)), X=np.zeros((0, 3)), lifted=None) -> PoseEstimate:
-        return PoseEstimate(None, M, 0, 0.0, np.zeros(len(qx), bool), qx, X, reason,
+    def fail(reason: str, qx=None, Xs=None, lifted=None) -> PoseEstimate:
+        qx = np.zeros((0, 2)) if qx is None else qx
+        Xs = np.zeros((0, 3)) if Xs is None else Xs
+        return PoseEstimate(None, M, 0, 0.0, np.zeros(len(qx), bool), qx, Xs, reason,
                             time.perf_counter() - t0, lifted)
 
     if M < cfg.min_matches:
         return fail(f"too few matches ({M} < {cfg.min_matches})")
-    X, lifted = lift_points(db_xy, db_xyz, cfg.xyz_interpolation)
+    lifted = np.all(np.isfinite(X), 1)
     qx, X = q_xy[lifted], X[lifted]
     if len(qx) < cfg.min_matches:
         return fail(f"too few matches with 3D ({len(qx)} < {cfg.min_matches})", qx, X, lifted)

@@ -23,9 +23,10 @@ from ..config import PVConfig
 from ..errors import InLocError
 from ..features.dense_sift import DenseDescriptors, dense_sift, to_gray
 from ..geometry import Camera, Pose
+from ..threads import thread_map
+from .points import Points
 from .render import Rendering, fill_holes, render_camera, render_points
 
-Points = tuple[np.ndarray, np.ndarray]  # (N,3) float32 world xyz, (N,3) uint8 rgb
 
 
 @dataclass(frozen=True)
@@ -121,13 +122,14 @@ def pv_score(query_rgb: np.ndarray, rendering: Rendering, cfg: PVConfig) -> PVRe
 
 
 def verify_candidates(query_rgb: np.ndarray, query_camera: Camera, poses: Sequence[Pose | None],
-                      points: Sequence[Points] | Callable[[int], Points], cfg: PVConfig) -> list[PVResult]:
+                      points: Sequence[Points] | Callable[[int], Points], cfg: PVConfig,
+                      threads: int = 1) -> list[PVResult]:
     """DensePV scores of candidate poses (one result per pose, ``None`` pose -> score 0, reason "no pose").
 
     ``points[i]`` (or ``points(i)``, called only for candidates with a pose, so scans load lazily) gives
     the coloured world points to render for candidate i. The query is resized and converted to gray once;
     with ``cfg.shared_query_grid`` its DenseRootSIFT grid is also computed once (normalised over the
-    whole image) instead of per candidate mask.
+    whole image) instead of per candidate mask. ``threads`` > 1 scores candidates in parallel (same scores).
     """
     q = np.asarray(query_rgb)
     if q.ndim != 3 or q.shape[2] != 3:
@@ -141,14 +143,14 @@ def verify_candidates(query_rgb: np.ndarray, query_camera: Camera, poses: Sequen
     gray = to_gray(_resize_to(q, cam.width, cam.height))
     shared = (pv_descriptors(normalize_masked(gray, np.ones(gray.shape, bool)), cfg)
               if cfg.shared_query_grid else None)
-    out: list[PVResult] = []
-    for i, pose in enumerate(poses):  # loop over <= 10 candidates, each fully vectorised
-        if pose is None:
-            out.append(failed("no pose"))
-            continue
-        xyz, rgb = points(i) if callable(points) else points[i]
-        out.append(_score_gray(gray, render_points(xyz, rgb, pose, cam, cfg.splat), cfg, shared))
-    return out
+    todo = [i for i, pose in enumerate(poses) if pose is not None]
+
+    def score(i: int) -> PVResult:
+        xyz, rgb = points(i) if callable(points) else points[i]  # a callable must be thread-safe
+        return _score_gray(gray, render_points(xyz, rgb, poses[i], cam, cfg.splat), cfg, shared)
+
+    scored = dict(zip(todo, thread_map(score, todo, threads)))
+    return [scored[i] if i in scored else failed("no pose") for i in range(len(poses))]
 
 
 def select_best(results: Sequence[PVResult]) -> int | None:

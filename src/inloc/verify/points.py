@@ -1,0 +1,103 @@
+"""Which coloured points DensePV renders for a candidate pose (config ``pv.point_source``).
+
+"scan" (paper): the point cloud of the scan the candidate database image was cut from. "nearby": that scan
+fused with the other scans of the same floor whose views centre within ``pv.nearby_radius_m`` of the
+candidate pose (closest first, at most ``pv.max_scans``) - for RGB-D frames, where one frame sees little of
+the query. Above ``pv.max_points`` the fused cloud is subsampled, each scan contributing in proportion to
+its size.
+
+Each scan is shuffled once when it is loaded (fixed seed), so a subsample is a prefix of every part: no
+per-candidate random choice over tens of millions of points (that alone cost more than the rendering).
+"""
+from __future__ import annotations
+
+import threading
+from collections import OrderedDict
+from collections.abc import Mapping, Sequence
+
+import numpy as np
+
+from ..config import PVConfig
+from ..datasets.model import DatabaseImage, Scan
+from ..errors import InLocError
+from ..geometry import Pose
+
+Points = tuple[np.ndarray, np.ndarray]  # (N,3) float32 world xyz, (N,3) uint8 rgb
+EMPTY: Points = (np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8))
+
+
+def scan_centres(db: Sequence[DatabaseImage]) -> dict[str, tuple[str, np.ndarray]]:
+    """scan -> (floor, mean camera centre of its database views)."""
+    acc: dict[str, list[np.ndarray]] = {}
+    floor: dict[str, str] = {}
+    for d in db:
+        if d.scan is not None:
+            acc.setdefault(d.scan, []).append(d.pose.center)
+            floor[d.scan] = d.floor
+    return {s: (floor[s], np.mean(c, axis=0)) for s, c in acc.items()}
+
+
+def select_scans(db_image: DatabaseImage, pose: Pose | None, centres: Mapping[str, tuple[str, np.ndarray]],
+                 cfg: PVConfig) -> list[str]:
+    """The scans whose points are rendered for a candidate (its own first)."""
+    scans = [db_image.scan] if db_image.scan else []
+    if cfg.point_source == "nearby" and pose is not None:
+        c = pose.center
+        near = sorted((float(np.linalg.norm(cen - c)), s) for s, (fl, cen) in centres.items()
+                      if fl == db_image.floor and s != db_image.scan)
+        scans += [s for dist, s in near if dist <= cfg.nearby_radius_m][: max(0, cfg.max_scans - len(scans))]
+    elif cfg.point_source not in ("scan", "nearby"):
+        raise InLocError(f"pv.point_source must be 'scan' or 'nearby', got {cfg.point_source!r}")
+    return scans
+
+
+def fuse(parts: Sequence[Points], max_points: int) -> Points:
+    """Concatenate shuffled point sets, keeping at most ``max_points`` (a proportional prefix of each)."""
+    if not parts:
+        return EMPTY
+    sizes = np.array([len(p[0]) for p in parts])
+    total = int(sizes.sum())
+    take = sizes if total <= max_points else np.floor(sizes * (max_points / total)).astype(int)
+    xyz = np.concatenate([p[0][:k] for p, k in zip(parts, take)])
+    rgb = np.concatenate([p[1][:k] for p, k in zip(parts, take)])
+    return xyz, rgb
+
+
+class ScanCache:
+    """Thread-safe LRU of loaded scan point clouds, each shuffled once (see the module docstring)."""
+
+    def __init__(self, scans: Mapping[str, Scan], capacity: int, seed: int = 0) -> None:
+        self.scans, self.capacity, self.seed = scans, max(1, capacity), seed
+        self._cache: OrderedDict[str, Points] = OrderedDict()
+        self._lock = threading.Lock()
+
+    def get(self, name: str) -> Points:
+        with self._lock:  # DensePV asks from several threads; one load per scan
+            return self._get(name)
+
+    def _get(self, name: str) -> Points:
+        if name in self._cache:
+            self._cache.move_to_end(name)
+            return self._cache[name]
+        if name not in self.scans:
+            raise InLocError(f"scan {name!r} has no point cloud in the dataset (DensePV needs it)")
+        xyz, rgb = self.scans[name].load()
+        perm = np.random.default_rng(self.seed).permutation(len(xyz))
+        pts = (np.ascontiguousarray(xyz[perm], np.float32), np.ascontiguousarray(rgb[perm], np.uint8))
+        self._cache[name] = pts
+        while len(self._cache) > self.capacity:
+            self._cache.popitem(last=False)
+        return pts
+
+
+class CandidatePoints:
+    """``points(db_image, pose)``: the coloured points DensePV renders for a candidate."""
+
+    def __init__(self, scans: Mapping[str, Scan], db: Sequence[DatabaseImage], cfg: PVConfig) -> None:
+        self.cfg = cfg
+        self.centres = scan_centres(db)
+        self.cache = ScanCache(scans, cfg.cache_scans)
+
+    def __call__(self, db_image: DatabaseImage, pose: Pose | None) -> Points:
+        names = select_scans(db_image, pose, self.centres, self.cfg)
+        return fuse([self.cache.get(s) for s in names], self.cfg.max_points)
