@@ -57,6 +57,7 @@ def growing_subset(ds, n: int):
 def reuse_mapper(full_store, full_index: dict[str, int], shard_size: int, binarize_to=None):
     """A ``map_shards`` that reads each image's records from an already built store."""
     from inloc.features.binarize import binarize
+    from inloc.features.grids import for_storage
 
     def mapper(tasks, config, describer):
         for i, imgs in tasks:
@@ -67,7 +68,8 @@ def reuse_mapper(full_store, full_index: dict[str, int], shard_size: int, binari
                 if binarize_to is not None:
                     g.coarse = binarize(g.coarse, binarize_to)
                     g.fine = binarize(g.fine, binarize_to)
-                recs.append((d.name, g, full_globals[k]))
+                g = for_storage(g, config.dense.storage_dtype)
+                recs.append((d.name, g, full_globals[k], full_store.read_fine_xyz(k, shard_size)))
             yield i, recs
 
     raws = []
@@ -166,6 +168,7 @@ def sweep_reuse(a) -> list[dict]:
         med, shortlists = measure(loc, queries, rqueries)
         rr = recall_at(shortlists, positives, {d.name for d in sub.database}, (1, 5, 10, 20, 50, 100))
         row = {"n_db": len(sub.database), "floors": sorted({d.floor for d in sub.database}),
+               "dtype": cfg.dense.storage_dtype,
                "disk_float_mib": dir_bytes(out / "features") / 2**20,
                "disk_binary_mib": dir_bytes(bdir / "features") / 2**20,
                "disk_total_float_mib": dir_bytes(out) / 2**20,
@@ -235,7 +238,7 @@ def plot(rows: list[dict], path: str) -> None:
     ax[0].set_ylim(0, max(q.max() * 1.5, 1e-3))
     ax[0].legend()
     ax[0].set_title("query cost vs database size")
-    ax[1].plot(n, [r["disk_float_mib"] for r in rows], "o-", label="dense features float32")
+    ax[1].plot(n, [r["disk_float_mib"] for r in rows], "o-", label=f"dense features {rows[0].get('dtype', 'float')}")
     ax[1].plot(n, [r["disk_binary_mib"] for r in rows], "o-", label="dense features binarized")
     ax[1].set_xlabel("database images")
     ax[1].set_ylabel("MiB on disk")

@@ -10,7 +10,7 @@ import skimage.data
 from inloc.config import get_config
 from inloc.errors import InLocError
 from inloc.features import binarize as bz
-from inloc.features.grids import extract_grids, grids_from_cnn_maps, read_grids, write_grids
+from inloc.features.grids import extract_grids, for_storage, grids_from_cnn_maps, read_grids, write_grids
 from inloc.matching import match_coarse_to_fine, rerank, verify
 from inloc.matching.coarse_to_fine import fine_windows
 
@@ -96,6 +96,25 @@ def test_grids_h5_roundtrip(tmp_path, pair):
     with h5py.File(tmp_path / "g.h5", "a") as f:
         with pytest.raises(InLocError):
             read_grids(f.require_group("empty"))
+
+
+def test_float16_storage_halves_disk_and_keeps_matches(tmp_path, pair):
+    g, gb = _grids(pair[0]), _grids(pair[1])
+    h = for_storage(g, "float16")
+    assert h.fine.dtype == np.float16 and h.nbytes() < 0.6 * g.nbytes()
+    with h5py.File(tmp_path / "g16.h5", "w") as f:
+        write_grids(f.require_group("a"), h)
+    with h5py.File(tmp_path / "g16.h5", "r") as f:
+        r = read_grids(f["a"])
+    assert r.fine.dtype == np.float32 and np.abs(r.fine - g.fine).max() < 1e-3   # read back as float32
+    cfg = get_config().matching
+    m32, m16 = match_coarse_to_fine(gb, g, cfg), match_coarse_to_fine(gb, r, cfg)
+    pairs = lambda m: set(zip(m.q_idx.tolist(), m.db_idx.tolist()))  # noqa: E731
+    assert len(m32) > 100 and len(pairs(m32) & pairs(m16)) > 0.99 * len(m32)  # (measured: 3429 of 3430)
+    binary = _grids(pair[0], True)
+    assert for_storage(binary, "float16") is binary
+    with pytest.raises(InLocError, match="storage_dtype"):
+        for_storage(g, "int8")
 
 
 def test_grids_from_cnn_maps():

@@ -303,7 +303,7 @@ def _cmd_synth(sub) -> None:
                        description="Generate a synthetic indoor building: floors with rooms, corridors and "
                        "furniture, RGBD panoramic scans cut into 36 views each, and changed query views with "
                        "reference poses, written in the InLoc layout at --out (complete or absent).")
-    p.add_argument("--preset", default="demo", help="tiny (unit tests), demo (make demo) or large (InLoc scale)")
+    p.add_argument("--preset", default="demo", help="tiny (unit tests), demo (make demo), medium (~2k cutouts, scale sweep) or large (InLoc scale)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", required=True, help="output folder (must not exist unless --overwrite)")
     p.add_argument("--overwrite", action="store_true", help="replace an existing output folder")

@@ -112,6 +112,8 @@ class DenseFeatureConfig:
     binarize: bool = False        # sign-binarized descriptors + Hamming matching (paper sec. 5.3)
     binary_threshold: str = "mean"  # "mean": sign(d - mean(d)), since RootSIFT is non-negative;
                                     # "zero": plain sign (the paper's CNN features)
+    storage_dtype: str = "float16"  # float grids on disk: "float16" (half the disk and read time; matched
+                                    # in float32 after reading) | "float32" (paper: bit-exact features)
 
 
 @dataclass
@@ -348,6 +350,7 @@ def _paper() -> Config:
     c.dense.kind = "vgg16"
     c.dense.max_side = 1600
     c.homography.rerank_level = "fine"
+    c.dense.storage_dtype = "float32"
     # pv.render_scale stays auto: it gives exactly the paper's 1/8 (504x378) for 4032x3024 queries and
     # the same pixel count for smaller ones
     c.pv.point_source = "scan"    # the ONE scan behind the candidate's database image

@@ -23,7 +23,7 @@ from .datasets.model import DatabaseImage, Dataset, Query
 from .datasets.results import write_results
 from .datasets.source import SourceSpec, load_source, make_spec
 from .errors import InLocError
-from .features.grids import extract_grids, grids_from_cnn_maps
+from .features.grids import extract_grids, for_storage, grids_from_cnn_maps
 from .geometry import Camera, Pose
 from .matching.coarse_to_fine import Matches, coarse_matches, match_coarse_to_fine
 from .matching.homography import rerank, verify
@@ -256,7 +256,7 @@ def compute_shard(images: Sequence[DatabaseImage], config: Config, describer, cn
         g, glob = describe_image(d.load_image(), config, describer, cnn, raw=True)
         X, ok = lift_points(g.fine_xy, d.load_xyz(), "nearest")
         X[~ok] = np.nan
-        out.append((d.name, g, glob, X.astype(np.float32)))
+        out.append((d.name, for_storage(g, config.dense.storage_dtype), glob, X.astype(np.float32)))
     return out
 
 

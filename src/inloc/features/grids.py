@@ -14,6 +14,7 @@ matches feed PnP / XYZ lookup directly. With ``cfg.binarize`` both levels hold p
 """
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import cv2
@@ -161,6 +162,16 @@ def grids_from_cnn_maps(conv3, conv5, image_size: tuple[int, int],
 _ARRAYS = ("coarse", "coarse_xy", "coarse_valid", "fine", "fine_xy", "fine_valid")
 
 
+def for_storage(grids: DenseGrids, dtype: str) -> DenseGrids:
+    """The grids as written to a database store (``DenseFeatureConfig.storage_dtype``): float descriptors
+    as float16 or float32; binary (packed uint8) ones unchanged."""
+    if dtype not in ("float16", "float32"):
+        raise InLocError(f"dense.storage_dtype must be 'float16' or 'float32', got {dtype!r}")
+    if grids.binary:
+        return grids
+    return dataclasses.replace(grids, coarse=grids.coarse.astype(dtype), fine=grids.fine.astype(dtype))
+
+
 def write_grids(group, grids: DenseGrids) -> None:
     """Store grids in an h5py group (datasets + shape attributes); overwrites existing entries."""
     for name in _ARRAYS:
@@ -181,6 +192,9 @@ def read_grids(group, coarse_only: bool = False) -> DenseGrids:
                          f"{group.file.filename}:{group.name}")
     names = _ARRAYS[:3] if coarse_only else _ARRAYS
     a = {n: group[n][()] for n in names}
+    for n in ("coarse", "fine"):  # float16 storage (``for_storage``): matching works in float32
+        if n in a and a[n].dtype == np.float16:
+            a[n] = a[n].astype(np.float32)
     if coarse_only:
         d = group["fine"].shape[1]
         a.update(fine=np.zeros((0, d), group["fine"].dtype), fine_xy=np.zeros((0, 2), np.float32),

@@ -92,6 +92,9 @@ PRESETS: dict[str, SynthConfig] = {
                         changes=MILD),
     # make demo: 3 floors x 4 rooms, 12 scans = 432 cutouts at 640x480, 40 queries
     "demo": SynthConfig(name="demo"),
+    # scale sweep: 3 floors x 10 rooms x 2 scans = 60 scans = 2160 cutouts, 60 queries (~5 min here)
+    "medium": SynthConfig(name="medium", rooms_per_side=5, scans_per_room=2, room_width_m=(5.0, 8.0),
+                          room_depth_m=(5.0, 7.0), n_queries=60, cloud_stride=2),
     # InLoc scale: 5 floors x 28 rooms x 2 scans = 280 scans = 10080 cutouts, 356 queries
     "large": SynthConfig(name="large", n_confuser_floors=3, rooms_per_side=14, scans_per_room=2,
                          room_width_m=(5.0, 8.0), room_depth_m=(5.0, 7.0), n_queries=356, cloud_stride=2),
