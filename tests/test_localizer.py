@@ -155,3 +155,16 @@ def test_store_fine_xyz_and_shortlist_match_the_slow_paths(tiny_building, tiny_d
     slow = loc.localize(Query(q.name, q.image_path, q.camera))
     assert slow.status == r.status and slow.db_name == r.db_name
     assert [c.n_inliers for c in slow.candidates] == [c.n_inliers for c in r.candidates]
+
+
+def test_store_keeps_shuffled_scan_points_for_densepv(tiny_building, tiny_db):
+    from inloc.verify.points import shuffled
+
+    loc = Localizer(tiny_db)
+    scan = loc.db[0].scan
+    xyz, rgb = loc.store.read_points(scan)
+    assert isinstance(xyz, np.memmap) and xyz.dtype == np.float32 and rgb.dtype == np.uint8
+    ref = shuffled(*loc.dataset.scans[scan].load(), cap=loc.config.pv.max_points)
+    assert np.array_equal(xyz, ref[0]) and np.array_equal(rgb, ref[1])
+    pts = loc.points_for(loc.db[0], loc.db[0].pose)               # the localizer renders the stored points
+    assert len(pts[0]) > 0 and isinstance(loc._points.cache.get(scan)[0], np.memmap)

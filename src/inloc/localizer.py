@@ -33,7 +33,7 @@ from .retrieval.index import GlobalIndex
 from .store import Store
 from .threads import thread_map
 from .verify.acceptance import CandidateEvidence, decide
-from .verify.points import CandidatePoints
+from .verify.points import CandidatePoints, shuffled
 from .verify.pv import verify_candidates
 
 STATUSES = ("localized", "rejected", "failed")
@@ -206,6 +206,7 @@ def build_database(source: str | Path | SourceSpec | Dataset, config: Config | s
     bar.close()
     if any(not store.shard_path(i).is_file() for i in range(n_shards)):
         return store  # stopped early: unfinished, resumable
+    _store_scan_points(store, dataset, config, progress)
 
     names, raws = [], []
     for i in range(n_shards):
@@ -229,6 +230,15 @@ def build_database(source: str | Path | SourceSpec | Dataset, config: Config | s
     index.save(store.index_path)
     write_text(store.complete_path, time.strftime("%Y-%m-%dT%H:%M:%S") + "\n")
     return store
+
+
+def _store_scan_points(store: Store, dataset: Dataset, config: Config, progress: bool) -> None:
+    """Every database scan's shuffled DensePV points into the store (``verify.points``); resumable."""
+    names = [s for s in dict.fromkeys(d.scan for d in dataset.database if d.scan) if s in dataset.scans]
+    if not config.pv.enabled:
+        return
+    for s in tqdm([s for s in names if not store.has_points(s)], desc="scan points", disable=not progress):
+        store.write_points(s, *shuffled(*dataset.scans[s].load(), cap=config.pv.max_points))
 
 
 def _vocabulary_describer(config: Config, store: Store, db: Sequence[DatabaseImage], progress: bool):
@@ -296,7 +306,7 @@ class Localizer:
         self.describer = load_global_describer(cfg, self.store.describer_path) \
             if cfg.retrieval.method == "densevlad" else make_global_describer(cfg)
         self.index = GlobalIndex.load(self.store.index_path)
-        self._points = CandidatePoints(dataset.scans, self.db, cfg.pv)
+        self._points = CandidatePoints(dataset.scans, self.db, cfg.pv, stored=self.store.read_points)
 
     def points_for(self, db_image: DatabaseImage, pose: Pose | None) -> tuple[np.ndarray, np.ndarray]:
         """The coloured points DensePV renders for a candidate (config ``pv.point_source``)."""

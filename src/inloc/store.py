@@ -7,6 +7,9 @@ Layout of a store folder::
   names.json          database image names in index order, with floor and scan
   describer.h5        the global describer's learned state (DenseVLAD vocabulary + PCA), if any
   features/shard_NNNNN.h5   per-image dense grids + raw global descriptors, ``shard_size`` images each
+  points/<scan>.{xyz,rgb}.npy   each scan's coloured points for DensePV, shuffled (fixed seed) and capped at
+                      ``pv.max_points``, uncompressed: memory-mapped at query time instead of decoding a
+                      compressed .mat or re-registering an RGB-D frame per load
   global.h5           final global descriptors (after PCA-whitening)
   index.faiss         the retrieval index over them
   COMPLETE            written last: a store without it is an unfinished build (``build`` resumes it)
@@ -16,7 +19,9 @@ file that looks complete; a resumed build skips the shards that exist.
 """
 from __future__ import annotations
 
+import hashlib
 import json
+import re
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator
@@ -43,6 +48,28 @@ class Store:
     global_path = property(lambda self: self.root / "global.h5")
     index_path = property(lambda self: self.root / "index.faiss")
     complete_path = property(lambda self: self.root / "COMPLETE")
+
+    def points_paths(self, scan: str) -> tuple[Path, Path]:
+        safe = re.sub(r"[^A-Za-z0-9_.-]", "_", scan)[-60:] + "-" + hashlib.sha1(scan.encode()).hexdigest()[:10]
+        return self.root / "points" / f"{safe}.xyz.npy", self.root / "points" / f"{safe}.rgb.npy"
+
+    def has_points(self, scan: str) -> bool:
+        return all(p.is_file() for p in self.points_paths(scan))
+
+    def write_points(self, scan: str, xyz: np.ndarray, rgb: np.ndarray) -> None:
+        """Store a scan's points (rgb last: a scan counts as stored once both files exist)."""
+        for path, arr in zip(self.points_paths(scan), (np.asarray(xyz, np.float32), np.asarray(rgb, np.uint8))):
+            with atomic_path(path) as tmp, open(tmp, "wb") as fh:
+                np.save(fh, arr)
+
+    def read_points(self, scan: str) -> tuple[np.ndarray, np.ndarray] | None:
+        """The stored points of a scan, memory-mapped (read on demand), or None when not stored."""
+        if not self.has_points(scan):
+            return None
+        try:
+            return tuple(np.load(p, mmap_mode="r") for p in self.points_paths(scan))
+        except (OSError, ValueError) as e:
+            raise InLocError(f"cannot read stored scan points ({e})", self.points_paths(scan)[0]) from None
 
     def shard_path(self, i: int) -> Path:
         return self.root / "features" / f"shard_{i:05d}.h5"

@@ -162,6 +162,13 @@ def grids_from_cnn_maps(conv3, conv5, image_size: tuple[int, int],
 _ARRAYS = ("coarse", "coarse_xy", "coarse_valid", "fine", "fine_xy", "fine_valid")
 
 
+def _to_float32(a: np.ndarray) -> np.ndarray:
+    # torch's vectorised half -> float conversion is ~3x faster than numpy's astype here
+    import torch
+
+    return torch.from_numpy(np.ascontiguousarray(a)).float().numpy()
+
+
 def for_storage(grids: DenseGrids, dtype: str) -> DenseGrids:
     """The grids as written to a database store (``DenseFeatureConfig.storage_dtype``): float descriptors
     as float16 or float32; binary (packed uint8) ones unchanged."""
@@ -194,7 +201,7 @@ def read_grids(group, coarse_only: bool = False) -> DenseGrids:
     a = {n: group[n][()] for n in names}
     for n in ("coarse", "fine"):  # float16 storage (``for_storage``): matching works in float32
         if n in a and a[n].dtype == np.float16:
-            a[n] = a[n].astype(np.float32)
+            a[n] = _to_float32(a[n])
     if coarse_only:
         d = group["fine"].shape[1]
         a.update(fine=np.zeros((0, d), group["fine"].dtype), fine_xy=np.zeros((0, 2), np.float32),

@@ -6,14 +6,16 @@ candidate pose (closest first, at most ``pv.max_scans``) - for RGB-D frames, whe
 the query. Above ``pv.max_points`` the fused cloud is subsampled, each scan contributing in proportion to
 its size.
 
-Each scan is shuffled once when it is loaded (fixed seed), so a subsample is a prefix of every part: no
+Each scan is shuffled once (fixed seed; ``shuffled``), so a subsample is a prefix of every part: no
 per-candidate random choice over tens of millions of points (that alone cost more than the rendering).
+``build_database`` stores the shuffled points of every scan (capped at ``pv.max_points``) in the database;
+``ScanCache`` memory-maps those and falls back to loading (and shuffling) from the dataset.
 """
 from __future__ import annotations
 
 import threading
 from collections import OrderedDict
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 
@@ -63,11 +65,18 @@ def fuse(parts: Sequence[Points], max_points: int) -> Points:
     return xyz, rgb
 
 
+def shuffled(xyz: np.ndarray, rgb: np.ndarray, cap: int | None = None, seed: int = 0) -> Points:
+    """The points in a fixed random order (at most ``cap`` of them), contiguous float32 / uint8."""
+    perm = np.random.default_rng(seed).permutation(len(xyz))[:cap]
+    return np.ascontiguousarray(xyz[perm], np.float32), np.ascontiguousarray(rgb[perm], np.uint8)
+
+
 class ScanCache:
     """Thread-safe LRU of loaded scan point clouds, each shuffled once (see the module docstring)."""
 
-    def __init__(self, scans: Mapping[str, Scan], capacity: int, seed: int = 0) -> None:
-        self.scans, self.capacity, self.seed = scans, max(1, capacity), seed
+    def __init__(self, scans: Mapping[str, Scan], capacity: int, seed: int = 0,
+                 stored: Callable[[str], Points | None] | None = None) -> None:
+        self.scans, self.capacity, self.seed, self.stored = scans, max(1, capacity), seed, stored
         self._cache: OrderedDict[str, Points] = OrderedDict()
         self._lock = threading.Lock()
 
@@ -79,11 +88,11 @@ class ScanCache:
         if name in self._cache:
             self._cache.move_to_end(name)
             return self._cache[name]
-        if name not in self.scans:
-            raise InLocError(f"scan {name!r} has no point cloud in the dataset (DensePV needs it)")
-        xyz, rgb = self.scans[name].load()
-        perm = np.random.default_rng(self.seed).permutation(len(xyz))
-        pts = (np.ascontiguousarray(xyz[perm], np.float32), np.ascontiguousarray(rgb[perm], np.uint8))
+        pts = self.stored(name) if self.stored is not None else None
+        if pts is None:
+            if name not in self.scans:
+                raise InLocError(f"scan {name!r} has no point cloud in the dataset (DensePV needs it)")
+            pts = shuffled(*self.scans[name].load(), seed=self.seed)
         self._cache[name] = pts
         while len(self._cache) > self.capacity:
             self._cache.popitem(last=False)
@@ -93,10 +102,11 @@ class ScanCache:
 class CandidatePoints:
     """``points(db_image, pose)``: the coloured points DensePV renders for a candidate."""
 
-    def __init__(self, scans: Mapping[str, Scan], db: Sequence[DatabaseImage], cfg: PVConfig) -> None:
+    def __init__(self, scans: Mapping[str, Scan], db: Sequence[DatabaseImage], cfg: PVConfig,
+                 stored: Callable[[str], Points | None] | None = None) -> None:
         self.cfg = cfg
         self.centres = scan_centres(db)
-        self.cache = ScanCache(scans, cfg.cache_scans)
+        self.cache = ScanCache(scans, cfg.cache_scans, stored=stored)
 
     def __call__(self, db_image: DatabaseImage, pose: Pose | None) -> Points:
         names = select_scans(db_image, pose, self.centres, self.cfg)
