@@ -17,6 +17,7 @@ Timings on a shared 2-core CPU are noisy: medians are printed.
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -28,6 +29,7 @@ from inloc.config import AcceptanceConfig, Config, get_config
 from inloc.datasets.model import DatabaseImage, Dataset, Query
 from inloc.geometry import Camera, Pose, pose_error
 from inloc.verify import CandidateEvidence, decide, verify_candidates
+from inloc.verify.points import CandidatePoints
 from inloc.verify.render import render_camera, render_points
 
 KITCHEN_FRAMES = range(300, 1000)
@@ -101,27 +103,11 @@ class MiniPE:
         return out, T
 
 
-def nearby_points(ds: Dataset, db: list[DatabaseImage], d: DatabaseImage, pose: Pose, radius: float,
-                  max_scans: int, cache: dict) -> tuple[np.ndarray, np.ndarray]:
-    """Points of the candidate's scan plus the database scans whose views centre within ``radius``."""
-    centres = {}
-    for e in db:
-        centres.setdefault(e.scan, []).append(e.pose.center)
-    dist = sorted((float(np.linalg.norm(np.mean(c, 0) - pose.center)), s) for s, c in centres.items() if s != d.scan)
-    scans = [d.scan] + [s for r, s in dist if r <= radius][: max_scans - 1]
-    parts = []
-    for s in scans:
-        if s not in cache:
-            cache[s] = ds.scans[s].load()
-        parts.append(cache[s])
-    return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
-
-
 def run(ds: Dataset, db: list[DatabaseImage], queries: list[Query], cfg: Config, out: Path,
         shortlists: dict[str, list[int]] | None = None, split: str | None = None) -> None:
     pe = MiniPE(db, cfg)
     by_name = {d.name: d for d in db}
-    cache: dict = {}
+    cache = _candidate_points(ds, db, cfg)
     recs = []
     for qi, q in enumerate(queries):
         rgb = q.load_image()
@@ -129,7 +115,7 @@ def run(ds: Dataset, db: list[DatabaseImage], queries: list[Query], cfg: Config,
         poses = [c["pose"] for c in cands]
         for src in ("scan", "nearby"):
             t = time.perf_counter()
-            pts = _points_fn(src, ds, db, by_name, cands, poses, cfg, cache)
+            pts = _points_fn(src, by_name, cands, poses, cache)
             res = verify_candidates(rgb, q.camera, poses, pts, cfg.pv)
             T[f"pv_{src}"] = time.perf_counter() - t
             for c, r in zip(cands, res):
@@ -148,12 +134,17 @@ def run(ds: Dataset, db: list[DatabaseImage], queries: list[Query], cfg: Config,
     print(f"wrote {out}")
 
 
-def _points_fn(src: str, ds, db, by_name, cands, poses, cfg, cache):
+def _candidate_points(ds: Dataset, db: list[DatabaseImage], cfg: Config) -> CandidatePoints:
+    """The localizer's own point selection ("nearby"), with every scan of this small database cached."""
+    pv = dataclasses.replace(cfg.pv, point_source="nearby", cache_scans=max(cfg.pv.cache_scans, len(ds.scans)))
+    return CandidatePoints(ds.scans, db, pv)
+
+
+def _points_fn(src: str, by_name, cands, poses, points: CandidatePoints):
     """Per-candidate point source for verify_candidates: the candidate's own scan, or nearby scans fused."""
     if src == "scan":
-        return lambda i: _scan(ds, by_name[cands[i]["db"]], cache)
-    return lambda i: nearby_points(ds, db, by_name[cands[i]["db"]], poses[i], cfg.pv.nearby_radius_m,
-                                   cfg.pv.max_scans, cache)
+        return lambda i: points.cache.get(by_name[cands[i]["db"]].scan)
+    return lambda i: points(by_name[cands[i]["db"]], poses[i])
 
 
 def rescore(ds: Dataset, db: list[DatabaseImage], queries: list[Query], cfg: Config, src_json: Path,
@@ -161,7 +152,7 @@ def rescore(ds: Dataset, db: list[DatabaseImage], queries: list[Query], cfg: Con
     """DensePV again on the candidate poses stored by ``run`` (other PV settings, same DensePE)."""
     data = json.loads(src_json.read_text())
     by_name, qby = {d.name: d for d in db}, {q.name: q for q in queries}
-    cache: dict = {}
+    cache = _candidate_points(ds, db, cfg)
     for k, rec in enumerate(data["records"]):
         q = qby[rec["query"]]
         cands = rec["candidates"]
@@ -169,7 +160,7 @@ def rescore(ds: Dataset, db: list[DatabaseImage], queries: list[Query], cfg: Con
         rgb = q.load_image()
         for src in ("scan", "nearby"):
             t = time.perf_counter()
-            pts = _points_fn(src, ds, db, by_name, cands, poses, cfg, cache)
+            pts = _points_fn(src, by_name, cands, poses, cache)
             for c, r in zip(cands, verify_candidates(rgb, q.camera, poses, pts, cfg.pv)):
                 c[f"pv_{src}"] = float(r.score)
             rec["timings"][f"pv_{src}"] = time.perf_counter() - t
@@ -177,12 +168,6 @@ def rescore(ds: Dataset, db: list[DatabaseImage], queries: list[Query], cfg: Con
     data["pv"] = cfg.to_dict()["pv"]
     out.write_text(json.dumps(data, indent=1))
     print(f"wrote {out}")
-
-
-def _scan(ds: Dataset, d: DatabaseImage, cache: dict):
-    if d.scan not in cache:
-        cache[d.scan] = ds.scans[d.scan].load()
-    return cache[d.scan]
 
 
 # --------------------------------------------------------------------------------------- analyse

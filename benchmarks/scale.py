@@ -231,11 +231,12 @@ def plot(rows: list[dict], path: str) -> None:
     fig, ax = plt.subplots(1, 2, figsize=(10, 4))
     ax[0].plot(n, q, "o-", label="query time (median, s)")
     ax[0].plot(n, q[0] * n / n[0], "k--", lw=0.8, label="linear from smallest")
-    ax[0].plot(n, [r["query_median_s"].get("cpu", np.nan) for r in rows], "^-", label="query CPU time (median, s)")
+    cpu = np.array([r["query_median_s"].get("cpu", np.nan) for r in rows], float)
+    ax[0].plot(n, cpu, "^-", label="query CPU time (median, s)")
     ax[0].plot(n, ret, "s-", label="retrieval stage (s)")
     ax[0].set_xlabel("database images")
     ax[0].set_ylabel("seconds")
-    ax[0].set_ylim(0, max(q.max() * 1.5, 1e-3))
+    ax[0].set_ylim(0, max(np.nanmax(np.r_[q, cpu]) * 1.4, 1e-3))
     ax[0].legend()
     ax[0].set_title("query cost vs database size")
     ax[1].plot(n, [r["disk_float_mib"] for r in rows], "o-", label=f"dense features {rows[0].get('dtype', 'float')}")
@@ -265,14 +266,17 @@ def main() -> None:
     p.add_argument("--work", default="/tmp/inloc_scale")
     p.add_argument("--plot", default=str(Path(__file__).parent / "scale.png"))
     p.add_argument("--json", default=None)
+    p.add_argument("--replot", help="only redraw --plot from a --json file of an earlier run")
     a = p.parse_args()
+    if a.replot:
+        return plot(json.loads(Path(a.replot).read_text()), a.plot)
     if a.generate:
         rows = sweep_generate(a)
     elif a.building and a.full_db:
         rows = sweep_reuse(a)
     else:
         raise SystemExit("give --building and --full-db, or --generate PRESET --floors ...")
-    print("\n| db images | floors | build s/img | dense features float / binarized (MiB) | MiB/img float / bin "
+    print("\n| db images | floors | build s/img | dense features float16/32 / binarized (MiB) | MiB/img float / bin "
           "| query s (median) | query CPU s | retrieval s | matching s | recall@1/5/10/20 (%) | queries with a positive |")
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
@@ -284,7 +288,7 @@ def main() -> None:
               f"{r['query_median_s']['total']:.2f} | {r['query_median_s'].get('cpu', float('nan')):.2f} | "
               f"{r['query_median_s']['retrieval']:.4f} | "
               f"{r['query_median_s']['matching']:.2f} | "
-              " / ".join(f"{100 * rc.get(k, 0):.0f}" for k in ("1", "5", "10", "20"))
+              + " / ".join(f"{100 * rc.get(k, 0):.0f}" for k in ("1", "5", "10", "20"))
               + f" | {r['n_queries_eval']} |")
     if len(rows) >= 2:
         n0, n1 = rows[0]["n_db"], rows[-1]["n_db"]
