@@ -126,6 +126,8 @@ class MatchingConfig:
     chunk: int = 1024                 # coarse matches processed per batch (bounds memory)
     fine_subsample: int = 1           # k > 1: fine matching on every k-th fine cell, then again at full
                                       # fine resolution in (2k-1)^2 windows around each match only
+    coarse_cache_mb: int = 512        # coarse grids kept in memory by a Localizer (LRU): a batch of queries
+                                      # re-reads the same shortlisted images (~0.6 MB each at 640x480)
 
 
 @dataclass

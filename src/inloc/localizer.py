@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import time
 import traceback
+from collections import OrderedDict
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Iterable, Sequence
@@ -307,6 +308,8 @@ class Localizer:
             if cfg.retrieval.method == "densevlad" else make_global_describer(cfg)
         self.index = GlobalIndex.load(self.store.index_path)
         self._points = CandidatePoints(dataset.scans, self.db, cfg.pv, stored=self.store.read_points)
+        self._coarse_cache: OrderedDict[int, object] = OrderedDict()
+        self._coarse_bytes = 0
 
     def points_for(self, db_image: DatabaseImage, pose: Pose | None) -> tuple[np.ndarray, np.ndarray]:
         """The coloured points DensePV renders for a candidate (config ``pv.point_source``)."""
@@ -333,6 +336,19 @@ class Localizer:
             glob = self.describer.describe(rgb)
         idx, scores = self.search(glob, floor)
         return [(int(i), self.names[i], float(s)) for i, s in zip(idx, scores)]
+
+    def _coarse_grids(self, i: int):
+        """Coarse-only grids of database image ``i`` through a byte-bounded LRU (``matching.coarse_cache_mb``)."""
+        cache = self._coarse_cache
+        if i in cache:
+            cache.move_to_end(i)
+            return cache[i]
+        g = self.store.read_grids(i, self.shard_size, coarse_only=True)
+        cache[i] = g
+        self._coarse_bytes += g.nbytes()
+        while self._coarse_bytes > self.config.matching.coarse_cache_mb * 2**20 and cache:
+            self._coarse_bytes -= cache.popitem(last=False)[1].nbytes()
+        return g
 
     def _fine_points(self, i: int, m: Matches) -> np.ndarray | None:
         """The matches' 3D points from the store's fine-cell XYZ when that equals the XYZ-map lookup
@@ -385,7 +401,7 @@ class Localizer:
         n_h = np.zeros(len(idx), int)
         for k, i in enumerate(idx):
             t = time.perf_counter()
-            dbg = self.store.read_grids(int(i), self.shard_size, coarse_only=coarse_only)
+            dbg = self._coarse_grids(int(i)) if coarse_only else self.store.read_grids(int(i), self.shard_size)
             m = coarse_matches(qgrids, dbg) if coarse_only else match_coarse_to_fine(qgrids, dbg, cfg.matching)
             t_match += time.perf_counter() - t
             t = time.perf_counter()
