@@ -319,6 +319,10 @@ def test_acceptance_rules():
     d = decide([_ev(far, pv=1.0, name="a"), _ev(p, pv=1.5, name="b"), _ev(near, pv=1.2, name="c")], cfg)
     assert d.accepted and d.best_index == 1 and d.evidence["n_agreeing"] == 2
     assert d.evidence["agreeing"] == ["b", "c"] and d.evidence["runner_up_pv_score"] == 1.0
+    # the same coordinates on another floor are another place: no vote, and a rival for the PV margin
+    other = CandidateEvidence(near, 100, 0.5, 1.3, 0.5, "c2", floor="F2")
+    d = decide([CandidateEvidence(p, 100, 0.5, 1.5, 0.5, "b", floor="F1"), other], cfg)
+    assert d.evidence["n_agreeing"] == 1 and d.evidence["runner_up_pv_score"] == 1.3 and not d.accepted
     # a lone winner among scattered poses is rejected unless its own evidence is strong
     lone = [_ev(p, pv=1.5), _ev(far, pv=1.0), _ev(perturb(p, dt=(0, 3, 0)), pv=0.9)]
     d = decide(lone, cfg)

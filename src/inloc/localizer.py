@@ -445,8 +445,8 @@ class Localizer:
                 c.pv_score = float(pv.score)
         T["pv"] = time.perf_counter() - t
 
-        ev = [CandidateEvidence(c.pose, c.n_inliers, c.inlier_ratio, c.pv_score, c.retrieval_score, c.db_name)
-              for c in cands]
+        ev = [CandidateEvidence(c.pose, c.n_inliers, c.inlier_ratio, c.pv_score, c.retrieval_score, c.db_name,
+                                self.db[int(idx[k])].floor) for k, c in zip(order, cands)]
         dec = decide(ev, cfg.acceptance, use_pv=cfg.pv.enabled)
         T["total"] = time.perf_counter() - t0
         res = LocalizationResult(query.name, "failed", candidates=cands, shortlist=shortlist,

@@ -29,6 +29,7 @@ class CandidateEvidence:
     pv_score: float = 0.0
     retrieval_score: float = 0.0
     db_name: str = ""
+    floor: str | None = None     # poses of different floors live in different frames: they never agree
 
 
 @dataclass(frozen=True)
@@ -55,7 +56,7 @@ def agreeing(candidates: Sequence[CandidateEvidence], ref: int, cfg: AcceptanceC
     p0 = candidates[ref].pose
     out = []
     for i, c in enumerate(candidates):  # <= 10 candidates
-        if c.pose is None:
+        if c.pose is None or (None not in (c.floor, candidates[ref].floor) and c.floor != candidates[ref].floor):
             continue
         dt, dr = pose_error(p0, c.pose)
         if dt <= cfg.agree_position_m and dr <= cfg.agree_rotation_deg:
