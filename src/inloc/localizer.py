@@ -235,9 +235,9 @@ def build_database(source: str | Path | SourceSpec | Dataset, config: Config | s
 
 def _store_scan_points(store: Store, dataset: Dataset, config: Config, progress: bool) -> None:
     """Every database scan's shuffled DensePV points into the store (``verify.points``); resumable."""
-    names = [s for s in dict.fromkeys(d.scan for d in dataset.database if d.scan) if s in dataset.scans]
     if not config.pv.enabled:
         return
+    names = [s for s in dict.fromkeys(d.scan for d in dataset.database if d.scan) if s in dataset.scans]
     for s in tqdm([s for s in names if not store.has_points(s)], desc="scan points", disable=not progress):
         store.write_points(s, *shuffled(*dataset.scans[s].load(), cap=config.pv.max_points))
 
