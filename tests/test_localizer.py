@@ -172,12 +172,12 @@ def test_store_keeps_shuffled_scan_points_for_densepv(tiny_building, tiny_db):
 
 def test_coarse_grid_cache_is_bounded_and_exact(tiny_db):
     loc = Localizer(tiny_db)
-    a = loc._coarse_grids(0)
-    assert loc._coarse_grids(0) is a                               # served from memory
+    a = loc._coarse_cells(0)
+    assert loc._coarse_cells(0) is a                               # served from memory
     ref = loc.store.read_grids(0, loc.shard_size, coarse_only=True)
-    assert np.array_equal(a.coarse, ref.coarse) and np.array_equal(a.coarse_valid, ref.coarse_valid)
+    assert np.array_equal(a.desc, ref.coarse[ref.coarse_valid]) and np.array_equal(a.idx, np.flatnonzero(ref.coarse_valid))
     loc.config.matching.coarse_cache_mb = 2 * a.nbytes() / 2**20   # room for two images
     for i in range(5):
-        loc._coarse_grids(i)
+        loc._coarse_cells(i)
     assert len(loc._coarse_cache) == 2 and list(loc._coarse_cache) == [3, 4]
     assert loc._coarse_bytes == sum(g.nbytes() for g in loc._coarse_cache.values())

@@ -270,3 +270,55 @@ def test_rerank():
     assert rerank(np.array([0.1, 0.3, 0.2]), np.zeros(3), cfg).tolist() == [1, 2, 0]
     with pytest.raises(InLocError):
         rerank(np.zeros(3), np.zeros(4), cfg)
+
+
+# ------------------------------------------------------------------------------ batched coarse level
+def _brute_mutual(a: np.ndarray, b: np.ndarray) -> set[tuple[int, int]]:
+    """Reference: mutual nearest neighbours by full argmax both ways (float64)."""
+    S = a.astype(np.float64) @ b.astype(np.float64).T
+    ab, ba = S.argmax(1), S.argmax(0)
+    return {(i, int(ab[i])) for i in range(len(a)) if ba[ab[i]] == i}
+
+
+def test_batched_coarse_mutual_nn_equals_per_pair_reference(pair):
+    from inloc.matching.coarse_to_fine import CoarseCells, coarse_mutual_nn_many, mutual_best
+
+    rng = np.random.default_rng(0)
+    q = _grids(pair[0])
+    dbs = [_grids(pair[1]), _grids(cv2.resize(skimage.data.coffee(), (640, 480))), _grids(pair[0])]
+    dbs[1].coarse_valid[::3] = False                       # images with different numbers of valid cells
+    qc = CoarseCells.of(q)
+    for batch in (1, 2, 3):
+        got = coarse_mutual_nn_many(qc, [CoarseCells.of(g) for g in dbs], batch)
+        for g, (pairs, sim) in zip(dbs, got):
+            qi, di = np.flatnonzero(q.coarse_valid), np.flatnonzero(g.coarse_valid)
+            ref = {(int(qi[i]), int(di[j])) for i, j in _brute_mutual(q.coarse[qi], g.coarse[di])}
+            assert {tuple(p) for p in pairs.tolist()} == ref and len(pairs) == len(ref) > 0
+            assert np.allclose(sim, np.einsum("ij,ij->i", q.coarse[pairs[:, 0]], g.coarse[pairs[:, 1]]), atol=1e-5)
+    assert {tuple(p) for p in got[2][0].tolist()} == {(i, i) for i in np.flatnonzero(q.coarse_valid)}  # itself
+    # ties: equal maxima in a column pair only its first row; padding (<= _NEG / 2) is never matched
+    S = np.array([[[1.0, 0.2, -1e9], [1.0, 0.1, -1e9], [0.3, 0.9, -1e9]]], np.float32)
+    b, i, j, s = mutual_best(S)
+    assert list(zip(i.tolist(), j.tolist())) == [(0, 0), (2, 1)] and np.allclose(s, [1.0, 0.9])
+    # binary grids: the +-1 unpacked product ranks as Hamming distance does
+    qb, gb = _grids(pair[0], binary=True), _grids(pair[1], binary=True)
+    pairs = coarse_mutual_nn_many(CoarseCells.of(qb), [CoarseCells.of(gb)])[0][0]
+    qi, di = np.flatnonzero(qb.coarse_valid), np.flatnonzero(gb.coarse_valid)
+    D = bz.hamming_distances(qb.coarse[qi], gb.coarse[di])
+    for a_, b_ in pairs[rng.choice(len(pairs), 50)]:
+        ia, ib = np.searchsorted(qi, a_), np.searchsorted(di, b_)
+        assert D[ia, ib] == D[ia].min() == D[:, ib].min()
+
+
+def test_capped_homography_ransac_counts_inliers_over_all_tentatives(pair):
+    cfg = get_config()
+    g0, g1 = _grids(pair[0]), _grids(pair[1])
+    m = match_coarse_to_fine(g0, g1, cfg.matching)
+    full = verify(m, g0.image_size, g1.image_size, len(g1.fine), cfg.homography)
+    capped_cfg = get_config().replace(**{"homography.max_tentatives": 100}).homography
+    capped = verify(m, g0.image_size, g1.image_size, len(g1.fine), capped_cfg)
+    assert len(m) > 400                                    # the cap really subsamples
+    assert capped.n_inliers > 0.9 * full.n_inliers and capped.n_inliers > 100   # counted over all matches
+    H = capped.homographies[0] / capped.homographies[0][2, 2]
+    inner = np.array([[100, 100], [540, 100], [540, 380], [100, 380]], float)
+    assert np.abs(_transfer(H, inner) - _transfer(H_GT, inner)).max() < 3

@@ -6,6 +6,7 @@ Each subcommand is registered by a ``_cmd_<name>(sub)`` function below that adds
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 
 from .errors import InLocError
@@ -102,9 +103,22 @@ def _add_rgbd_args(p: argparse.ArgumentParser, what: str) -> None:
 
 
 def _add_dask_args(p: argparse.ArgumentParser) -> None:
-    g = p.add_argument_group("distributed (dask.distributed, extra inloc[distributed])")
-    g.add_argument("--scheduler", help="dask scheduler address, e.g. tcp://host:8786 (a dask-jobqueue cluster)")
-    g.add_argument("--workers", type=int, help="run on a local dask cluster of N worker processes")
+    g = p.add_argument_group("parallelism (local processes; or dask.distributed, extra inloc[distributed])")
+    g.add_argument("--workers", type=int, default=None,
+                   help="local worker processes (default: the CPU cores, at most 4; each holds its own caches, "
+                        "~1-2 GB); with --scheduler local: the dask workers")
+    g.add_argument("--scheduler", help="dask scheduler address, e.g. tcp://host:8786 (a dask-jobqueue cluster), "
+                   "or 'local' for a local dask cluster of --workers processes")
+
+
+def _workers(a: argparse.Namespace) -> int:
+    return a.workers if a.workers else max(1, min(4, os.cpu_count() or 1))
+
+
+def _dask_client(a: argparse.Namespace):
+    from .distributed import client_for
+
+    return client_for(None if a.scheduler == "local" else a.scheduler, a.workers)
 
 
 def _spec_from_args(root: str, args: argparse.Namespace):
@@ -132,13 +146,13 @@ def _cmd_build(sub) -> None:
         from .localizer import build_database
 
         spec, cfg = _spec_from_args(a.source, a), _config_from_args(a)
-        if a.scheduler or a.workers:
-            from .distributed import build_database_distributed, client_for
+        if a.scheduler:
+            from .distributed import build_database_distributed
 
-            with client_for(a.scheduler, a.workers) as client:
+            with _dask_client(a) as client:
                 store = build_database_distributed(spec, cfg, a.out, client)
         else:
-            store = build_database(spec, cfg, a.out)
+            store = build_database(spec, cfg, a.out, workers=_workers(a))
         print(f"database ready: {store.root}")
     p.set_defaults(func=run)
 
@@ -209,13 +223,13 @@ def _cmd_localize(sub) -> None:
         if a.floor:
             loc.config.retrieval.restrict_to_floor = a.floor
         queries = _load_queries(a, loc.store)
-        if a.scheduler or a.workers:
-            from .distributed import client_for, localize_distributed
+        if a.scheduler:
+            from .distributed import localize_distributed
 
-            with client_for(a.scheduler, a.workers) as client:
+            with _dask_client(a) as client:
                 res = localize_distributed(a.db, queries, client, loc.config, a.out)
         else:
-            res = loc.localize_batch(queries, a.out)
+            res = loc.localize_batch(queries, a.out, workers=_workers(a))
         counts = {s: sum(r.status == s for r in res) for s in ("localized", "rejected", "failed")}
         print(f"{len(res)} queries: " + ", ".join(f"{v} {k}" for k, v in counts.items()) + f" -> {a.out}")
     p.set_defaults(func=run)

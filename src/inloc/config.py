@@ -128,6 +128,8 @@ class MatchingConfig:
                                       # fine resolution in (2k-1)^2 windows around each match only
     coarse_cache_mb: int = 512        # coarse grids kept in memory by a Localizer (LRU): a batch of queries
                                       # re-reads the same shortlisted images (~0.6 MB each at 640x480)
+    coarse_batch: int = 16            # shortlisted images whose coarse mutual NN is one batched matrix
+                                      # product (1 = one product per image; same pairs either way)
 
 
 @dataclass
@@ -150,6 +152,16 @@ class HomographyConfig:
                                       # (~10x cheaper per pair: the fine level is matched for the top
                                       # rerank_top only, where the pose needs it)
     retrieval_weight: float = 1.0     # re-rank score = weight * retrieval score + inliers
+    max_tentatives: int = 0           # > 0: each RANSAC fit sees at most this many tentatives (evenly spread),
+                                      # its inliers are then counted over ALL of them (the counts only rank
+                                      # images); 0 = RANSAC on every tentative (paper)
+    prune: bool = False               # skip the RANSAC of images that cannot reach the top rerank_top even
+                                      # if every tentative were an inlier (exact: same top candidates)
+    rerank_first: int = 0             # > 0: verify only the first n shortlisted images, pose + DensePV their
+                                      # top candidates, and stop there if the answer is accepted with
+                                      # >= early_min_agreeing agreeing candidates; else verify the rest of
+                                      # the shortlist as usual (0 = the whole shortlist at once, paper)
+    early_min_agreeing: int = 3       # agreeing candidates an early answer needs (acceptance's n_agreeing)
 
 
 @dataclass
@@ -192,6 +204,9 @@ class PVConfig:
     shared_query_grid: bool = False         # True: query DenseRootSIFT once per query (normalised over the
                                             # whole image) instead of per candidate mask (paper); faster,
                                             # approximate at mask borders
+    dedup_position_m: float = 0.0           # > 0: candidates whose poses agree within this distance...
+    dedup_rotation_deg: float = 0.0         # ...and angle share one rendering and score (that of the best
+                                            # DensePE-ranked of them); 0 = every candidate rendered (paper)
 
 
 @dataclass
@@ -287,7 +302,11 @@ class Config:
     acceptance: AcceptanceConfig = field(default_factory=AcceptanceConfig)
     evaluation: EvalConfig = field(default_factory=EvalConfig)
     baselines: BaselineConfig = field(default_factory=BaselineConfig)  # issue 8
-    num_threads: int = 2  # threads for the per-candidate stages (PnP, DensePV); results do not depend on it
+    num_threads: int = 2  # threads the Localizer runs its stages on (features, coarse matching, homographies,
+                          # PnP, DensePV); results do not depend on it
+    pin_library_threads: bool = True  # a Localizer sets torch / faiss / OpenCV's own thread pools to one thread:
+                                      # it parallelises itself (num_threads), and nested pools oversubscribe the
+                                      # cores (measured: faiss' OpenMP search 7x slower on a loaded machine)
 
     # ---------------------------------------------------------------------------------- I/O
     def to_dict(self) -> dict[str, Any]:

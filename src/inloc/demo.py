@@ -1,6 +1,7 @@
 """`inloc demo`: the whole pipeline on a generated building, end to end."""
 from __future__ import annotations
 
+import os
 import time
 from pathlib import Path
 
@@ -18,7 +19,9 @@ def retrieval_only(results: list[LocalizationResult], loc: Localizer) -> dict:
     return {r.query: (db[r.shortlist[0][0]].pose if r.shortlist else None) for r in results}
 
 
-def run_demo(out: Path, building: str = "demo", seed: int = 0, config: Config | None = None) -> dict:
+def run_demo(out: Path, building: str = "demo", seed: int = 0, config: Config | None = None,
+             workers: int | None = None) -> dict:
+    """``workers``: local processes for the build and the batch (default: the CPU cores, at most 4)."""
     from .datasets.synthetic import generate
 
     out.mkdir(parents=True, exist_ok=True)
@@ -30,12 +33,13 @@ def run_demo(out: Path, building: str = "demo", seed: int = 0, config: Config | 
     else:
         print(f"[1/5] reusing {bdir}")
     print(f"[2/5] building the database -> {out / 'db'}")
-    build_database(bdir, config or "default", out / "db")
+    workers = workers or max(1, min(4, os.cpu_count() or 1))
+    build_database(bdir, config or "default", out / "db", workers=workers)
     ds = read_inloc_layout(bdir)
     loc = Localizer(out / "db", dataset=ds)
     print(f"[3/5] localizing {len(ds.queries)} queries")
     queries = [Query(q.name, q.image_path, q.camera) for q in ds.queries]  # the localizer never sees poses
-    res = loc.localize_batch(queries, out / "results.txt")
+    res = loc.localize_batch(queries, out / "results.txt", workers=workers)
     ref = ds.reference_poses()
     floors = {q.name: q.floor for q in ds.queries if q.floor}
     print("[4/5] evaluation")

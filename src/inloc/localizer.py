@@ -8,12 +8,16 @@ top-n -> one P3P-LO-RANSAC per candidate -> DensePV score per candidate pose -> 
 from __future__ import annotations
 
 import json
+import multiprocessing
+import threading
 import time
 import traceback
 from collections import OrderedDict
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from contextlib import contextmanager
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Iterable, Sequence
+from typing import Iterable, Iterator, Sequence
 
 import numpy as np
 from tqdm import tqdm
@@ -24,18 +28,21 @@ from .datasets.model import DatabaseImage, Dataset, Query
 from .datasets.results import write_results
 from .datasets.source import SourceSpec, load_source, make_spec
 from .errors import InLocError
-from .features.grids import extract_grids, for_storage, grids_from_cnn_maps
-from .geometry import Camera, Pose
-from .matching.coarse_to_fine import Matches, coarse_matches, match_coarse_to_fine
+from .features.dense_sift import SiftMemo
+from .features.grids import DenseGrids, extract_grids, for_storage, grids_from_cnn_maps
+from .geometry import Camera, Pose, pose_error
+from .matching.coarse_to_fine import (CoarseCells, Matches, coarse_cell_matches, coarse_mutual_nn_many,
+                                      match_coarse_to_fine)
 from .matching.homography import rerank, verify
-from .pose.pnp import estimate_pose, estimate_pose_points, lift_points
+from .pose.pnp import PoseEstimate, estimate_pose, estimate_pose_points, lift_points
 from .retrieval import load_global_describer, make_global_describer
+from .retrieval.densevlad import DenseVLAD
 from .retrieval.index import GlobalIndex
 from .store import Store
-from .threads import thread_map
+from .threads import pin_library_threads, thread_map
 from .verify.acceptance import CandidateEvidence, decide
 from .verify.points import CandidatePoints, shuffled
-from .verify.pv import verify_candidates
+from .verify.pv import PVResult, verify_candidates
 
 STATUSES = ("localized", "rejected", "failed")
 
@@ -150,23 +157,26 @@ def load_cnn(config: Config):
 
 
 def describe_image(rgb: np.ndarray, config: Config, describer, cnn, raw: bool) -> tuple:
-    """(dense grids, global descriptor) of one image; one CNN pass serves both when a CNN is used."""
+    """(dense grids, global descriptor) of one image; one CNN pass serves both when a CNN is used, and
+    without one the dense SIFT computations the two share are done once (``SiftMemo``)."""
+    glob = None
     if cnn is not None:
         maps = cnn.forward_all(rgb)
         g = grids_from_cnn_maps(maps["conv3"], maps["conv5"], (rgb.shape[1], rgb.shape[0]), config.dense) \
             if config.dense.kind == "vgg16" else extract_grids(rgb, config.dense)
         glob = np.asarray(maps["global"], np.float32) if config.retrieval.method == "netvlad" else None
-    else:
-        g = extract_grids(rgb, config.dense)
-        glob = None
+    memo = SiftMemo()
+    if cnn is None:
+        g = extract_grids(rgb, config.dense, memo=memo)
     if glob is None:
-        glob = describer.describe_raw(rgb) if raw else describer.describe(rgb)
+        kw = {"memo": memo} if isinstance(describer, DenseVLAD) else {}
+        glob = describer.describe_raw(rgb, **kw) if raw else describer.describe(rgb, **kw)
     return g, glob
 
 
 def build_database(source: str | Path | SourceSpec | Dataset, config: Config | str = "default",
                    out_dir: str | Path = "db", shard_size: int = 32, progress: bool = True,
-                   max_shards: int | None = None, map_shards=None) -> Store:
+                   max_shards: int | None = None, map_shards=None, workers: int = 1) -> Store:
     """Compute and persist everything localization needs. Resumable: re-running the same call after an
     interruption continues with the first missing shard. ``max_shards`` stops early (tests of resumption).
 
@@ -174,6 +184,8 @@ def build_database(source: str | Path | SourceSpec | Dataset, config: Config | s
     in-memory ``Dataset`` (then it is not re-openable by path: pass the same Dataset to ``Localizer``).
     ``map_shards(tasks, config, describer)`` may compute the shards elsewhere (``inloc.distributed``): it
     gets ``[(shard index, [DatabaseImage])]`` and yields ``(shard index, records)`` in any order.
+    ``workers`` > 1 (without ``map_shards``): shards and scan points are computed by that many local
+    processes (the same store, bit for bit: every record is computed alone).
     """
     config = get_config(config) if isinstance(config, str) else config
     store = Store(out_dir)
@@ -199,15 +211,22 @@ def build_database(source: str | Path | SourceSpec | Dataset, config: Config | s
     if max_shards is not None:
         todo = todo[:max_shards]
     tasks = [(i, db[i * shard_size:(i + 1) * shard_size]) for i in todo]
-    mapper = map_shards or (lambda ts, cfg, desc: ((i, compute_shard(imgs, cfg, desc, cnn)) for i, imgs in ts))
-    bar = tqdm(total=len(db), desc="features", disable=not progress, initial=(n_shards - len(todo)) * shard_size)
-    for i, recs in mapper(tasks, config, describer):  # the caller's process is the only writer
-        store.write_shard(i, recs)
-        bar.update(len(recs))
-    bar.close()
-    if any(not store.shard_path(i).is_file() for i in range(n_shards)):
-        return store  # stopped early: unfinished, resumable
-    _store_scan_points(store, dataset, config, progress)
+    with _worker_pool(workers if map_shards is None else 1) as pool:
+        if map_shards is not None:
+            mapper = map_shards
+        elif pool is not None:
+            mapper = lambda ts, cfg, desc: _pool_shards(pool, ts, cfg, desc)  # noqa: E731
+        else:
+            mapper = lambda ts, cfg, desc: ((i, compute_shard(imgs, cfg, desc, cnn)) for i, imgs in ts)  # noqa: E731
+        bar = tqdm(total=len(db), desc="features", disable=not progress,
+                   initial=(n_shards - len(todo)) * shard_size)
+        for i, recs in mapper(tasks, config, describer):  # the caller's process is the only writer
+            store.write_shard(i, recs)
+            bar.update(len(recs))
+        bar.close()
+        if any(not store.shard_path(i).is_file() for i in range(n_shards)):
+            return store  # stopped early: unfinished, resumable
+        _store_scan_points(store, dataset, config, progress, pool)
 
     names, raws = [], []
     for i in range(n_shards):
@@ -233,13 +252,40 @@ def build_database(source: str | Path | SourceSpec | Dataset, config: Config | s
     return store
 
 
-def _store_scan_points(store: Store, dataset: Dataset, config: Config, progress: bool) -> None:
+def _store_scan_points(store: Store, dataset: Dataset, config: Config, progress: bool, pool=None) -> None:
     """Every database scan's shuffled DensePV points into the store (``verify.points``); resumable."""
     if not config.pv.enabled:
         return
     names = [s for s in dict.fromkeys(d.scan for d in dataset.database if d.scan) if s in dataset.scans]
-    for s in tqdm([s for s in names if not store.has_points(s)], desc="scan points", disable=not progress):
-        store.write_points(s, *shuffled(*dataset.scans[s].load(), cap=config.pv.max_points))
+    todo = [s for s in names if not store.has_points(s)]
+    scans = [dataset.scans[s] for s in todo]
+    cap = [config.pv.max_points] * len(todo)
+    points = pool.map(_scan_points, scans, cap) if pool is not None else map(_scan_points, scans, cap)
+    for s, pts in tqdm(zip(todo, points), total=len(todo), desc="scan points", disable=not progress):
+        store.write_points(s, *pts)
+
+
+def _scan_points(scan, cap: int):
+    return shuffled(*scan.load(), cap=cap)
+
+
+@contextmanager
+def _worker_pool(workers: int) -> Iterator[ProcessPoolExecutor | None]:
+    """``workers`` > 1: a pool of that many local processes (spawned: no forked torch / OpenMP state),
+    each with its libraries' thread pools pinned to one thread; else None."""
+    if workers <= 1:
+        yield None
+        return
+    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
+                             initializer=pin_library_threads) as pool:
+        yield pool
+
+
+def _pool_shards(pool: ProcessPoolExecutor, tasks, config: Config, describer):
+    """``map_shards`` on a local process pool: (shard index, records) as shards finish."""
+    futures = {pool.submit(compute_shard, imgs, config, describer): i for i, imgs in tasks}
+    for f in as_completed(futures):
+        yield futures[f], f.result()
 
 
 def _vocabulary_describer(config: Config, store: Store, db: Sequence[DatabaseImage], progress: bool):
@@ -278,6 +324,42 @@ def _iter_images(db: Sequence[DatabaseImage], idx: Iterable[int], progress: bool
 
 
 # ------------------------------------------------------------------------------------- localize
+class StageTimer:
+    """Wall seconds per pipeline stage: ``with timer("pnp"): ...`` (a stage may be entered repeatedly)."""
+
+    def __init__(self) -> None:
+        self.timings: dict[str, float] = {}
+
+    @contextmanager
+    def __call__(self, stage: str) -> Iterator[None]:
+        t = time.perf_counter()
+        try:
+            yield
+        finally:
+            self.timings[stage] = self.timings.get(stage, 0.0) + time.perf_counter() - t
+
+
+@dataclass
+class _QueryState:
+    """One query's intermediate results, stage by stage; ``k`` (shortlist position) keys every stage."""
+
+    rgb: np.ndarray
+    camera: Camera
+    grids: DenseGrids                     # the query's dense grids
+    idx: np.ndarray                       # shortlist: database indices in retrieval order
+    scores: np.ndarray                    # ... and their retrieval scores
+    n_h: np.ndarray = None                # homography inliers per shortlisted image, -1 = not verified
+    pruned: set = field(default_factory=set)              # skipped by homography.prune (cannot reach the top)
+    cells: CoarseCells | None = None      # the query's coarse cells (coarse re-ranking)
+    fine: dict[int, Matches] = field(default_factory=dict)         # fine matches of candidates
+    poses: dict[int, PoseEstimate] = field(default_factory=dict)   # P3P-LO-RANSAC per candidate
+    pv: dict[int, PVResult] = field(default_factory=dict)          # DensePV per candidate
+
+    def __post_init__(self) -> None:
+        if self.n_h is None:
+            self.n_h = np.full(len(self.idx), -1, np.int64)
+
+
 class Localizer:
     """Localize query images against a built database (``build_database``)."""
 
@@ -308,8 +390,11 @@ class Localizer:
             if cfg.retrieval.method == "densevlad" else make_global_describer(cfg)
         self.index = GlobalIndex.load(self.store.index_path)
         self._points = CandidatePoints(dataset.scans, self.db, cfg.pv, stored=self.store.read_points)
-        self._coarse_cache: OrderedDict[int, object] = OrderedDict()
+        self._coarse_cache: OrderedDict[int, CoarseCells] = OrderedDict()
         self._coarse_bytes = 0
+        self._coarse_lock = threading.Lock()
+        if cfg.pin_library_threads:
+            pin_library_threads()
 
     def points_for(self, db_image: DatabaseImage, pose: Pose | None) -> tuple[np.ndarray, np.ndarray]:
         """The coloured points DensePV renders for a candidate (config ``pv.point_source``)."""
@@ -337,18 +422,22 @@ class Localizer:
         idx, scores = self.search(glob, floor)
         return [(int(i), self.names[i], float(s)) for i, s in zip(idx, scores)]
 
-    def _coarse_grids(self, i: int):
-        """Coarse-only grids of database image ``i`` through a byte-bounded LRU (``matching.coarse_cache_mb``)."""
-        cache = self._coarse_cache
-        if i in cache:
-            cache.move_to_end(i)
-            return cache[i]
-        g = self.store.read_grids(i, self.shard_size, coarse_only=True)
-        cache[i] = g
-        self._coarse_bytes += g.nbytes()
-        while self._coarse_bytes > self.config.matching.coarse_cache_mb * 2**20 and cache:
-            self._coarse_bytes -= cache.popitem(last=False)[1].nbytes()
-        return g
+    def _coarse_cells(self, i: int) -> CoarseCells:
+        """Coarse-level matching input of database image ``i`` through a byte-bounded LRU
+        (``matching.coarse_cache_mb``); thread-safe (the coarse stage runs on several threads)."""
+        with self._coarse_lock:
+            cache = self._coarse_cache
+            if i in cache:
+                cache.move_to_end(i)
+                return cache[i]
+        c = CoarseCells.of(self.store.read_grids(i, self.shard_size, coarse_only=True))
+        with self._coarse_lock:
+            if i not in cache:
+                cache[i] = c
+                self._coarse_bytes += c.nbytes()
+            while self._coarse_bytes > self.config.matching.coarse_cache_mb * 2**20 and len(cache) > 1:
+                self._coarse_bytes -= cache.popitem(last=False)[1].nbytes()
+        return c
 
     def _fine_points(self, i: int, m: Matches) -> np.ndarray | None:
         """The matches' 3D points from the store's fine-cell XYZ when that equals the XYZ-map lookup
@@ -372,104 +461,212 @@ class Localizer:
         return res
 
     def _localize(self, query: Query, floor: str | None) -> LocalizationResult:
+        """The pipeline, one stage per method; ``_QueryState`` carries the typed intermediate results."""
         cfg = self.config
-        T: dict[str, float] = {}
+        timer = StageTimer()
         t0 = time.perf_counter()
-        rgb = query.load_image()
-        cam = query.camera
-        if (cam.width, cam.height) != (rgb.shape[1], rgb.shape[0]):
-            raise InLocError(f"query image is {rgb.shape[1]}x{rgb.shape[0]} but its camera is "
-                             f"{cam.width}x{cam.height} (wrong intrinsics?)", query.image_path)
-        T["load"] = time.perf_counter() - t0
-
-        t = time.perf_counter()
-        qgrids, qglob = describe_image(rgb, cfg, self.describer, self.cnn, raw=False)
-        T["features"] = time.perf_counter() - t
-
-        t = time.perf_counter()
-        idx, scores = self.search(qglob, floor)
-        T["retrieval"] = time.perf_counter() - t
+        with timer("load"):
+            rgb = query.load_image()
+            cam = query.camera
+            if (cam.width, cam.height) != (rgb.shape[1], rgb.shape[0]):
+                raise InLocError(f"query image is {rgb.shape[1]}x{rgb.shape[0]} but its camera is "
+                                 f"{cam.width}x{cam.height} (wrong intrinsics?)", query.image_path)
+        with timer("features"):
+            grids, glob = self._features(rgb)
+        with timer("retrieval"):
+            idx, scores = self.search(glob, floor)
         shortlist = [(self.names[i], float(s)) for i, s in zip(idx, scores)]
         if len(idx) == 0:
             return LocalizationResult(query.name, "failed", reason="retrieval returned no candidates",
-                                      timings=T)
-
-        # dense matching + homography verification of every shortlisted image
-        t_match = t_h = 0.0
-        coarse_only = cfg.homography.rerank_level == "coarse"
-        matches: dict[int, Matches] = {}
-        n_h = np.zeros(len(idx), int)
-        for k, i in enumerate(idx):
-            t = time.perf_counter()
-            dbg = self._coarse_grids(int(i)) if coarse_only else self.store.read_grids(int(i), self.shard_size)
-            m = coarse_matches(qgrids, dbg) if coarse_only else match_coarse_to_fine(qgrids, dbg, cfg.matching)
-            t_match += time.perf_counter() - t
-            t = time.perf_counter()
-            cells = len(dbg.coarse) if coarse_only else len(dbg.fine)
-            n_h[k] = verify(m, qgrids.image_size, dbg.image_size, cells, cfg.homography).n_inliers
-            t_h += time.perf_counter() - t
-            if not coarse_only:
-                matches[k] = m
-        order = np.asarray(rerank(scores, n_h, cfg.homography))[: cfg.homography.rerank_top]
-        if coarse_only:  # the fine level, for the candidates that get a pose
-            t = time.perf_counter()
-            for k in order:
-                matches[int(k)] = match_coarse_to_fine(qgrids, self.store.read_grids(int(idx[k]), self.shard_size),
-                                                       cfg.matching)
-            t_match += time.perf_counter() - t
-        T["matching"], T["homography"] = t_match, t_h
-
-        # one P3P-LO-RANSAC per re-ranked candidate
-        t = time.perf_counter()
-        def pose_of(k: int):
-            m, i = matches[int(k)], int(idx[k])
-            X = self._fine_points(i, m)
-            if X is not None:
-                return estimate_pose_points(m.q_xy, X, cam, cfg.pnp)
-            return estimate_pose(m.q_xy, m.db_xy, self.db[i].load_xyz(), cam, cfg.pnp)
-
-        estimates = thread_map(pose_of, list(order), cfg.num_threads)
-        cands = [CandidateResult(self.db[int(idx[k])].name, int(k), float(scores[k]), int(len(matches[int(k)].q_xy)),
-                                 int(n_h[k]), float(cfg.homography.retrieval_weight * scores[k] + n_h[k]), est.pose,
-                                 int(est.n_inliers), float(est.inlier_ratio), est.reason)
-                 for k, est in zip(order, estimates)]
-        T["pnp"] = time.perf_counter() - t
-
-        # DensePV
-        t = time.perf_counter()
-        if cfg.pv.enabled:
-            poses = [c.pose for c in cands]
-            pvs = verify_candidates(rgb, cam, poses, lambda j: self.points_for(self.db[int(idx[order[j]])], poses[j]),
-                                    cfg.pv, cfg.num_threads)
-            for c, pv in zip(cands, pvs):
-                c.pv_score = float(pv.score)
-        T["pv"] = time.perf_counter() - t
-
-        ev = [CandidateEvidence(c.pose, c.n_inliers, c.inlier_ratio, c.pv_score, c.retrieval_score, c.db_name,
-                                self.db[int(idx[k])].floor) for k, c in zip(order, cands)]
-        dec = decide(ev, cfg.acceptance, use_pv=cfg.pv.enabled)
-        T["total"] = time.perf_counter() - t0
+                                      timings=timer.timings)
+        st = _QueryState(rgb, cam, grids, idx, scores)
+        # progressive re-ranking (homography.rerank_first): the head of the shortlist first, the rest only
+        # when its answer is not convincing
+        n_first = cfg.homography.rerank_first
+        stages = [n_first, len(idx)] if 0 < n_first < len(idx) else [len(idx)]
+        for n in stages:
+            self._verify_shortlist(st, n, timer)
+            order = self._ranked(st)
+            with timer("matching"):
+                self._fine_matches(st, order)
+            with timer("pnp"):
+                self._poses(st, order)
+            with timer("pv"):
+                self._densepv(st, order)
+            cands = self._candidates(st, order)
+            dec = self._decide(st, order, cands)
+            if n == stages[-1] or (dec.accepted and dec.evidence.get("n_agreeing", 0)
+                                   >= cfg.homography.early_min_agreeing):
+                break
+        timer.timings["total"] = time.perf_counter() - t0
         res = LocalizationResult(query.name, "failed", candidates=cands, shortlist=shortlist,
-                                 evidence=dict(dec.evidence), timings=T)
+                                 evidence={**dec.evidence, "n_verified": int(np.sum(st.n_h >= 0))},
+                                 timings=timer.timings)
         if dec.best_index is None:
             res.reason = dec.reason or "no candidate produced a pose"
             return res
-        best = cands[dec.best_index]
-        est = estimates[dec.best_index]
+        k = int(order[dec.best_index])
+        best, est = cands[dec.best_index], st.poses[k]
         res.pose, res.db_name = best.pose, best.db_name
         if est.ok and est.lifted is not None:
-            m = matches[int(order[dec.best_index])]
             res.inlier_q_xy = est.q_xy[est.inlier_mask]
-            res.inlier_db_xy = m.db_xy[est.lifted][est.inlier_mask]
+            res.inlier_db_xy = st.fine[k].db_xy[est.lifted][est.inlier_mask]
         res.status = "localized" if dec.accepted else "rejected"
         res.reason = None if dec.accepted else dec.reason
         return res
 
+    # ------------------------------------------------------------------------------ stages
+    def _features(self, rgb: np.ndarray):
+        """(dense grids, global descriptor) of the query; the two run side by side without a CNN."""
+        cfg = self.config
+        if self.cnn is not None or cfg.num_threads < 2:
+            return describe_image(rgb, cfg, self.describer, self.cnn, raw=False)
+        jobs = [lambda: extract_grids(rgb, cfg.dense), lambda: self.describer.describe(rgb)]
+        grids, glob = thread_map(lambda f: f(), jobs, 2)
+        return grids, glob
+
+    def _verify_shortlist(self, st: "_QueryState", n: int, timer: "StageTimer") -> None:
+        """Homography inliers of the first ``n`` shortlisted images not yet verified (``st.n_h``).
+
+        ``rerank_level = "coarse"``: batched coarse mutual NN, then one homography verification per image;
+        with ``homography.prune`` images are verified in decreasing order of the best re-rank score they
+        could reach (every tentative an inlier) and the rest is skipped once the top ``rerank_top`` beat
+        it. ``"fine"`` (paper): coarse-to-fine matches of every image, verified on the fine level.
+        """
+        cfg = self.config
+        todo = [k for k in range(n) if st.n_h[k] < 0 and k not in st.pruned]
+        if not todo:
+            return
+        thr = cfg.num_threads
+        if cfg.homography.rerank_level != "coarse":
+            def fine_verified(k: int) -> int:
+                dbg = self.store.read_grids(int(st.idx[k]), self.shard_size)
+                m = match_coarse_to_fine(st.grids, dbg, cfg.matching)
+                st.fine[k] = m
+                return verify(m, st.grids.image_size, dbg.image_size, len(dbg.fine), cfg.homography).n_inliers
+            with timer("matching"):  # matching and verification interleave per image here
+                st.n_h[todo] = thread_map(fine_verified, todo, thr)
+            return
+        with timer("matching"):
+            if st.cells is None:
+                st.cells = CoarseCells.of(st.grids)
+            cells = thread_map(lambda k: self._coarse_cells(int(st.idx[k])), todo, thr)
+            b = max(1, cfg.matching.coarse_batch)
+            chunks = [cells[s:s + b] for s in range(0, len(cells), b)]
+            pairs = [p for ch in thread_map(lambda ch: coarse_mutual_nn_many(st.cells, ch, b), chunks, thr)
+                     for p in ch]
+        with timer("homography"):
+            matches = {k: coarse_cell_matches(st.grids, pr, c.all_xy, sim) for k, c, (pr, sim)
+                       in zip(todo, cells, pairs)}
+            cell_of = dict(zip(todo, cells))
+
+            def inliers(k: int) -> int:
+                c = cell_of[k]
+                return verify(matches[k], st.grids.image_size, c.image_size, c.n_cells, cfg.homography).n_inliers
+
+            if not cfg.homography.prune:
+                st.n_h[todo] = thread_map(inliers, todo, thr)
+                return
+            w = cfg.homography.retrieval_weight
+            bound = {k: w * float(st.scores[k]) + len(matches[k]) for k in todo}
+            queue = sorted(todo, key=lambda k: (-bound[k], k))
+            step = max(1, 2 * thr)
+            for s in range(0, len(queue), step):
+                wave = queue[s:s + step]
+                done = np.flatnonzero(st.n_h >= 0)
+                top = np.sort(w * st.scores[done] + st.n_h[done])[::-1]
+                R = cfg.homography.rerank_top
+                if len(top) >= R and top[R - 1] > bound[wave[0]]:
+                    st.pruned.update(queue[s:])  # none of these can enter the top R
+                    break
+                st.n_h[wave] = thread_map(inliers, wave, thr)
+
+    def _ranked(self, st: "_QueryState") -> np.ndarray:
+        """Shortlist positions of the top ``rerank_top`` verified images, best first."""
+        ver = np.flatnonzero(st.n_h >= 0)
+        return ver[np.asarray(rerank(st.scores[ver], st.n_h[ver], self.config.homography), int)]
+
+    def _fine_matches(self, st: "_QueryState", order: np.ndarray) -> None:
+        todo = [int(k) for k in order if int(k) not in st.fine]
+        ms = thread_map(lambda k: match_coarse_to_fine(st.grids, self.store.read_grids(int(st.idx[k]), self.shard_size),
+                                                       self.config.matching), todo, self.config.num_threads)
+        st.fine.update(zip(todo, ms))
+
+    def _poses(self, st: "_QueryState", order: np.ndarray) -> None:
+        """One P3P-LO-RANSAC per candidate (3D from the store's fine-cell XYZ, or the XYZ map)."""
+        cfg = self.config
+
+        def pose_of(k: int) -> PoseEstimate:
+            m, i = st.fine[k], int(st.idx[k])
+            X = self._fine_points(i, m)
+            if X is not None:
+                return estimate_pose_points(m.q_xy, X, st.camera, cfg.pnp)
+            return estimate_pose(m.q_xy, m.db_xy, self.db[i].load_xyz(), st.camera, cfg.pnp)
+
+        todo = [int(k) for k in order if int(k) not in st.poses]
+        st.poses.update(zip(todo, thread_map(pose_of, todo, cfg.num_threads)))
+
+    def _densepv(self, st: "_QueryState", order: np.ndarray) -> None:
+        """DensePV of the candidates' poses; with ``pv.dedup_*`` a pose that agrees with an already scored
+        one (same floor) shares its rendering and score instead of being rendered again."""
+        cfg = self.config
+        if not cfg.pv.enabled:
+            return
+        todo = [int(k) for k in order if int(k) not in st.pv]
+        dedup = cfg.pv.dedup_position_m > 0
+        render: list[int] = []
+        share: dict[int, int] = {}
+        for k in todo:
+            p = st.poses[k].pose
+            rep = None
+            if dedup and p is not None:
+                floor = self.db[int(st.idx[k])].floor
+                for j in [*st.pv, *render]:
+                    pj = st.poses[j].pose
+                    if pj is not None and self.db[int(st.idx[j])].floor == floor:
+                        dt, dr = pose_error(pj, p)
+                        if dt <= cfg.pv.dedup_position_m and dr <= cfg.pv.dedup_rotation_deg:
+                            rep = j
+                            break
+            if rep is None:
+                render.append(k)
+            else:
+                share[k] = rep
+        poses = [st.poses[k].pose for k in render]
+        pvs = verify_candidates(st.rgb, st.camera, poses,
+                                lambda j: self.points_for(self.db[int(st.idx[render[j]])], poses[j]),
+                                cfg.pv, cfg.num_threads)
+        st.pv.update(zip(render, pvs))
+        for k, rep in share.items():
+            st.pv[k] = st.pv[rep]
+
+    def _candidates(self, st: "_QueryState", order: np.ndarray) -> list[CandidateResult]:
+        cfg = self.config
+        out = []
+        for k in (int(k) for k in order):
+            est = st.poses[k]
+            out.append(CandidateResult(
+                db_name=self.db[int(st.idx[k])].name, retrieval_rank=k, retrieval_score=float(st.scores[k]),
+                n_tentatives=int(len(st.fine[k].q_xy)), n_homography_inliers=int(st.n_h[k]),
+                rerank_score=float(cfg.homography.retrieval_weight * st.scores[k] + st.n_h[k]),
+                pose=est.pose, n_inliers=int(est.n_inliers), inlier_ratio=float(est.inlier_ratio),
+                pnp_reason=est.reason, pv_score=float(st.pv[k].score) if k in st.pv else 0.0))
+        return out
+
+    def _decide(self, st: "_QueryState", order: np.ndarray, cands: list[CandidateResult]):
+        ev = [CandidateEvidence(pose=c.pose, n_inliers=c.n_inliers, inlier_ratio=c.inlier_ratio,
+                                pv_score=c.pv_score, retrieval_score=c.retrieval_score, db_name=c.db_name,
+                                floor=self.db[int(st.idx[int(k)])].floor) for k, c in zip(order, cands)]
+        return decide(ev, self.config.acceptance, use_pv=self.config.pv.enabled)
+
     def localize_batch(self, queries: Sequence[Query], results_path: str | Path | None = None,
-                       log_path: str | Path | None = None, progress: bool = True) -> list[LocalizationResult]:
+                       log_path: str | Path | None = None, progress: bool = True,
+                       workers: int = 1) -> list[LocalizationResult]:
         """Localize many queries. One failure never stops the batch. Writes the submission file
         (localized queries only, as the benchmark expects), a JSON-lines log of every query's evidence
-        and the config used. Resumable: queries already in the log are not run again."""
+        (appended as each query finishes) and the config used. Resumable: queries already in the log are
+        not run again. ``workers`` > 1: that many local processes, each with its own Localizer on
+        ``num_threads=1`` (results identical to one process; the log is in completion order)."""
         log_path = Path(log_path) if log_path else (Path(results_path).with_suffix(".log.jsonl")
                                                     if results_path else None)
         done: dict[str, LocalizationResult] = {}
@@ -478,25 +675,55 @@ class Localizer:
                 if line.strip():
                     r = LocalizationResult.from_json(json.loads(line))
                     done[r.query] = r
-        results = []
+        todo = [q for q in queries if q.name not in done]
         fh = open(log_path, "a") if log_path is not None else None
+        bar = tqdm(total=len(todo), desc="localize", disable=not progress)
         try:
-            for q in tqdm(queries, desc="localize", disable=not progress):
-                if q.name in done:
-                    results.append(done[q.name])
-                    continue
-                r = self.localize(q)
-                results.append(r)
+            for r in self._run_queries(todo, workers):
+                done[r.query] = r
                 if fh is not None:
                     fh.write(json.dumps(r.to_json()) + "\n")
                     fh.flush()
+                bar.update(1)
         finally:
+            bar.close()
             if fh is not None:
                 fh.close()
+        results = [done[q.name] for q in queries]
         if results_path is not None:
             write_results(results_path, {r.query: r.pose for r in results if r.localized})
             self.config.save(Path(results_path).with_suffix(".config.json"))
         return results
+
+    def _run_queries(self, queries: Sequence[Query], workers: int) -> Iterator[LocalizationResult]:
+        """Results of ``queries`` as they finish: here, or on ``workers`` local processes."""
+        if workers <= 1 or len(queries) <= 1:
+            yield from (self.localize(q) for q in queries)
+            return
+        cfg = self.config.replace(num_threads=1)
+        with ProcessPoolExecutor(min(workers, len(queries)), mp_context=multiprocessing.get_context("spawn"),
+                                 initializer=_init_worker, initargs=(str(self.store.root), cfg, self.dataset)) as pool:
+            futures = {pool.submit(_worker_localize, q): q for q in queries}
+            for f in as_completed(futures):
+                q = futures[f]
+                try:
+                    r = LocalizationResult.from_json(f.result())
+                except Exception as e:  # a lost worker process: that query fails, the batch goes on
+                    r = LocalizationResult(q.name, "failed", reason=f"worker process failed: {type(e).__name__}: {e}",
+                                           camera=q.camera)
+                yield r
+
+
+_WORKER: dict[str, Localizer] = {}
+
+
+def _init_worker(db_dir: str, config: Config, dataset: Dataset) -> None:
+    """Process-pool initializer: this worker's Localizer (library thread pools pinned by it)."""
+    _WORKER["loc"] = Localizer(db_dir, config, dataset=dataset)
+
+
+def _worker_localize(query: Query) -> dict:
+    return _WORKER["loc"].localize(query).to_json()
 
 
 def read_log(path: str | Path) -> list[LocalizationResult]:

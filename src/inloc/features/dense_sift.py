@@ -65,17 +65,21 @@ def orientation_planes(gray: np.ndarray, smooth_sigma: float | None = None) -> n
     if smooth_sigma and smooth_sigma > 0:
         g = cv2.GaussianBlur(g, (0, 0), float(smooth_sigma), borderType=cv2.BORDER_REPLICATE)
     gy, gx = np.gradient(g)
-    mag = np.hypot(gx, gy).ravel()
-    t = (np.arctan2(gy, gx) % (2 * np.pi)) * (N_ORI / (2 * np.pi))
-    f = np.floor(t)
-    w1 = (t - f).astype(np.float32).ravel()
-    b0 = f.astype(np.intp).ravel() % N_ORI
-    # scatter each pixel's two bilinear shares into its two orientation planes (b0 != b0 + 1 mod 8)
-    planes = np.zeros((N_ORI, g.size), np.float32)
-    pix = np.arange(g.size)
-    planes[b0, pix] = mag * (1 - w1)
-    planes[(b0 + 1) % N_ORI, pix] = mag * w1
-    return planes.reshape((N_ORI,) + g.shape)
+    mag = np.hypot(gx, gy)
+    t = np.arctan2(gy, gx) * np.float32(N_ORI / (2 * np.pi))   # orientation in bins, (-N/2, N/2]
+    t[t < 0] += N_ORI
+    # the bilinear share of bin o is max(0, 1 - circular distance(t, o)): one in-place pass per plane
+    # (measured ~2x faster than scattering the two shares by fancy indexing)
+    planes = np.empty((N_ORI,) + g.shape, np.float32)
+    tmp = np.empty_like(t)
+    for o in range(N_ORI):
+        np.subtract(t, o, out=tmp)
+        np.abs(tmp, out=tmp)
+        np.minimum(tmp, N_ORI - tmp, out=tmp)
+        np.subtract(1, tmp, out=tmp)
+        np.maximum(tmp, 0, out=tmp)
+        np.multiply(tmp, mag, out=planes[o])
+    return planes
 
 
 def triangular_kernel(bin_size: int) -> np.ndarray:
@@ -123,14 +127,15 @@ def dense_sift(gray: np.ndarray, bin_size: int, step: int, smooth_sigma: float |
     y0 = grid_positions(gray.shape[0], bin_size, step)
     ny, nx = len(y0), len(x0)
     w = bin_weights()
-    # bin (by, bx) of every descriptor sits on one strided sub-grid of the planes: 16 slices, no gather
-    raw = np.empty((ny, nx, N_BINS, N_BINS, N_ORI), np.float32)
+    # bin (by, bx) of every descriptor sits on one strided sub-grid of the planes: 16 slices, no gather;
+    # written plane-major (contiguous writes), then one transpose to (ny, nx, by, bx, o)
+    raw = np.empty((N_BINS, N_BINS, N_ORI, ny, nx), np.float32)
     for by in range(N_BINS if ny and nx else 0):
         ys = slice(by * bin_size, by * bin_size + (ny - 1) * step + 1, step)
         for bx in range(N_BINS):
             xs = slice(bx * bin_size, bx * bin_size + (nx - 1) * step + 1, step)
-            raw[:, :, by, bx, :] = planes[:, ys, xs].transpose(1, 2, 0) * (w[by] * w[bx])
-    raw = raw.reshape(ny, nx, N_BINS * N_BINS * N_ORI)
+            np.multiply(planes[:, ys, xs], w[by] * w[bx], out=raw[by, bx])
+    raw = np.ascontiguousarray(raw.reshape(N_BINS * N_BINS * N_ORI, ny, nx).transpose(1, 2, 0))
     if contrast == "mass":  # VLFeat vl_dsift frame norm; zeroing is the same rule on another measure
         desc, _ = normalize_sift(raw, 0.0, root)
         norm = raw.sum(-1) / np.float32((N_BINS - 1) * bin_size + 1) ** 2
@@ -141,3 +146,18 @@ def dense_sift(gray: np.ndarray, bin_size: int, step: int, smooth_sigma: float |
         raise ValueError(f"dense_sift: contrast must be 'l2' or 'mass', got {contrast!r}")
     half = (N_BINS - 1) / 2 * bin_size
     return DenseDescriptors(desc, x0 + half, y0 + half, norm)
+
+
+class SiftMemo:
+    """Dense RootSIFT of one image, computed once per (gray size, bin, step, smoothing): the DensePE fine
+    grid and DenseVLAD's scale of the same bin size are the same call (``inloc.localizer.describe_image``).
+    Use one memo per image only: the key does not look at the pixels."""
+
+    def __init__(self) -> None:
+        self._done: dict[tuple, DenseDescriptors] = {}
+
+    def rootsift(self, gray: np.ndarray, bin_size: int, step: int, smooth_sigma: float) -> DenseDescriptors:
+        key = (gray.shape, int(bin_size), int(step), float(smooth_sigma))
+        if key not in self._done:
+            self._done[key] = dense_sift(gray, bin_size, step, smooth_sigma=smooth_sigma, root=True)
+        return self._done[key]

@@ -23,7 +23,7 @@ import numpy as np
 from ..config import DenseFeatureConfig
 from ..errors import InLocError
 from .binarize import binarize
-from .dense_sift import dense_sift, to_gray
+from .dense_sift import SiftMemo, to_gray
 
 
 @dataclass
@@ -91,8 +91,8 @@ def _to_original(xy_work: np.ndarray, work_size: tuple[int, int], size: tuple[in
 
 
 def _sift_level(gray: np.ndarray, bin_size: int, stride: int, cfg: DenseFeatureConfig,
-                size: tuple[int, int]):
-    d = dense_sift(gray, bin_size, stride, smooth_sigma=bin_size * cfg.smooth_ratio, root=True)
+                size: tuple[int, int], memo: SiftMemo):
+    d = memo.rootsift(gray, bin_size, stride, bin_size * cfg.smooth_ratio)
     gh, gw = d.grid_shape
     if gh == 0 or gw == 0:
         raise InLocError(f"image {gray.shape[1]}x{gray.shape[0]} too small for dense SIFT bin {bin_size}")
@@ -111,8 +111,9 @@ def _finish(grids: DenseGrids, cfg: DenseFeatureConfig) -> DenseGrids:
     return grids
 
 
-def extract_grids(rgb: np.ndarray, cfg: DenseFeatureConfig, cnn=None) -> DenseGrids:
-    """Coarse + fine grids of an HxWx3 uint8 RGB image (see the module docstring)."""
+def extract_grids(rgb: np.ndarray, cfg: DenseFeatureConfig, cnn=None, memo: SiftMemo | None = None) -> DenseGrids:
+    """Coarse + fine grids of an HxWx3 uint8 RGB image (see the module docstring). ``memo`` shares dense
+    SIFT computations with other users of the same image (DenseVLAD)."""
     rgb = np.asarray(rgb)
     if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.size == 0:
         raise InLocError(f"extract_grids expects an HxWx3 RGB image, got shape {rgb.shape}")
@@ -120,8 +121,9 @@ def extract_grids(rgb: np.ndarray, cfg: DenseFeatureConfig, cnn=None) -> DenseGr
     work = _resize(rgb, cfg)
     if cfg.kind == "rootsift":
         gray = to_gray(work)
-        c = _sift_level(gray, cfg.coarse_bin, cfg.coarse_stride, cfg, size)
-        f = _sift_level(gray, cfg.fine_bin, cfg.fine_stride, cfg, size)
+        memo = memo or SiftMemo()
+        c = _sift_level(gray, cfg.coarse_bin, cfg.coarse_stride, cfg, size, memo)
+        f = _sift_level(gray, cfg.fine_bin, cfg.fine_stride, cfg, size, memo)
         return _finish(DenseGrids(*c, *f, image_size=size), cfg)
     if cfg.kind == "vgg16":
         if cnn is None:

@@ -16,6 +16,7 @@ Binary (packed) descriptors: similarity = 1 - Hamming / bits.
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -23,7 +24,7 @@ import torch
 
 from ..config import MatchingConfig
 from ..errors import InLocError
-from ..features.binarize import hamming_distances, hamming_mutual_nn
+from ..features.binarize import hamming_distances
 from ..features.grids import DenseGrids
 
 _NEG = -1e9
@@ -56,36 +57,102 @@ def _empty(coarse_pairs: np.ndarray | None = None) -> Matches:
     return Matches(z, z.copy(), np.zeros(0, np.float32), cp, e, e.copy())
 
 
+# ------------------------------------------------------------------------------ mutual NN kernel
+def mutual_best(S: np.ndarray, mutual: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Nearest neighbours in a stack of similarity matrices ``S`` (B, Na, Nb); entries <= _NEG / 2 are
+    invalid (padding, masked cells). Returns (b, i, j, sim): row i of matrix b pairs with its best column j
+    (first on ties) when the pair is mutual (i is column j's best row, the first on ties), rows in order.
+
+    numpy, not torch: torch's CPU argmax measured ~5x slower than numpy's along the last axis, and an
+    argmax along the strided middle axis is replaced by a max + comparison (same pairs)."""
+    ab = S.argmax(axis=2)                                       # (B, Na) best column per row
+    best = np.take_along_axis(S, ab[..., None], 2)[..., 0]
+    ok = best > _NEG / 2
+    if mutual:
+        ok &= best >= np.take_along_axis(S.max(axis=1), ab, 1)  # the row holds its column's maximum
+    b, i = np.nonzero(ok)
+    j = ab[b, i]
+    if mutual and len(b):  # equal maxima in one column: only the first row is that column's best
+        _, first = np.unique(b * S.shape[2] + j, return_index=True)
+        if len(first) < len(b):
+            first.sort()
+            b, i, j = b[first], i[first], j[first]
+    return b, i, j, best[b, i]
+
+
 # ------------------------------------------------------------------------------ coarse level
-def _mutual_nn_float(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    S = torch.from_numpy(np.ascontiguousarray(a, np.float32)) @ torch.from_numpy(
-        np.ascontiguousarray(b, np.float32)).T
-    ab = S.argmax(1)
-    ba = S.argmax(0)
-    ia = torch.nonzero(ba[ab] == torch.arange(len(a))).flatten()
-    return ia.numpy(), ab[ia].numpy()
+@dataclass
+class CoarseCells:
+    """The valid coarse cells of one image, ready for batched matching (what a Localizer caches)."""
+
+    idx: np.ndarray         # (n,) indices of the valid cells in the coarse grid
+    desc: np.ndarray        # (n, D) float32, L2-normalised; binary grids unpacked to +-1 (<a, b> = D - 2 Hamming)
+    all_xy: np.ndarray      # (n_cells, 2) float32 centres of every coarse cell (original pixels)
+    image_size: tuple[int, int]  # (w, h) of the image
+
+    @property
+    def n_cells(self) -> int:
+        return len(self.all_xy)
+
+    @classmethod
+    def of(cls, g: DenseGrids) -> "CoarseCells":
+        idx = np.flatnonzero(g.coarse_valid)
+        d = g.coarse[idx]
+        d = np.unpackbits(d, axis=1).astype(np.float32) * 2 - 1 if g.binary else np.asarray(d, np.float32)
+        return cls(idx, np.ascontiguousarray(d), g.coarse_xy, g.image_size)
+
+    def nbytes(self) -> int:
+        return self.idx.nbytes + self.desc.nbytes + self.all_xy.nbytes
+
+
+def coarse_mutual_nn_many(q: CoarseCells, dbs: Sequence[CoarseCells], batch: int = 16
+                          ) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Coarse mutual-NN pairs (query cell, database cell) and their similarities, of one query against
+    many database images: one batched matrix product per ``batch`` images (zero-padded to the largest,
+    padding masked) instead of a small product per image."""
+    out: list[tuple[np.ndarray, np.ndarray]] = []
+    empty = (np.zeros((0, 2), np.int64), np.zeros(0, np.float32))
+    A = torch.from_numpy(q.desc)
+    for s in range(0, len(dbs), max(1, batch)):
+        chunk = dbs[s:s + max(1, batch)]
+        n = max(len(c.idx) for c in chunk)
+        if len(q.idx) == 0 or n == 0:
+            out += [empty] * len(chunk)
+            continue
+        B = np.zeros((len(chunk), n, q.desc.shape[1]), np.float32)
+        for k, c in enumerate(chunk):
+            B[k, :len(c.idx)] = c.desc
+        S = torch.matmul(A, torch.from_numpy(B).transpose(1, 2)).numpy()   # (b, Na, n)
+        for k, c in enumerate(chunk):
+            S[k, :, len(c.idx):] = _NEG
+        b, i, j, sim = mutual_best(S)
+        bounds = np.searchsorted(b, np.arange(len(chunk) + 1))
+        for k, c in enumerate(chunk):
+            r = slice(bounds[k], bounds[k + 1])
+            out.append((np.stack([q.idx[i[r]], c.idx[j[r]]], 1).astype(np.int64), sim[r].astype(np.float32)))
+    return out
 
 
 def coarse_mutual_nn(q: DenseGrids, db: DenseGrids) -> np.ndarray:
     """(Mc, 2) mutual-NN pairs of valid coarse cells (query index, database index)."""
-    qi = np.nonzero(q.coarse_valid)[0]
-    di = np.nonzero(db.coarse_valid)[0]
-    if len(qi) == 0 or len(di) == 0:
-        return np.zeros((0, 2), np.int64)
-    if q.binary:
-        a, b, _ = hamming_mutual_nn(q.coarse[qi], db.coarse[di])
-    else:
-        a, b = _mutual_nn_float(q.coarse[qi], db.coarse[di])
-    return np.stack([qi[a], di[b]], axis=1).astype(np.int64)
+    if q.binary != db.binary:
+        raise InLocError("coarse_mutual_nn: one grid is binary, the other float")
+    return coarse_mutual_nn_many(CoarseCells.of(q), [CoarseCells.of(db)])[0][0]
 
 
 def coarse_matches(q: DenseGrids, db: DenseGrids) -> Matches:
     """The coarse level alone as Matches (cell centres): cheap evidence for re-ranking a long shortlist."""
-    pairs = coarse_mutual_nn(q, db)
+    return coarse_cell_matches(q, coarse_mutual_nn(q, db), db.coarse_xy)
+
+
+def coarse_cell_matches(q: DenseGrids, pairs: np.ndarray, db_coarse_xy: np.ndarray,
+                        sim: np.ndarray | None = None) -> Matches:
+    """Matches at the coarse cell centres of ``pairs`` (query cell, database cell)."""
     if len(pairs) == 0:
         return _empty(pairs)
     qi, di = pairs[:, 0], pairs[:, 1]
-    return Matches(q.coarse_xy[qi], db.coarse_xy[di], np.ones(len(pairs), np.float32), pairs, qi, di)
+    s = np.ones(len(pairs), np.float32) if sim is None else np.asarray(sim, np.float32)
+    return Matches(q.coarse_xy[qi], db_coarse_xy[di], s, pairs, qi, di)
 
 
 # ------------------------------------------------------------------------------ fine windows
@@ -114,7 +181,7 @@ def fine_windows(g: DenseGrids, coarse_idx: np.ndarray, n: int) -> np.ndarray:
     return W
 
 
-def _window_sims(q: DenseGrids, db: DenseGrids, Wq: np.ndarray, Wd: np.ndarray) -> torch.Tensor:
+def _window_sims(q: DenseGrids, db: DenseGrids, Wq: np.ndarray, Wd: np.ndarray) -> np.ndarray:
     """(M, Kq, Kd) similarities between the fine cells of paired windows; invalid = _NEG."""
     if q.binary:
         # Hamming similarity 1 - h/bits = (1 + <a, b>/bits) / 2 for +-1 vectors: unpacking the bits lets
@@ -130,21 +197,15 @@ def _window_sims(q: DenseGrids, db: DenseGrids, Wq: np.ndarray, Wd: np.ndarray) 
     S = torch.bmm(A, B.transpose(1, 2))
     if q.binary:
         S = 0.5 + S * (0.5 / bits)
-    bad = torch.from_numpy((Wq < 0)[:, :, None] | (Wd < 0)[:, None, :])
-    return S.masked_fill(bad, _NEG)
+    S = S.numpy()
+    S[Wq < 0] = _NEG                                    # invalid query cells (rows)...
+    np.copyto(S, _NEG, where=(Wd < 0)[:, None, :])      # ...and database cells (columns), in place
+    return S
 
 
-def _fine_mutual(S: torch.Tensor, Wq: np.ndarray, Wd: np.ndarray, mutual: bool):
-    row = S.argmax(2)                                   # (M, Kq) best db cell per query cell
-    best = S.gather(2, row[:, :, None])[:, :, 0]
-    ok = best > _NEG / 2
-    if mutual:
-        col = S.argmax(1)                               # (M, Kd) best query cell per db cell
-        ok &= col.gather(1, row) == torch.arange(S.shape[1])[None, :]
-    m, i = torch.nonzero(ok, as_tuple=True)
-    m, i = m.numpy(), i.numpy()
-    j = row[m, i].numpy()
-    return Wq[m, i], Wd[m, j], best[m, i].numpy()
+def _fine_mutual(S: np.ndarray, Wq: np.ndarray, Wd: np.ndarray, mutual: bool):
+    m, i, j, best = mutual_best(S, mutual)
+    return Wq[m, i], Wd[m, j], best
 
 
 # ------------------------------------------------------------------------------ sub-cell refinement

@@ -43,6 +43,22 @@ def _fit(src: np.ndarray, dst: np.ndarray, thr: float, cfg: HomographyConfig):
     return H, mask.ravel().astype(bool)
 
 
+def _fit_capped(src: np.ndarray, dst: np.ndarray, thr: float, cfg: HomographyConfig):
+    """``_fit`` on at most ``cfg.max_tentatives`` of the matches (evenly spread over their order, which is
+    the query grid's: the subset covers the image as the whole set does), with the inliers of the found
+    homography counted over all of them (transfer error <= thr, as OpenCV's RANSAC tests)."""
+    if cfg.max_tentatives <= 0 or len(src) <= cfg.max_tentatives:
+        return _fit(src, dst, thr, cfg)
+    sub = np.linspace(0, len(src) - 1, cfg.max_tentatives).round().astype(np.int64)
+    H, _ = _fit(src[sub], dst[sub], thr, cfg)
+    if H is None:
+        return None, None
+    p = np.c_[src, np.ones(len(src))] @ H.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        err = np.linalg.norm(p[:, :2] / p[:, 2:] - dst, axis=1)
+    return H, np.isfinite(err) & (err <= thr)
+
+
 def verify(matches: Matches, q_size: tuple[int, int], db_size: tuple[int, int], fine_cells: int,
            cfg: HomographyConfig) -> HomographyResult:
     """Homography verification of ``matches`` (sizes are (w, h); ``fine_cells`` sets the accept count)."""
@@ -58,7 +74,8 @@ def verify(matches: Matches, q_size: tuple[int, int], db_size: tuple[int, int], 
         if len(remaining) < max(4, cfg.min_tentatives):
             res.reason = res.reason or "too few tentative matches"
             break
-        H, mask = _fit(matches.q_xy[remaining], matches.db_xy[remaining], thr, cfg)
+        H, mask = _fit_capped(matches.q_xy[remaining].astype(np.float64),
+                              matches.db_xy[remaining].astype(np.float64), thr, cfg)
         if H is None:
             res.reason = res.reason or "ransac failed"
             break

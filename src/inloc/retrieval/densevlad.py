@@ -24,7 +24,7 @@ import scipy.sparse
 from ..config import DenseVLADConfig
 from ..datasets.imageio import atomic_path
 from ..errors import InLocError
-from ..features.dense_sift import dense_sift, to_gray
+from ..features.dense_sift import SiftMemo, to_gray
 
 FORMAT = "inloc.densevlad/1"
 
@@ -53,15 +53,17 @@ class DenseVLAD:
         self._index: faiss.IndexFlatL2 | None = None
 
     # ------------------------------------------------------------------ local features
-    def local_descriptors(self, rgb: np.ndarray) -> np.ndarray:
-        """(N, 128) float32 dense RootSIFT of all scales, low-contrast cells removed."""
+    def local_descriptors(self, rgb: np.ndarray, memo: SiftMemo | None = None) -> np.ndarray:
+        """(N, 128) float32 dense RootSIFT of all scales, low-contrast cells removed (``memo``: shared with
+        the dense grids of the same image)."""
         a = np.asarray(rgb)
         if a.ndim not in (2, 3) or min(a.shape[:2]) < 8:
             raise InLocError(f"DenseVLAD expects an HxW(x3) image, got shape {a.shape}")
         gray = to_gray(resize_max_side(a, self.cfg.max_side))
         out = []
+        memo = memo or SiftMemo()
         for b in self.cfg.bin_sizes:
-            d = dense_sift(gray, b, self.cfg.step, smooth_sigma=b * self.cfg.smooth_ratio, root=True)
+            d = memo.rootsift(gray, b, self.cfg.step, b * self.cfg.smooth_ratio)
             keep = d.norm.ravel() >= self.cfg.contrast_threshold
             out.append(d.desc.reshape(-1, 128)[keep])
         return np.concatenate(out) if out else np.zeros((0, 128), np.float32)
@@ -108,9 +110,9 @@ class DenseVLAD:
         v = v.ravel()
         return (v / max(float(np.linalg.norm(v)), 1e-12)).astype(np.float32)
 
-    def describe_raw(self, rgb: np.ndarray) -> np.ndarray:
+    def describe_raw(self, rgb: np.ndarray, memo: SiftMemo | None = None) -> np.ndarray:
         """(K*128,) unit-norm VLAD before PCA-whitening."""
-        return self.vlad(self.local_descriptors(rgb))
+        return self.vlad(self.local_descriptors(rgb, memo))
 
     def whiten(self, raw: np.ndarray) -> np.ndarray:
         """Raw VLAD(s) (D,) or (N, D) -> whitened, L2-normalised (identity when whitening is off)."""
@@ -119,9 +121,9 @@ class DenseVLAD:
             return l2_rows(raw).astype(np.float32)
         return l2_rows((raw - self.pca_mean) @ self.pca_proj).astype(np.float32)
 
-    def describe(self, rgb: np.ndarray) -> np.ndarray:
+    def describe(self, rgb: np.ndarray, memo: SiftMemo | None = None) -> np.ndarray:
         """(D,) float32 unit-norm global descriptor."""
-        return self.whiten(self.describe_raw(rgb))
+        return self.whiten(self.describe_raw(rgb, memo))
 
     # ------------------------------------------------------------------ learning
     def fit(self, images: Iterable[np.ndarray]) -> "DenseVLAD":
