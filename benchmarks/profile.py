@@ -2,7 +2,14 @@
 
     python benchmarks/profile.py --building /tmp/demo [--db-default /tmp/demo_db] \
         --rgbd /work/shared/data/7scenes-redkitchen [--presets default,fast,paper] [--queries 5] \
-        [--db-limit 72] [--paper-db-limit 4] [--paper-queries 1] [--work /tmp/inloc_profile]
+        [--db-limit 72] [--paper-db-limit 4] [--paper-queries 1] [--work /tmp/inloc_profile] \
+        [--real-split wide0.75 --real-db /tmp/inloc_real_frames/wide0.75_{preset}] [--old-tree /tmp/old]
+
+``--old-tree DIR``: a git worktree of an earlier commit (``git worktree add /tmp/old <commit>``); every
+(dataset, preset) then also runs with that tree's ``src`` (same databases, same queries, one run on the same
+machine, old and new alternating) and the table shows both, per stage. ``--real-split``: the queries and
+database of one ``benchmarks/real_frames.py`` split (e.g. ``wide0.75``: database frames >= 0.75 m from
+every query) instead of every n-th frame.
 
 ``--building``: an InLoc-layout synthetic building (``inloc synth --preset demo --out DIR``, ~3-8 min here).
 Each (dataset, preset) runs in its own child process, so the peak resident memory (``ru_maxrss``) is that
@@ -105,7 +112,7 @@ def synth_data(building: str, db_limit: int | None, n_queries: int):
     return ds, _spread(ds.queries, n_queries)
 
 
-def real_data(root: str, db_limit: int | None, n_queries: int):
+def real_data(root: str, db_limit: int | None, n_queries: int, split: str | None = None):
     import importlib.util
 
     spec = importlib.util.spec_from_file_location("real_frames", Path(__file__).parent / "real_frames.py")
@@ -113,9 +120,13 @@ def real_data(root: str, db_limit: int | None, n_queries: int):
     spec.loader.exec_module(mod)
     read_frames = mod.read_frames
 
+    qs = read_frames(root, "300:450:5", as_queries=True).queries
+    if split:
+        src, _ = mod.split_source(split, root, "600:1000", np.array([q.pose.center for q in qs]), 2)
+        ds = src if not isinstance(src, mod.SourceSpec) else mod.read_frames(root, src.frames)
+        return ds, _spread(qs, n_queries)
     step = 10 if not db_limit else max(1, 400 // db_limit)
     ds = read_frames(root, f"600:1000:{step}")
-    qs = read_frames(root, "300:450:5", as_queries=True).queries
     return ds, _spread(qs, n_queries)
 
 
@@ -141,8 +152,8 @@ def run_one(a) -> dict:
     if a.dataset == "synth":
         ds, queries = synth_data(a.building, limit, nq)
     else:
-        ds, queries = real_data(a.rgbd, limit, nq)
-    db_dir = Path(a.work) / f"{a.dataset}_{a.preset}_{len(ds.database)}"
+        ds, queries = real_data(a.rgbd, limit, nq, a.real_split)
+    db_dir = Path(a.work) / f"{a.dataset}{'_' + a.real_split if a.dataset == 'real' and a.real_split else ''}_{a.preset}_{len(ds.database)}"
     if a.dataset == "synth" and a.preset == "default" and a.db_default:
         db_dir, ds, queries = Path(a.db_default), *synth_data(a.building, None, nq)
     if a.dataset == "real" and a.real_db and Store(a.real_db.format(preset=a.preset)).is_complete:
@@ -187,6 +198,8 @@ def main() -> None:
     p.add_argument("--paper-queries", type=int, default=1)
     p.add_argument("--work", default="/tmp/inloc_profile")
     p.add_argument("--json", default=None)
+    p.add_argument("--real-split", default=None, help="a benchmarks/real_frames.py split, e.g. wide0.75")
+    p.add_argument("--old-tree", default=None, help="worktree of an earlier commit: run its src too (old vs new)")
     p.add_argument("--one", nargs=2, metavar=("DATASET", "PRESET"), help=argparse.SUPPRESS)
     a = p.parse_args()
     Path(a.work).mkdir(parents=True, exist_ok=True)
@@ -197,32 +210,39 @@ def main() -> None:
     datasets = [d for d, v in (("synth", a.building), ("real", a.rgbd)) if v]
     if not datasets:
         raise SystemExit("give --building and/or --rgbd")
+    import os
+
+    trees = [("new", str(Path(__file__).resolve().parents[1] / "src"))]
+    if a.old_tree:
+        trees.append(("old", str(Path(a.old_tree).resolve() / "src")))
     rows = []
     for ds in datasets:
         for preset in a.presets.split(","):
-            cmd = [sys.executable, __file__, "--one", ds, preset] + [
-                x for k, v in vars(a).items() if k not in ("one", "presets", "json") and v is not None
-                for x in (f"--{k.replace('_', '-')}", str(v))]
-            t = time.perf_counter()
-            proc = subprocess.run(cmd, capture_output=True, text=True)
-            line = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
-            if proc.returncode != 0 or not line:
-                print(f"{ds}/{preset}: FAILED (rc {proc.returncode})\n{proc.stderr[-2000:]}", flush=True)
-                continue
-            r = json.loads(line[0][len("RESULT "):])
-            r["wall_s"] = time.perf_counter() - t
-            rows.append(r)
-            m = r["median_s"]
-            print(f"{ds}/{preset}: db {r['n_db']}, {r['n_queries']} queries, top-k {r['top_k']}, "
-                  f"top cost {r['top_cost']}, peak {r['rss_peak_mib']:.0f} MiB; " +
-                  ", ".join(f"{s} {m[s]:.2f}" for s in STAGES) + (f" [{r['note']}]" if r["note"] else ""),
-                  flush=True)
-    print("\n| dataset | preset | db / queries | " + " | ".join(STAGES) +
+            for code, src in trees:  # old and new back to back: the same machine state for both
+                cmd = [sys.executable, __file__, "--one", ds, preset] + [
+                    x for k, v in vars(a).items() if k not in ("one", "presets", "json", "old_tree") and v is not None
+                    for x in (f"--{k.replace('_', '-')}", str(v))]
+                env = {**os.environ, "PYTHONPATH": src + os.pathsep + os.environ.get("PYTHONPATH", "")}
+                t = time.perf_counter()
+                proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
+                line = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
+                if proc.returncode != 0 or not line:
+                    print(f"{ds}/{preset}/{code}: FAILED (rc {proc.returncode})\n{proc.stderr[-2000:]}", flush=True)
+                    continue
+                r = json.loads(line[0][len("RESULT "):])
+                r["wall_s"], r["code"] = time.perf_counter() - t, code
+                rows.append(r)
+                m = r["median_s"]
+                print(f"{ds}/{preset}/{code}: db {r['n_db']}, {r['n_queries']} queries, top-k {r['top_k']}, "
+                      f"top cost {r['top_cost']}, peak {r['rss_peak_mib']:.0f} MiB; " +
+                      ", ".join(f"{s} {m[s]:.2f}" for s in STAGES) + (f" [{r['note']}]" if r["note"] else ""),
+                      flush=True)
+    print("\n| dataset | preset | code | db / queries | " + " | ".join(STAGES) +
           " | top cost | build s/img | RSS after build / peak (MiB) |")
-    print("|" + "---|" * (len(STAGES) + 6))
+    print("|" + "---|" * (len(STAGES) + 7))
     for r in rows:
         b = "reused" if r["build_s_per_image"] is None else f"{r['build_s_per_image']:.2f}"
-        print(f"| {r['dataset']} | {r['preset']} | {r['n_db']} / {r['n_queries']} | " +
+        print(f"| {r['dataset']} | {r['preset']} | {r['code']} | {r['n_db']} / {r['n_queries']} | " +
               " | ".join(f"{r['median_s'][s]:.2f}" for s in STAGES) +
               f" | {r['top_cost']} | {b} | {r['rss_build_mib']:.0f} / {r['rss_peak_mib']:.0f} |")
     if a.json:

@@ -181,3 +181,61 @@ def test_coarse_grid_cache_is_bounded_and_exact(tiny_db):
         loc._coarse_cells(i)
     assert len(loc._coarse_cache) == 2 and list(loc._coarse_cache) == [3, 4]
     assert loc._coarse_bytes == sum(g.nbytes() for g in loc._coarse_cache.values())
+
+
+def _same_answers(a: LocalizationResult, b: LocalizationResult) -> bool:
+    return (a.query, a.status, a.db_name, a.reason) == (b.query, b.status, b.db_name, b.reason) and \
+        [c.n_inliers for c in a.candidates] == [c.n_inliers for c in b.candidates] and \
+        (a.pose is None) == (b.pose is None) and (a.pose is None or np.allclose(a.pose.t, b.pose.t, atol=1e-6))
+
+
+def test_batch_on_worker_processes_gives_the_single_process_results(tiny_building, tiny_db, tiny_results,
+                                                                    tmp_path):
+    ds = read_inloc_layout(tiny_building)
+    queries = [Query(q.name, q.image_path, q.camera) for q in ds.queries]
+    loc = Localizer(tiny_db)
+    log = tmp_path / "r.log.jsonl"
+    first = loc.localize_batch(queries[:2], tmp_path / "r.txt", progress=False, workers=2)
+    res = loc.localize_batch(queries, tmp_path / "r.txt", progress=False, workers=2)   # resumes after 2
+    assert [r.query for r in res] == [q.name for q in queries]                         # query order
+    assert all(_same_answers(a, b) for a, b in zip(res, tiny_results))
+    assert all(_same_answers(a, b) for a, b in zip(first, res[:2]))
+    assert len(read_log(log)) == len(queries)                                          # each query once
+
+
+def test_build_on_worker_processes_writes_the_same_shards(tiny_building, tiny_db, tmp_path):
+    import shutil
+
+    out = tmp_path / "db"
+    out.mkdir()
+    shutil.copy(tiny_db / "describer.h5", out / "describer.h5")   # the same DenseVLAD vocabulary
+    build_database(tiny_building, "default", out, progress=False, max_shards=2, workers=2)
+    for i in range(2):
+        with h5py.File(out / "features" / f"shard_{i:05d}.h5") as a, \
+                h5py.File(tiny_db / "features" / f"shard_{i:05d}.h5") as b:
+            assert sorted(a) == sorted(b)
+            for k in a:
+                assert a[k].attrs["name"] == b[k].attrs["name"]
+                assert np.array_equal(a[k]["global_raw"][()], b[k]["global_raw"][()])
+                for n in ("coarse", "fine", "fine_valid"):
+                    assert np.array_equal(a[k]["grids"][n][()], b[k]["grids"][n][()])
+                assert np.array_equal(a[k]["fine_xyz"][()], b[k]["fine_xyz"][()], equal_nan=True)
+
+
+def test_speed_options_keep_the_tiny_answers(tiny_building, tiny_db, tiny_results):
+    """Progressive re-ranking, capped RANSAC, exact pruning and DensePV de-duplication change costs, not the
+    answers on the tiny building (each is a config value; off = the paper's behaviour)."""
+    ds = read_inloc_layout(tiny_building)
+    ref = ds.reference_poses()
+    cfg = get_config("default").replace(**{"homography.rerank_first": 5, "homography.max_tentatives": 64,
+                                           "homography.prune": True, "pv.dedup_position_m": 0.05,
+                                           "pv.dedup_rotation_deg": 2.0})
+    loc = Localizer(tiny_db, cfg)
+    res = [loc.localize(Query(q.name, q.image_path, q.camera)) for q in ds.queries]
+    assert [r.status for r in res] == [r.status for r in tiny_results]
+    from inloc.geometry import pose_error
+
+    for new, old in zip(res, tiny_results):
+        if old.pose is not None and pose_error(ref[old.query], old.pose)[0] < 0.25:   # right answers stay right
+            assert pose_error(ref[new.query], new.pose)[0] < 0.25
+    assert any(r.evidence["n_verified"] < len(r.shortlist) for r in res)   # the options did skip work
