@@ -152,12 +152,13 @@ class HomographyConfig:
                                       # (~10x cheaper per pair: the fine level is matched for the top
                                       # rerank_top only, where the pose needs it)
     retrieval_weight: float = 1.0     # re-rank score = weight * retrieval score + inliers
-    max_tentatives: int = 0           # > 0: each RANSAC fit sees at most this many tentatives (evenly spread),
+    max_tentatives: int = 256         # > 0: each RANSAC fit sees at most this many tentatives (evenly spread),
                                       # its inliers are then counted over ALL of them (the counts only rank
                                       # images); 0 = RANSAC on every tentative (paper)
     prune: bool = False               # skip the RANSAC of images that cannot reach the top rerank_top even
-                                      # if every tentative were an inlier (exact: same top candidates)
-    rerank_first: int = 0             # > 0: verify only the first n shortlisted images, pose + DensePV their
+                                      # if every tentative were an inlier (exact: same top candidates; pruned
+                                      # nothing on real frames, whose images all have many tentatives)
+    rerank_first: int = 30            # > 0: verify only the first n shortlisted images, pose + DensePV their
                                       # top candidates, and stop there if the answer is accepted with
                                       # >= early_min_agreeing agreeing candidates; else verify the rest of
                                       # the shortlist as usual (0 = the whole shortlist at once, paper)
@@ -204,9 +205,10 @@ class PVConfig:
     shared_query_grid: bool = False         # True: query DenseRootSIFT once per query (normalised over the
                                             # whole image) instead of per candidate mask (paper); faster,
                                             # approximate at mask borders
-    dedup_position_m: float = 0.0           # > 0: candidates whose poses agree within this distance...
-    dedup_rotation_deg: float = 0.0         # ...and angle share one rendering and score (that of the best
-                                            # DensePE-ranked of them); 0 = every candidate rendered (paper)
+    dedup_position_m: float = 0.05          # > 0: candidates whose poses agree within this distance...
+    dedup_rotation_deg: float = 2.0         # ...and angle share one rendering and score (the first scored of
+                                            # them); 0 = every candidate rendered (paper). Real wide-baseline
+                                            # frames: ~5 distinct poses among the top 10 at 5 cm / 2 deg
 
 
 @dataclass
@@ -377,6 +379,9 @@ def _paper() -> Config:
     c.pv.point_source = "scan"    # the ONE scan behind the candidate's database image
     c.pv.min_mask_fraction = 0.0
     c.acceptance.enabled = False  # the paper always answers with the best pose
+    # the authors verify the whole shortlist with RANSAC on every tentative and render every candidate
+    c.homography.max_tentatives, c.homography.rerank_first = 0, 0
+    c.pv.dedup_position_m = c.pv.dedup_rotation_deg = 0.0
     return c
 
 
@@ -388,6 +393,7 @@ def _fast() -> Config:
     # the 16/16 + 8/8 grids: ~3x cheaper per pair than the default 24x16 / 6x4 (RESULTS.md "DensePE")
     c.dense.coarse_bin, c.dense.fine_bin, c.dense.fine_stride = 16, 8, 8
     c.retrieval.densevlad.step = 6  # 0.17 vs 0.38 s per 640x480 image; same redkitchen R@5/R@10 (RESULTS.md)
+    c.homography.rerank_first = 10  # of the 30 shortlisted: the head first, the rest when not convincing
     return c
 
 
