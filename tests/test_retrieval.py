@@ -169,7 +169,7 @@ def test_make_global_describer(tmp_path, places):
     d.save(tmp_path / "d.h5")
     np.testing.assert_array_equal(load_global_describer(cfg, tmp_path / "d.h5").describe(places[2][0]),
                                   d.describe(places[2][0]))
-    with pytest.raises(InLocError, match="unknown retrieval method"):
+    with pytest.raises(InLocError, match="retrieval.method: 'bow' is not allowed"):
         make_global_describer(get_config().replace(**{"retrieval.method": "bow"}))
 
 

@@ -65,12 +65,13 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", default="default",
                    help="configuration preset (default | fast | paper) or a config .json file")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a config value, e.g. --set retrieval.top_k=50 (repeatable)")
+                   help="override a config value, e.g. --set retrieval.top_k=50 (repeatable); the value is parsed "
+                   "to the key's type (int, float, true/false, none, a,b,c for tuples, or one of the choices) "
+                   "and checked; unknown keys and bad values stop with an error")
 
 
 def _config_from_args(args: argparse.Namespace):
-    import json
-
+    """The preset with the ``--set`` overrides, each parsed to its field's type and validated."""
     from .config import get_config
 
     cfg = get_config(args.preset)
@@ -79,11 +80,8 @@ def _config_from_args(args: argparse.Namespace):
         if "=" not in kv:
             raise InLocError(f"--set expects KEY=VALUE, got {kv!r}")
         k, v = kv.split("=", 1)
-        try:
-            over[k] = json.loads(v)
-        except json.JSONDecodeError:
-            over[k] = v
-    return cfg.replace(**over) if over else cfg
+        over[k.strip()] = v
+    return cfg.replace_text(over) if over else cfg
 
 
 def _add_rgbd_args(p: argparse.ArgumentParser, what: str) -> None:
@@ -207,7 +205,7 @@ def _cmd_localize(sub) -> None:
 
         loc = Localizer(a.db, _config_from_args(a) if (a.set or a.preset != "default") else None)
         if a.floor:
-            loc.config.retrieval.restrict_to_floor = a.floor
+            loc.config = loc.config.replace(**{"retrieval.restrict_to_floor": a.floor})
         queries = _load_queries(a, loc.store)
         if a.scheduler or a.workers:
             from .distributed import client_for, localize_distributed

@@ -13,39 +13,41 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from dataclasses import dataclass, field, fields, is_dataclass
+from dataclasses import dataclass, field, is_dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
+from . import configcheck
+from .configcheck import Fraction, NonNegFloat, NonNegInt, PosFloat, PosInt
 from .errors import InLocError
 
 
 @dataclass
 class ImageConfig:
-    max_side: int = 1600          # images with a longer side are resized (antialiased) before features
+    max_side: PosInt = 1600          # images with a longer side are resized (antialiased) before features
 
 
 @dataclass
 class DenseVLADConfig:
     """DenseVLAD (Torii et al. CVPR 2015): RootSIFT on a dense grid at several scales, VLAD."""
 
-    bin_sizes: tuple[int, ...] = (4, 6, 8, 10)   # SIFT bin sizes (px): 16/24/32/40 px patches
-    step: int = 4                                 # grid step (px) at the working resolution
-    max_side: int = 640                           # images are resized to this long side first
-    smooth_ratio: float = 1 / 6                   # gaussian sigma = bin / 6 (vl_phow magnif 6)
-    contrast_threshold: float = 0.005             # raw-norm below this: descriptor dropped (vl_phow),
+    bin_sizes: tuple[PosInt, ...] = (4, 6, 8, 10)  # SIFT bin sizes (px): 16/24/32/40 px patches
+    step: PosInt = 4                              # grid step (px) at the working resolution
+    max_side: PosInt = 640                        # images are resized to this long side first
+    smooth_ratio: NonNegFloat = 1 / 6             # gaussian sigma = bin / 6 (vl_phow magnif 6)
+    contrast_threshold: NonNegFloat = 0.005       # raw-norm below this: descriptor dropped (vl_phow),
                                                   # so flat regions do not vote for a word
-    vocab_size: int = 128                         # k-means centres (faiss), learned on the database
-    train_descriptors: int = 200_000              # descriptors sampled to learn the vocabulary
-    vocab_images: int = 120                       # database images (evenly spread) the vocabulary is learned on
+    vocab_size: PosInt = 128                      # k-means centres (faiss), learned on the database
+    train_descriptors: PosInt = 200_000           # descriptors sampled to learn the vocabulary
+    vocab_images: PosInt = 120                    # database images (evenly spread) the vocabulary is learned on
                                                   # (~1700 descriptors each for 200k: enough for 128 words)
-    kmeans_iters: int = 20                        # faiss k-means iterations
-    power_norm: float = 0.5                       # signed power normalisation exponent
+    kmeans_iters: PosInt = 20                     # faiss k-means iterations
+    power_norm: PosFloat = 0.5                    # signed power normalisation exponent
     whiten: bool = True                           # PCA-whitening learned on the database
-    pca_dim: int = 4096                           # output dimension (capped by database size - 1)
-    whiten_train: int = 4096                      # database VLADs sampled to learn the whitening (bounds
+    pca_dim: PosInt = 4096                        # output dimension (capped by database size - 1)
+    whiten_train: PosInt = 4096                   # database VLADs sampled to learn the whitening (bounds
                                                   # memory: N x K*128 floats, and the N x N eigenproblem)
-    whiten_reg: float = 0.0                       # eigenvalue floor = reg * largest eigenvalue: damps
+    whiten_reg: NonNegFloat = 0.0                 # eigenvalue floor = reg * largest eigenvalue: damps
                                                   # noise dims when whitening small databases
     seed: int = 0
 
@@ -59,23 +61,23 @@ class RetrievalGTConfig:
     at distances within a factor ``max_scale``; images with no 3D fall back to pose proximity.
     """
 
-    sample_step: int = 8              # every n-th pixel (both axes) of the database XYZ is tested
-    min_overlap: float = 0.5          # fraction of the sampled valid points that must be visible; strict
+    sample_step: PosInt = 8           # every n-th pixel (both axes) of the database XYZ is tested
+    min_overlap: Fraction = 0.5       # fraction of the sampled valid points that must be visible; strict
                                       # on purpose: on redkitchen (all centres within 2 m) 0.1 / 60 deg / 2x
                                       # made ~85 % of the database positive, 0.5 / 30 deg / 1.5x ~10 %
-    max_angle_deg: float = 30.0       # angle between the two viewing rays of a point
+    max_angle_deg: PosFloat = 30.0    # angle between the two viewing rays of a point
     max_scale: float = 1.5            # max ratio of the point's distances to the two camera centres
-    fallback_distance_m: float = 1.5  # no-XYZ fallback: camera centres within this distance...
-    fallback_angle_deg: float = 45.0  # ...and optical axes within this angle
+    fallback_distance_m: NonNegFloat = 1.5 # no-XYZ fallback: camera centres within this distance...
+    fallback_angle_deg: NonNegFloat = 45.0 # ...and optical axes within this angle
 
 
 @dataclass
 class RetrievalConfig:
-    method: str = "densevlad"                     # "densevlad" | "netvlad"
-    top_k: int = 100                              # candidates shortlisted per query (paper: 100)
+    method: Literal["densevlad", "netvlad"] = "densevlad"
+    top_k: PosInt = 100                           # candidates shortlisted per query (paper: 100)
     restrict_to_floor: str | None = None
     netvlad_weights: str | None = None            # path; else searched in the torch hub cache
-    netvlad_format: str = "auto"                  # "auto" | "matlab" | "pytorch"
+    netvlad_format: Literal["auto", "matlab", "pytorch"] = "auto"
     netvlad_bf16: bool = False                    # CPU bf16 autocast (benchmarks/RESULTS.md: ranking check)
     netvlad_channels_last: bool = False           # channels_last memory format (CPU speed only)
     densevlad: DenseVLADConfig = field(default_factory=DenseVLADConfig)
@@ -98,35 +100,35 @@ class DenseFeatureConfig:
     ~75 % of the float matches exactly (97 % as many correct ones) at 1/32 of the descriptor memory.
     """
 
-    kind: str = "rootsift"        # "rootsift" (training-free) | "vgg16" (conv5/conv3 of NetVLAD)
-    max_side: int = 640           # working resolution (long side) of the dense grids
+    kind: Literal["rootsift", "vgg16"] = "rootsift"  # "rootsift" (training-free) | "vgg16" (conv5/conv3 of NetVLAD)
+    max_side: PosInt = 640        # working resolution (long side) of the dense grids
     upsample: bool = True         # smaller images are upsampled to max_side too: the same relative grid
                                   # for queries and cutouts (320x240 synthetic views: ~1-2 cm vs 4-12 cm)
-    coarse_bin: int = 24          # rootsift: coarse cell size (px) and stride (16/16 + 8/8: ~3x cheaper)
-    coarse_stride: int = 16
-    fine_bin: int = 6             # rootsift: fine cell size (px) and stride
-    fine_stride: int = 4
-    smooth_ratio: float = 1 / 6   # gaussian sigma = bin * smooth_ratio before gradients
-    min_contrast: float = 0.005   # cells with raw descriptor norm / bin^2 (gradient energy per bin area,
+    coarse_bin: PosInt = 24          # rootsift: coarse cell size (px) and stride (16/16 + 8/8: ~3x cheaper)
+    coarse_stride: PosInt = 16
+    fine_bin: PosInt = 6          # rootsift: fine cell size (px) and stride
+    fine_stride: PosInt = 4
+    smooth_ratio: NonNegFloat = 1 / 6  # gaussian sigma = bin * smooth_ratio before gradients
+    min_contrast: NonNegFloat = 0.005   # cells with raw descriptor norm / bin^2 (gradient energy per bin area,
                                   # bin-size independent) below this are dropped (~7 % of a kitchen frame)
     binarize: bool = False        # sign-binarized descriptors + Hamming matching (paper sec. 5.3)
-    binary_threshold: str = "mean"  # "mean": sign(d - mean(d)), since RootSIFT is non-negative;
+    binary_threshold: Literal["mean", "zero"] = "mean"  # "mean": sign(d - mean(d)), since RootSIFT is non-negative;
                                     # "zero": plain sign (the paper's CNN features)
-    storage_dtype: str = "float16"  # float grids on disk: "float16" (half the disk and read time; matched
+    storage_dtype: Literal["float16", "float32"] = "float16"  # float grids on disk: "float16" (half the disk and read time; matched
                                     # in float32 after reading) | "float32" (paper: bit-exact features)
 
 
 @dataclass
 class MatchingConfig:
-    coarse_neighbourhood: int = 1     # fine search under the (2n+1)^2 coarse cells around a match
+    coarse_neighbourhood: NonNegInt = 1    # fine search under the (2n+1)^2 coarse cells around a match
     mutual: bool = True
-    refine: str = "none"              # sub-cell refinement of fine matches: "none" | "parabola" (1-D
+    refine: Literal["none", "parabola", "parabola2"] = "none"  # sub-cell refinement of fine matches: "none" | "parabola" (1-D
                                       # parabola fits on the similarity to the 3x3 neighbouring cells,
                                       # db side) | "parabola2" (both sides); see DenseFeatureConfig
-    chunk: int = 1024                 # coarse matches processed per batch (bounds memory)
-    fine_subsample: int = 1           # k > 1: fine matching on every k-th fine cell, then again at full
+    chunk: PosInt = 1024              # coarse matches processed per batch (bounds memory)
+    fine_subsample: PosInt = 1          # k > 1: fine matching on every k-th fine cell, then again at full
                                       # fine resolution in (2k-1)^2 windows around each match only
-    coarse_cache_mb: int = 512        # coarse grids kept in memory by a Localizer (LRU): a batch of queries
+    coarse_cache_mb: NonNegInt = 512       # coarse grids kept in memory by a Localizer (LRU): a batch of queries
                                       # re-reads the same shortlisted images (~0.6 MB each at 640x480)
 
 
@@ -135,17 +137,17 @@ class HomographyConfig:
     """Verification of tentative matches by up to two homographies (paper: re-ranking 100 -> 10)."""
 
     enabled: bool = True
-    method: str = "usac"              # cv2 estimator: "usac" (LO-RANSAC, the paper's local optimisation;
+    method: Literal["usac", "ransac", "magsac"] = "usac"  # cv2 estimator: "usac" (LO-RANSAC, the paper's local optimisation;
                                       # ~10x faster than "ransac" at 10k iterations, same inliers) | "magsac"
-    max_homographies: int = 2
-    ransac_iters: int = 10_000
-    confidence: float = 0.999
-    threshold_rel: float = 0.05       # inlier transfer error / image width (10 conv3 cells = 80 px @ 1600)
-    min_inliers_rel: float = 0.0133   # accept a homography only with > this * (fine cells) inliers
+    max_homographies: NonNegInt = 2
+    ransac_iters: PosInt = 10_000
+    confidence: Fraction = 0.999
+    threshold_rel: PosFloat = 0.05      # inlier transfer error / image width (10 conv3 cells = 80 px @ 1600)
+    min_inliers_rel: NonNegFloat = 0.0133  # accept a homography only with > this * (fine cells) inliers
                                       # (400 of 200x150 conv3 cells at 1600x1200)
-    min_tentatives: int = 10
-    rerank_top: int = 10              # candidates kept for pose estimation
-    rerank_level: str = "coarse"      # matches verified to re-rank the shortlist: "fine" = coarse-to-fine
+    min_tentatives: NonNegInt = 10
+    rerank_top: PosInt = 10           # candidates kept for pose estimation
+    rerank_level: Literal["fine", "coarse"] = "coarse"  # matches verified to re-rank the shortlist: "fine" = coarse-to-fine
                                       # for every shortlisted image (paper); "coarse" = coarse mutual NN only
                                       # (~10x cheaper per pair: the fine level is matched for the top
                                       # rerank_top only, where the pose needs it)
@@ -154,13 +156,13 @@ class HomographyConfig:
 
 @dataclass
 class PnPConfig:
-    threshold_deg: float = 1.0        # angular inlier threshold; pixels = f * tan(1 deg)
-    max_iters: int = 1000
-    min_iters: int = 100
-    confidence: float = 0.95
-    refine_iters: int = 10            # non-linear refinement rounds on the inliers (LO)
-    min_matches: int = 6
-    xyz_interpolation: str = "nearest"  # "nearest" | "bilinear" lookup of database 3D
+    threshold_deg: PosFloat = 1.0     # angular inlier threshold; pixels = f * tan(1 deg)
+    max_iters: PosInt = 1000
+    min_iters: NonNegInt = 100
+    confidence: Fraction = 0.95
+    refine_iters: NonNegInt = 10          # non-linear refinement rounds on the inliers (LO)
+    min_matches: PosInt = 6
+    xyz_interpolation: Literal["nearest", "bilinear"] = "nearest"  # lookup of database 3D
 
 
 @dataclass
@@ -168,25 +170,25 @@ class PVConfig:
     """DensePV: render the scan from the candidate pose, compare DenseRootSIFT with the query."""
 
     enabled: bool = True
-    render_scale: float | None = None       # fixed scale of the query size; None = auto
-    render_target_pixels: int = 504 * 378  # auto scale: ~the paper's 1/8 of 4032x3024 (never > 1)
-    point_source: str = "nearby"            # "scan": only the candidate's scan (paper) | "nearby": plus the
+    render_scale: PosFloat | None = None    # fixed scale of the query size; None = auto
+    render_target_pixels: PosInt = 504 * 378 # auto scale: ~the paper's 1/8 of 4032x3024 (never > 1)
+    point_source: Literal["scan", "nearby"] = "nearby"  # "scan": only the candidate's scan (paper) | "nearby": plus the
                                             # scans of the same floor whose views centre within
                                             # nearby_radius_m of the candidate pose (fuses RGB-D frames;
                                             # fills what one scan does not see)
-    nearby_radius_m: float = 1.5
-    max_scans: int = 8                      # "nearby": at most this many scans (closest first)
-    max_points: int = 3_000_000             # random subsample above this (bounds rendering time)
-    cache_scans: int = 16                   # scan point clouds kept in memory by the localizer
-    splat: int = 1                          # point splat size in pixels (1 = paper)
+    nearby_radius_m: NonNegFloat = 1.5
+    max_scans: PosInt = 8                   # "nearby": at most this many scans (closest first)
+    max_points: PosInt = 3_000_000            # random subsample above this (bounds rendering time)
+    cache_scans: NonNegInt = 16                # scan point clouds kept in memory by the localizer
+    splat: PosInt = 1                       # point splat size in pixels (1 = paper)
     fill_holes: bool = False                # inpaint blank pixels before DenseSIFT (paper footnote)
-    sift_bin: int = 8
-    sift_step: int = 4
-    sift_smooth: float = 8 / 6
-    contrast_threshold: float = 0.005
-    contrast_measure: str = "mass"          # what the threshold tests: "mass" = VLFeat's dsift norm (sum of
+    sift_bin: PosInt = 8
+    sift_step: PosInt = 4
+    sift_smooth: NonNegFloat = 8 / 6
+    contrast_threshold: NonNegFloat = 0.005
+    contrast_measure: Literal["mass", "l2"] = "mass"  # what the threshold tests: "mass" = VLFeat's dsift norm (sum of
                                             # raw bins / (3 bin + 1)^2, as vl_phow in the paper) | "l2"
-    min_mask_fraction: float = 0.1          # below this fraction of rendered pixels the score is 0: a pose
+    min_mask_fraction: Fraction = 0.1         # below this fraction of rendered pixels the score is 0: a pose
                                             # that sees almost none of the map cannot be verified, and its
                                             # few descriptors gave wrong poses top scores (0 in `paper`)
     shared_query_grid: bool = False         # True: query DenseRootSIFT once per query (normalised over the
@@ -219,27 +221,27 @@ class AcceptanceConfig:
     """
 
     enabled: bool = True
-    min_inliers: int = 15
-    min_inlier_ratio: float = 0.0
+    min_inliers: NonNegInt = 15
+    min_inlier_ratio: Fraction = 0.0
     min_pv_score: float = 0.0
-    agree_position_m: float = 0.5           # candidates whose poses agree within this distance...
-    agree_rotation_deg: float = 10.0        # ...and angle vote for each other
-    min_agreeing: int = 2                   # votes needed (1 = the best pose alone); DensePV: 2, see above
+    agree_position_m: NonNegFloat = 0.5          # candidates whose poses agree within this distance...
+    agree_rotation_deg: NonNegFloat = 10.0       # ...and angle vote for each other
+    min_agreeing: PosInt = 2                  # votes needed (1 = the best pose alone); DensePV: 2, see above
     # added by DensePV (combined rule, see inloc.verify.acceptance): a lone winner (support below
     # min_agreeing) is still accepted when its own evidence is strong; and the winner's PV score must beat
     # the best DISAGREEING candidate's by this factor (1.0 = off: the argmax always passes)
     strong_pv_score: float = float("inf")
-    strong_inlier_ratio: float = 0.25
-    min_pv_margin: float = 1.2
+    strong_inlier_ratio: NonNegFloat = 0.25
+    min_pv_margin: NonNegFloat = 1.2
 
 
 @dataclass
 class EvalConfig:
-    thresholds_m: tuple[float, ...] = (0.25, 0.5, 1.0)
-    threshold_deg: float = 10.0
+    thresholds_m: tuple[PosFloat, ...] = (0.25, 0.5, 1.0)
+    threshold_deg: PosFloat = 10.0
     fine_threshold: tuple[float, float] = (0.05, 5.0)
-    curve_max_m: float = 2.0
-    curve_points: int = 201           # samples of the recall curve over 0..curve_max_m (1 cm steps at 2 m)
+    curve_max_m: PosFloat = 2.0
+    curve_points: PosInt = 201          # samples of the recall curve over 0..curve_max_m (1 cm steps at 2 m)
 
 
 @dataclass
@@ -250,26 +252,26 @@ class BaselineConfig:
     detector is not available in our dependencies.
     """
 
-    sift_max_side: int = 1600            # images are resized (antialiased) to this long side before SIFT
-    sift_max_features: int = 8000        # strongest keypoints kept per image (0 = all)
-    sift_contrast: float = 0.02          # cv2 SIFT contrastThreshold (cv2 default 0.04; lower for weak texture)
+    sift_max_side: PosInt = 1600           # images are resized (antialiased) to this long side before SIFT
+    sift_max_features: NonNegInt = 8000       # strongest keypoints kept per image (0 = all)
+    sift_contrast: NonNegFloat = 0.02         # cv2 SIFT contrastThreshold (cv2 default 0.04; lower for weak texture)
     sift_edge: float = 10.0              # cv2 SIFT edgeThreshold
     match_mutual: bool = True            # SparsePE tentatives: mutual nearest neighbours
-    match_ratio: float | None = None     # Lowe ratio; None = no ratio test (paper: "not applied")
-    verify_model: str = "fundamental"    # SparsePE spatial verification: "fundamental" | "homography"
-    verify_threshold_rel: float = 0.005  # RANSAC threshold / image width (8 px at 1600 px)
-    verify_iters: int = 5000
-    verify_confidence: float = 0.999
-    verify_min_inliers: int = 12         # fewer verified matches -> candidate scores 0
-    pose_top: int = 10                   # re-ranked candidates that get a P3P-LO-RANSAC (paper: 10)
-    direct_top_images: int = 5           # Direct 2D-3D: matches of the images with most matches pooled
+    match_ratio: Fraction | None = None  # Lowe ratio; None = no ratio test (paper: "not applied")
+    verify_model: Literal["fundamental", "homography"] = "fundamental"  # SparsePE spatial verification: "fundamental" | "homography"
+    verify_threshold_rel: PosFloat = 0.005 # RANSAC threshold / image width (8 px at 1600 px)
+    verify_iters: PosInt = 5000
+    verify_confidence: Fraction = 0.999
+    verify_min_inliers: NonNegInt = 12        # fewer verified matches -> candidate scores 0
+    pose_top: PosInt = 10                # re-ranked candidates that get a P3P-LO-RANSAC (paper: 10)
+    direct_top_images: PosInt = 5          # Direct 2D-3D: matches of the images with most matches pooled
     direct_index: str = "Flat"           # faiss index_factory string of the 3D descriptor set
-    bow_vocab_size: int = 4096           # k-means words (paper's DisLoc: 200K; capped by data)
-    bow_train_descriptors: int = 100_000  # k-means sample (CPU cost ~ sample x words x iters)
-    bow_kmeans_iters: int = 10
-    bow_he_bits: int = 64                # Hamming-embedding signature length
-    bow_he_threshold: int = 24           # max Hamming distance of a match (Jegou et al. 2008: 24 of 64)
-    bow_he_sigma: float = 16.0           # match weight exp(-h^2 / sigma^2)
+    bow_vocab_size: PosInt = 4096          # k-means words (paper's DisLoc: 200K; capped by data)
+    bow_train_descriptors: PosInt = 100_000  # k-means sample (CPU cost ~ sample x words x iters)
+    bow_kmeans_iters: PosInt = 10
+    bow_he_bits: PosInt = 64             # Hamming-embedding signature length
+    bow_he_threshold: NonNegInt = 24          # max Hamming distance of a match (Jegou et al. 2008: 24 of 64)
+    bow_he_sigma: PosFloat = 16.0          # match weight exp(-h^2 / sigma^2)
     bow_burstiness: bool = True          # intra-image burstiness normalisation (Jegou et al. 2009)
     seed: int = 0
 
@@ -287,7 +289,10 @@ class Config:
     acceptance: AcceptanceConfig = field(default_factory=AcceptanceConfig)
     evaluation: EvalConfig = field(default_factory=EvalConfig)
     baselines: BaselineConfig = field(default_factory=BaselineConfig)  # issue 8
-    num_threads: int = 2  # threads for the per-candidate stages (PnP, DensePV); results do not depend on it
+    num_threads: PosInt = 2  # threads for the per-candidate stages (PnP, DensePV); results do not depend on it
+
+    def __post_init__(self) -> None:
+        configcheck.check(self)  # every field against its type hint (``inloc.configcheck``)
 
     # ---------------------------------------------------------------------------------- I/O
     def to_dict(self) -> dict[str, Any]:
@@ -295,7 +300,10 @@ class Config:
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> "Config":
-        return _from_dict(cls, d)
+        """A validated Config; missing keys take their defaults, unknown keys and bad values raise InLocError."""
+        if not isinstance(d, dict):
+            raise InLocError(f"a config must be a JSON object, got {type(d).__name__}")
+        return configcheck.from_dict(cls, d)
 
     def save(self, path: str | Path) -> None:
         from .datasets.imageio import write_text
@@ -309,41 +317,29 @@ class Config:
             raise InLocError("config file not found", p)
         try:
             return cls.from_dict(json.loads(p.read_text()))
-        except (json.JSONDecodeError, TypeError) as e:
-            raise InLocError(f"invalid config ({e})", p) from None
+        except json.JSONDecodeError as e:
+            raise InLocError(f"invalid config JSON ({e})", p) from None
+        except InLocError as e:
+            raise InLocError(str(e), p) from None
 
     def replace(self, **overrides: Any) -> "Config":
-        """Copy with dotted overrides, e.g. ``cfg.replace(**{"retrieval.top_k": 50})``."""
+        """A validated copy with dotted overrides, e.g. ``cfg.replace(**{"retrieval.top_k": 50})``; a section
+        may be replaced whole (a dict or a config dataclass). ``self`` is never modified."""
         d = self.to_dict()
         for key, value in overrides.items():
+            configcheck.hint_of(Config, key)  # unknown keys: "did you mean"
             node = d
             *parents, leaf = key.split(".")
             for p in parents:
-                if p not in node or not isinstance(node[p], dict):
-                    raise InLocError(f"unknown config section {key!r}")
                 node = node[p]
-            if leaf not in node:
-                raise InLocError(f"unknown config key {key!r}")
-            node[leaf] = value
+            node[leaf] = dataclasses.asdict(value) if is_dataclass(value) and not isinstance(value, type) else value
         return Config.from_dict(d)
 
-
-def _from_dict(cls: type, d: dict[str, Any]) -> Any:
-    known = {f.name: f for f in fields(cls)}
-    unknown = set(d) - set(known)
-    if unknown:
-        raise InLocError(f"unknown config keys in {cls.__name__}: {sorted(unknown)}")
-    kwargs = {}
-    defaults = cls()
-    for name, value in d.items():
-        current = getattr(defaults, name)
-        if is_dataclass(current):
-            kwargs[name] = _from_dict(type(current), value)
-        elif isinstance(current, tuple) and isinstance(value, list):
-            kwargs[name] = tuple(value)
-        else:
-            kwargs[name] = value
-    return cls(**kwargs)
+    def replace_text(self, overrides: dict[str, str]) -> "Config":
+        """``replace`` with command-line strings (``--set key=value``), each parsed to its field's type:
+        int, float (``inf``), bool (true/false), ``none``, tuples (``4,6,8`` or ``[4,6,8]``), choices."""
+        return self.replace(**{k: configcheck.parse_text(v, configcheck.hint_of(Config, k), k)
+                               for k, v in overrides.items()})
 
 
 def _paper() -> Config:
@@ -378,7 +374,9 @@ PRESETS = {"default": Config, "paper": _paper, "fast": _fast}
 def get_config(name: str = "default") -> Config:
     """A fresh Config of a named preset, or loaded from a JSON file path."""
     if name in PRESETS:
-        return PRESETS[name]()
+        cfg = PRESETS[name]()
+        configcheck.check(cfg)  # presets are made by attribute assignment: check them too
+        return cfg
     if name.endswith(".json"):
         return Config.load(name)
     raise InLocError(f"unknown preset {name!r}; choose one of {sorted(PRESETS)} or a .json file")

@@ -287,9 +287,10 @@ class Localizer:
         self.store.require_complete()
         built = self.store.read_config()
         cfg = built if config is None else (get_config(config) if isinstance(config, str) else config)
-        # Feature settings are fixed at build time: always use the built ones.
-        cfg.retrieval.method, cfg.retrieval.densevlad = built.retrieval.method, built.retrieval.densevlad
-        cfg.dense, cfg.image = built.dense, built.image
+        # Feature settings are fixed at build time: always use the built ones (in a new Config: the
+        # caller's object is never modified).
+        cfg = cfg.replace(**{"retrieval.method": built.retrieval.method, "retrieval.densevlad": built.retrieval.densevlad,
+                             "dense": built.dense, "image": built.image})
         self.config = cfg
         if dataset is None:
             dataset = load_source(self.store.read_source())

@@ -127,8 +127,8 @@ def run_ablation(db_dir: str | Path, queries: Sequence[Query], reference: dict[s
         raise InLocError("ablation: no reference poses to evaluate against")
     cfg = get_config(config) if isinstance(config, str) else config
     loc = Localizer(db_dir, cfg, dataset=dataset)
-    cfg = loc.config
-    cfg.pv.enabled = "global_dense_pv" in rows  # the Localizer run scores DensePV only if that row is asked
+    # the Localizer run scores DensePV only if that row is asked (a new Config: the caller's is not touched)
+    loc.config = cfg = loc.config.replace(**{"pv.enabled": "global_dense_pv" in rows})
     sparse_rows = {"direct", "bow_sparse", "bow_sparse_pv", "global_sparse", "global_sparse_pv"} & set(rows)
     timing = {r: 0.0 for r in rows}
     errors: list[str] = []
