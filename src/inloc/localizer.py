@@ -312,6 +312,16 @@ class Localizer:
         self._coarse_cache: OrderedDict[int, object] = OrderedDict()
         self._coarse_bytes = 0
 
+    def close(self) -> None:
+        """Close the store's open files (also on leaving a ``with Localizer(...) as loc:`` block)."""
+        self.store.close()
+
+    def __enter__(self) -> "Localizer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
     def points_for(self, db_image: DatabaseImage, pose: Pose | None) -> tuple[np.ndarray, np.ndarray]:
         """The coloured points DensePV renders for a candidate (config ``pv.point_source``)."""
         return self._points(db_image, pose)
@@ -369,18 +379,17 @@ class Localizer:
         except Exception as e:  # a bug or a library failure must not kill a batch
             res = LocalizationResult(query.name, "failed", reason=f"{type(e).__name__}: {e}",
                                      evidence={"traceback": traceback.format_exc(limit=5)})
-        res.camera = query.camera
+        try:  # the camera of the pixels the pose and inliers refer to (scaled when image.max_side shrank it)
+            res.camera = query.working_camera(self.config.image.max_side)
+        except InLocError:
+            res.camera = None
         return res
 
     def _localize(self, query: Query, floor: str | None) -> LocalizationResult:
         cfg = self.config
         T: dict[str, float] = {}
         t0 = time.perf_counter()
-        rgb = query.load_image()
-        cam = query.camera
-        if (cam.width, cam.height) != (rgb.shape[1], rgb.shape[0]):
-            raise InLocError(f"query image is {rgb.shape[1]}x{rgb.shape[0]} but its camera is "
-                             f"{cam.width}x{cam.height} (wrong intrinsics?)", query.image_path)
+        rgb, cam = query.load(cfg.image.max_side)  # size checked against the camera; shrunk to image.max_side
         T["load"] = time.perf_counter() - t0
 
         t = time.perf_counter()

@@ -16,12 +16,17 @@ Layout of a store folder::
 
 Every file is written to a temporary name and renamed, so a killed build never leaves a half-written
 file that looks complete; a resumed build skips the shards that exist.
+
+Reading: feature shards stay open while localizing (re-opening an HDF5 file per candidate costs more than
+the read), one handle per thread (the PnP / DensePV stages read on threads, ``inloc.threads``); ``close()``
+(or ``with Store(...) as s:``) closes them all.
 """
 from __future__ import annotations
 
 import hashlib
 import json
 import re
+import threading
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator
@@ -39,6 +44,14 @@ from .features.grids import DenseGrids, read_grids, write_grids
 class Store:
     def __init__(self, root: str | Path) -> None:
         self.root = Path(root)
+        self._handles: dict[int, dict[int, h5py.File]] = {}  # thread id -> shard index -> open file
+        self._lock = threading.Lock()
+
+    def __enter__(self) -> "Store":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     # paths ------------------------------------------------------------------------------------
     config_path = property(lambda self: self.root / "config.json")
@@ -83,6 +96,25 @@ class Store:
             raise InLocError("database folder not found (run `inloc build` first)", self.root)
         if not self.is_complete:
             raise InLocError("database build is unfinished (run `inloc build` again to resume it)", self.root)
+        missing = self.missing_files()
+        if missing:
+            raise InLocError(f"database is damaged: {len(missing)} store file(s) missing (first: "
+                             f"{missing[0].relative_to(self.root)}); delete COMPLETE and run `inloc build` again "
+                             "with the same arguments to recompute them", self.root)
+
+    def missing_files(self) -> list[Path]:
+        """Files a complete store must hold that are not there (e.g. a folder deleted half-way)."""
+        need = [self.config_path, self.source_path, self.names_path, self.global_path, self.index_path,
+                self.root / "build.json"]
+        missing = [p for p in need if not p.is_file()]
+        if (self.root / "build.json").is_file():
+            b = self.read_json(self.root / "build.json")
+            n_shards = -(-int(b["n_images"]) // int(b["shard_size"]))
+            missing += [self.shard_path(i) for i in range(n_shards) if not self.shard_path(i).is_file()]
+        if self.config_path.is_file() and self.read_config().retrieval.method == "densevlad" \
+                and not self.describer_path.is_file():
+            missing.append(self.describer_path)
+        return missing
 
     # small JSON files ------------------------------------------------------------------------
     def write_json(self, path: Path, obj: object) -> None:
@@ -91,7 +123,10 @@ class Store:
     def read_json(self, path: Path) -> object:
         if not path.is_file():
             raise InLocError("missing store file", path)
-        return json.loads(path.read_text())
+        try:
+            return json.loads(path.read_text())
+        except (json.JSONDecodeError, UnicodeDecodeError) as e:
+            raise InLocError(f"corrupt store file ({e})", path) from None
 
     def read_config(self) -> Config:
         return Config.load(self.config_path)
@@ -135,28 +170,49 @@ class Store:
             return [str(f[k].attrs["name"]) for k in keys], np.stack([f[k]["global_raw"][()] for k in keys])
 
     def _shard_handle(self, i: int) -> h5py.File:
-        # Shards stay open while localizing: re-opening an HDF5 file per candidate costs more than the read.
-        handles = self.__dict__.setdefault("_handles", {})
-        if i not in handles:
+        """This thread's open handle of shard ``i`` (handles of finished threads are closed here)."""
+        me = threading.get_ident()
+        handles = self._handles.get(me)
+        if handles is None or i not in handles:
             try:
-                handles[i] = h5py.File(self.shard_path(i), "r")
+                f = h5py.File(self.shard_path(i), "r")
             except OSError as e:
                 raise InLocError(f"cannot read HDF5 file ({e})", self.shard_path(i)) from None
+            with self._lock:
+                alive = {t.ident for t in threading.enumerate()}
+                for tid in [t for t in self._handles if t not in alive]:  # thread pools come and go per query
+                    for g in self._handles.pop(tid).values():
+                        g.close()
+                handles = self._handles.setdefault(me, {})
+                handles[i] = f
         return handles[i]
+
+    def _item(self, index: int, shard_size: int) -> h5py.Group:
+        key = f"{index % shard_size:06d}"
+        f = self._shard_handle(index // shard_size)
+        if key not in f:
+            raise InLocError(f"database image {index} is not in its feature shard (damaged store?)", f.filename)
+        return f[key]
 
     def read_grids(self, index: int, shard_size: int, coarse_only: bool = False) -> DenseGrids:
         """Dense grids of the database image at ``index`` (index order = names.json)."""
-        f = self._shard_handle(index // shard_size)
-        return read_grids(f[f"{index % shard_size:06d}"]["grids"], coarse_only)
+        return read_grids(self._item(index, shard_size)["grids"], coarse_only)
 
     def read_fine_xyz(self, index: int, shard_size: int) -> np.ndarray | None:
         """World points at the fine cell centres of image ``index``, or None (a store built without them)."""
-        g = self._shard_handle(index // shard_size)[f"{index % shard_size:06d}"]
+        g = self._item(index, shard_size)
         return g["fine_xyz"][()] if "fine_xyz" in g else None
 
     def close(self) -> None:
-        for f in self.__dict__.pop("_handles", {}).values():
-            f.close()
+        """Close every open shard handle (of every thread); the store can still be read afterwards."""
+        with self._lock:
+            handles, self._handles = self._handles, {}
+        for per_thread in handles.values():
+            for f in per_thread.values():
+                f.close()
 
     def __getstate__(self) -> dict:  # picklable for dask: open handles stay behind
         return {"root": self.root}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["root"])

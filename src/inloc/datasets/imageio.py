@@ -13,18 +13,79 @@ import numpy as np
 from ..errors import InLocError
 
 
-def read_rgb(path: str | Path) -> np.ndarray:
-    """HxWx3 uint8 RGB; raises InLocError for a missing, truncated or undecodable file."""
-    path = Path(path)
+# EXIF orientation (tag 0x0112) -> the transform that shows the image upright (as PIL's exif_transpose)
+_ORIENT = {
+    2: lambda a: a[:, ::-1], 3: lambda a: a[::-1, ::-1], 4: lambda a: a[::-1],
+    5: lambda a: a.swapaxes(0, 1), 6: lambda a: np.rot90(a, -1), 7: lambda a: a.swapaxes(0, 1)[::-1, ::-1],
+    8: lambda a: np.rot90(a, 1),
+}
+
+
+def _header(path: Path) -> tuple[int, int, int]:
+    """(stored width, stored height, EXIF orientation 1..8) from the file header, without decoding."""
+    import warnings
+
+    from PIL import Image
+
     if not path.is_file():
         raise InLocError("image file not found", path)
+    if path.stat().st_size == 0:
+        raise InLocError("image file is empty (0 bytes)", path)
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # PIL's DecompressionBombWarning: we resize big images on load
+            with Image.open(path) as im:
+                w, h = im.size
+                try:
+                    o = int(im.getexif().get(0x0112, 1))
+                except Exception:  # a broken EXIF block is not a broken image
+                    o = 1
+    except Exception as e:  # PIL raises many types for a bad header
+        raise InLocError(f"not a readable image ({type(e).__name__}: {e})", path) from None
+    return int(w), int(h), (o if o in _ORIENT else 1)
+
+
+def image_size(path: str | Path) -> tuple[int, int]:
+    """(width, height) of the image as ``read_rgb`` returns it (EXIF orientation applied), from the header."""
+    w, h, o = _header(Path(path))
+    return (h, w) if o >= 5 else (w, h)
+
+
+def fit_size(width: int, height: int, max_side: int | None) -> tuple[int, int]:
+    """(w, h) after shrinking so the long side is at most ``max_side`` (never enlarged)."""
+    if not max_side or max(width, height) <= max_side:
+        return width, height
+    s = max_side / max(width, height)
+    return max(1, round(width * s)), max(1, round(height * s))
+
+
+def read_rgb(path: str | Path, max_side: int | None = None) -> np.ndarray:
+    """HxWx3 uint8 RGB, upright (EXIF orientation applied, as ``image_size`` reports it); grayscale, 16-bit
+    and RGBA files are converted (8-bit, alpha dropped). With ``max_side``, a larger image is shrunk
+    (INTER_AREA) so its long side is ``max_side``; JPEGs are decoded at 1/2, 1/4 or 1/8 scale first
+    (libjpeg DCT scaling), so a huge photo never needs its full-size pixels in memory. Raises InLocError
+    for a missing, empty, truncated or undecodable file.
+
+    The only image reader: size checks and pixels agree because both come from here (OpenCV's own EXIF
+    handling is switched off: it is not applied by its reduced-scale decoders)."""
+    path = Path(path)
+    sw, sh, orient = _header(path)
+    tw, th = fit_size(sw, sh, max_side)
     data = np.fromfile(str(path), dtype=np.uint8)
-    img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
-    if img is None:
-        raise InLocError("cannot decode image (corrupt, truncated or unknown format)", path)
     if path.suffix.lower() in (".jpg", ".jpeg") and not _jpeg_complete(data):
         raise InLocError("JPEG is truncated (no end-of-image marker)", path)
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    flag = cv2.IMREAD_COLOR
+    for r, f in ((8, cv2.IMREAD_REDUCED_COLOR_8), (4, cv2.IMREAD_REDUCED_COLOR_4), (2, cv2.IMREAD_REDUCED_COLOR_2)):
+        if -(-sw // r) >= tw and -(-sh // r) >= th and (tw, th) != (sw, sh):
+            flag = f
+            break
+    img = cv2.imdecode(data, flag | cv2.IMREAD_IGNORE_ORIENTATION)
+    if img is None:
+        raise InLocError("cannot decode image (corrupt, truncated or unknown format)", path)
+    if (img.shape[1], img.shape[0]) != (tw, th):
+        img = cv2.resize(img, (tw, th), interpolation=cv2.INTER_AREA)
+    img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+    return np.ascontiguousarray(_ORIENT[orient](img)) if orient != 1 else img
 
 
 def _jpeg_complete(data: np.ndarray) -> bool:

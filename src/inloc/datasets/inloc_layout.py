@@ -48,17 +48,7 @@ def iphone7_camera(width: int = IPHONE7_SIZE[0], height: int = IPHONE7_SIZE[1]) 
     return full if (width, height) == (fw, fh) else full.scaled(width, height)
 
 
-def image_size(path: Path) -> tuple[int, int]:
-    """(width, height) from the file header (no decoding)."""
-    from PIL import Image
-
-    try:
-        with Image.open(path) as im:
-            return im.size
-    except FileNotFoundError:
-        raise InLocError("image file not found", path) from None
-    except Exception as e:  # PIL raises many types for a bad header
-        raise InLocError(f"cannot read image header ({e})", path) from None
+image_size = imageio.image_size  # (width, height) as read_rgb returns it: EXIF orientation applied
 
 
 # -------------------------------------------------------------------------------------- .mat files

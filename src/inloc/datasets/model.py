@@ -81,12 +81,36 @@ class DatabaseImage:
 class Query:
     name: str
     image_path: Path
-    camera: Camera
+    camera: Camera | None     # None: could not be determined (``problem`` says why; the query fails alone)
     pose: Pose | None = None  # reference pose, if known (never read by the localizer)
     floor: str | None = None
+    problem: str | None = None  # why this query cannot be localized, found while listing it (e.g. no header)
 
     def load_image(self) -> np.ndarray:
+        """The full-size upright RGB image."""
         return imageio.read_rgb(self.image_path)
+
+    def working_camera(self, max_side: int | None) -> Camera:
+        """The camera of the image as ``load(max_side)`` returns it (scaled when the image is shrunk)."""
+        if self.camera is None:
+            raise InLocError(self.problem or "no camera for this query", self.image_path)
+        w, h = imageio.fit_size(self.camera.width, self.camera.height, max_side)
+        return self.camera if (w, h) == (self.camera.width, self.camera.height) else self.camera.scaled(w, h)
+
+    def load(self, max_side: int | None = None) -> tuple[np.ndarray, Camera]:
+        """(RGB, camera) for localization: the size is checked against the camera from the header first
+        (InLocError on a mismatch), then the image is decoded shrunk to ``max_side`` (config
+        ``image.max_side``) with the camera scaled to match, so a huge photo costs no full-size decode."""
+        cam = self.working_camera(max_side)
+        w, h = imageio.image_size(self.image_path)
+        if (w, h) != (self.camera.width, self.camera.height):
+            raise InLocError(f"query image is {w}x{h} but its camera is {self.camera.width}x{self.camera.height} "
+                             "(wrong intrinsics?)", self.image_path)
+        rgb = imageio.read_rgb(self.image_path, max_side)
+        if (rgb.shape[1], rgb.shape[0]) != (cam.width, cam.height):  # cannot happen: one size rule (fit_size)
+            raise InLocError(f"decoded {rgb.shape[1]}x{rgb.shape[0]}, expected {cam.width}x{cam.height}",
+                             self.image_path)
+        return rgb, cam
 
 
 @dataclass(frozen=True)

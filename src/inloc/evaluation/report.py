@@ -115,7 +115,9 @@ def write_report(results: list["LocalizationResult"], loc: "Localizer", referenc
         from ..datasets.imageio import read_rgb
 
         try:
-            panels = _query_panels(r, loc, read_rgb(paths[r.query]), img_dir)
+            # at the size the run used (image.max_side): inliers and the pose refer to those pixels
+            max_side = max(r.camera.width, r.camera.height) if r.camera is not None else None
+            panels = _query_panels(r, loc, read_rgb(paths[r.query], max_side), img_dir)
         except Exception as e:  # a report never dies because one query cannot be drawn
             panels = {"note": f"cannot draw: {e}"}
         if r.query in reference and r.pose is not None:

@@ -28,6 +28,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from ..errors import InLocError
+
 N_ORI = 8
 N_BINS = 4
 WINDOW_SIZE = 2.0
@@ -114,7 +116,7 @@ def dense_sift(gray: np.ndarray, bin_size: int, step: int, smooth_sigma: float |
     """Dense (Root)SIFT of a float gray image (see the module docstring for the exact definition)."""
     gray = np.asarray(gray, np.float32)
     if gray.ndim != 2:
-        raise ValueError(f"dense_sift expects a 2-D gray image, got {gray.shape}")
+        raise InLocError(f"dense_sift expects a 2-D gray image, got {gray.shape}")
     planes = orientation_planes(gray, smooth_sigma)
     k = triangular_kernel(bin_size)
     for o in range(N_ORI):
@@ -138,6 +140,6 @@ def dense_sift(gray: np.ndarray, bin_size: int, step: int, smooth_sigma: float |
     elif contrast == "l2":
         desc, norm = normalize_sift(raw, contrast_threshold, root)
     else:
-        raise ValueError(f"dense_sift: contrast must be 'l2' or 'mass', got {contrast!r}")
+        raise InLocError(f"dense_sift: contrast must be 'l2' or 'mass', got {contrast!r}")
     half = (N_BINS - 1) / 2 * bin_size
     return DenseDescriptors(desc, x0 + half, y0 + half, norm)
