@@ -11,8 +11,14 @@ import sys
 from .errors import InLocError
 
 
+EXIT_CODES = """exit codes: 0 done (every query localized or rejected); 1 done, but one or more queries failed
+(their reasons are in the log); 2 an error stopped the command (the message names the file and the
+problem); 130 interrupted (everything finished so far is on disk: re-run the same command to resume)"""
+
+
 def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="inloc", description="Indoor visual localization (InLoc) toolbox.")
+    p = argparse.ArgumentParser(prog="inloc", description="Indoor visual localization (InLoc) toolbox.",
+                                epilog=EXIT_CODES)
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, fn in sorted(globals().items()):
         if name.startswith("_cmd_") and callable(fn):
@@ -27,6 +33,9 @@ def main(argv: list[str] | None = None) -> int:
     except InLocError as e:
         print(f"inloc: error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("inloc: interrupted; what finished is on disk: re-run the same command to resume", file=sys.stderr)
+        return 130
 
 
 def _cmd_evaluate(sub) -> None:
@@ -110,7 +119,7 @@ def _spec_from_args(root: str, args: argparse.Namespace):
 
     return make_spec(root, frames=args.frames, color_intrinsics=args.color_intrinsics,
                      depth_intrinsics=args.depth_intrinsics, depth_to_color=args.depth_to_color,
-                     registered=args.registered)
+                     registered=args.registered, skip_bad=bool(getattr(args, "skip_bad", False)))
 
 
 def _cmd_build(sub) -> None:
@@ -119,9 +128,16 @@ def _cmd_build(sub) -> None:
                        "every database image of SOURCE and store them under --out. SOURCE is an InLoc-layout "
                        "folder (database/cutouts/..., e.g. a synthetic building) or a 7-Scenes-style RGB-D frames "
                        "folder (frame-N.color.jpg / .depth.png / .pose.txt, directly or under frames/). "
-                       "An interrupted build resumes when re-run with the same arguments.")
+                       "An interrupted build resumes when re-run with the same arguments. Bad inputs (a frame "
+                       "with a NaN or unreadable pose, a missing depth or .mat file, an unreadable or truncated "
+                       "image) are reported all together, each named, and the build stops (what was computed is "
+                       "kept); with --skip-bad they are left out, each with a warning.",
+                       epilog=EXIT_CODES)
     p.add_argument("source")
     p.add_argument("--out", required=True, help="database folder to create")
+    p.add_argument("--skip-bad", action="store_true",
+                   help="leave out bad database inputs (each with a warning) instead of stopping; recorded in "
+                        "the store, so localization opens the dataset the same way")
     _add_config_args(p)
     _add_rgbd_args(p, "when SOURCE is a frames folder")
     _add_dask_args(p)
@@ -151,6 +167,8 @@ def _load_queries(a, store):
 
     q = Path(a.queries)
     intr = getattr(a, "intrinsics", None)
+    if intr:
+        rgbd_frames.parse_intrinsics(intr, 1, 1)  # a bad --intrinsics (e.g. NaN in the file) stops here, once
     if q.is_file():
         files = [q]
     elif q.is_dir() and (q / "database" / "cutouts").is_dir():
@@ -158,8 +176,9 @@ def _load_queries(a, store):
         qs = ds.queries
         if intr:
             qs = [Query(x.name, x.image_path, rgbd_frames.parse_intrinsics(intr, x.camera.width, x.camera.height))
-                  for x in qs]
-        return [Query(x.name, x.image_path, x.camera) for x in qs]  # reference poses are never read here
+                  if x.camera is not None else x for x in qs]
+        # reference poses are never read here; a query without a camera carries its problem (it fails alone)
+        return [Query(x.name, x.image_path, x.camera, problem=x.problem) for x in qs]
     elif q.is_dir():
         try:
             kind = detect_kind(q)
@@ -177,9 +196,12 @@ def _load_queries(a, store):
         raise InLocError("no query images found", q)
     out = []
     for f in files:
-        w, h = inloc_layout.image_size(f)
-        cam = rgbd_frames.parse_intrinsics(intr, w, h) if intr else inloc_layout.iphone7_camera(w, h)
-        out.append(Query(f.name, f, cam))
+        try:  # an unreadable image must not stop the others: its query fails alone, with the reason
+            w, h = inloc_layout.image_size(f)
+            cam = rgbd_frames.parse_intrinsics(intr, w, h) if intr else inloc_layout.iphone7_camera(w, h)
+            out.append(Query(f.name, f, cam))
+        except InLocError as e:
+            out.append(Query(f.name, f, None, problem=str(e)))
     return out
 
 
@@ -189,7 +211,13 @@ def _cmd_localize(sub) -> None:
                        "world->camera; rejected and failed queries are left out) plus a JSON-lines log with "
                        "every stage's evidence (--out with .log.jsonl) and the config used (.config.json). "
                        "QUERIES is one image, a folder of images, an InLoc-layout folder (its query/ images) or "
-                       "an RGB-D frames folder (poses in it are never read).")
+                       "an RGB-D frames folder (poses in it are never read). A query that cannot be read (not an "
+                       "image, empty, truncated, size contradicting its intrinsics) gets a 'failed' record with "
+                       "the reason; the others run. Existing files: the log is resumed (queries already in it "
+                       "are not run again; delete it to re-run them), the results file and .config.json are "
+                       "overwritten (atomically, at the end) with this run's queries. Two runs cannot write the "
+                       "same log at once (the second stops with an error).",
+                       epilog=EXIT_CODES)
     p.add_argument("db", help="database folder made by `inloc build`")
     p.add_argument("--queries", required=True)
     p.add_argument("--out", required=True, help="results file to write")
@@ -216,6 +244,10 @@ def _cmd_localize(sub) -> None:
             res = loc.localize_batch(queries, a.out)
         counts = {s: sum(r.status == s for r in res) for s in ("localized", "rejected", "failed")}
         print(f"{len(res)} queries: " + ", ".join(f"{v} {k}" for k, v in counts.items()) + f" -> {a.out}")
+        for r in res:
+            if r.status == "failed":
+                print(f"  failed: {r.query}: {r.reason}", file=sys.stderr)
+        return 1 if counts["failed"] else 0
     p.set_defaults(func=run)
 
 

@@ -199,7 +199,7 @@ def build_database(source: str | Path | SourceSpec | Dataset, config: Config | s
     if max_shards is not None:
         todo = todo[:max_shards]
     tasks = [(i, db[i * shard_size:(i + 1) * shard_size]) for i in todo]
-    mapper = map_shards or (lambda ts, cfg, desc: ((i, compute_shard(imgs, cfg, desc, cnn)) for i, imgs in ts))
+    mapper = map_shards or (lambda ts, cfg, desc: _local_shards(ts, cfg, desc, cnn))
     bar = tqdm(total=len(db), desc="features", disable=not progress, initial=(n_shards - len(todo)) * shard_size)
     for i, recs in mapper(tasks, config, describer):  # the caller's process is the only writer
         store.write_shard(i, recs)
@@ -259,22 +259,49 @@ def _vocabulary_describer(config: Config, store: Store, db: Sequence[DatabaseIma
 
 def compute_shard(images: Sequence[DatabaseImage], config: Config, describer, cnn=None) -> list[tuple]:
     """Feature records (name, dense grids, raw global descriptor, world points at the fine cell centres)
-    of a run of database images (``Store.write_shard``)."""
+    of a run of database images (``Store.write_shard``). Every image is tried: one InLocError lists all the
+    images of the shard that could not be read."""
     if cnn is None and (config.retrieval.method == "netvlad" or config.dense.kind == "vgg16"):
         cnn = load_cnn(config)
-    out = []
+    out, bad = [], []
     for d in images:
-        g, glob = describe_image(d.load_image(), config, describer, cnn, raw=True)
-        X, ok = lift_points(g.fine_xy, d.load_xyz(), "nearest")
+        try:
+            rgb, xyz = d.load_image(), d.load_xyz()
+        except InLocError as e:
+            bad.append(str(e))
+            continue
+        g, glob = describe_image(rgb, config, describer, cnn, raw=True)
+        X, ok = lift_points(g.fine_xy, xyz, "nearest")
         X[~ok] = np.nan
         out.append((d.name, for_storage(g, config.dense.storage_dtype), glob, X.astype(np.float32)))
+    if bad:
+        raise InLocError("\n  ".join(bad))
     return out
+
+
+def _local_shards(tasks, config: Config, describer, cnn):
+    """The in-process ``map_shards``: every shard is computed; the bad images of all of them are reported
+    together at the end (the good shards are written by then, so a fixed re-run resumes)."""
+    bad = []
+    for i, imgs in tasks:
+        try:
+            recs = compute_shard(imgs, config, describer, cnn)
+        except InLocError as e:
+            bad.append(str(e))
+            continue
+        yield i, recs
+    if bad:
+        raise InLocError("database images that cannot be read (fix or remove them, then run the build again; "
+                         "finished shards are kept):\n  " + "\n  ".join(bad))
 
 
 def _iter_images(db: Sequence[DatabaseImage], idx: Iterable[int], progress: bool, desc: str):
     idx = list(idx)
     for i in tqdm(idx, desc=desc, disable=not progress):
-        yield db[i].load_image()
+        try:
+            yield db[i].load_image()
+        except InLocError:  # an unreadable image is reported with all the others by the feature shards
+            continue
 
 
 # ------------------------------------------------------------------------------------- localize
@@ -477,19 +504,19 @@ class Localizer:
 
     def localize_batch(self, queries: Sequence[Query], results_path: str | Path | None = None,
                        log_path: str | Path | None = None, progress: bool = True) -> list[LocalizationResult]:
-        """Localize many queries. One failure never stops the batch. Writes the submission file
-        (localized queries only, as the benchmark expects), a JSON-lines log of every query's evidence
-        and the config used. Resumable: queries already in the log are not run again."""
+        """Localize many queries. One failure never stops the batch (a query that cannot be read gets its
+        'failed' record with the reason). Writes the submission file (localized queries only, as the
+        benchmark expects; rewritten whole, atomically, at the end), a JSON-lines log of every query's
+        evidence (appended and flushed as each query finishes; locked against a second writer) and the
+        config used. Resumable: queries already in the log are not run again (an interrupt loses nothing
+        finished)."""
+        from .runlog import RunLog
+
         log_path = Path(log_path) if log_path else (Path(results_path).with_suffix(".log.jsonl")
                                                     if results_path else None)
-        done: dict[str, LocalizationResult] = {}
-        if log_path is not None and log_path.is_file():
-            for line in log_path.read_text().splitlines():
-                if line.strip():
-                    r = LocalizationResult.from_json(json.loads(line))
-                    done[r.query] = r
+        log = RunLog(log_path) if log_path is not None else None
+        done = log.done if log is not None else {}
         results = []
-        fh = open(log_path, "a") if log_path is not None else None
         try:
             for q in tqdm(queries, desc="localize", disable=not progress):
                 if q.name in done:
@@ -497,23 +524,22 @@ class Localizer:
                     continue
                 r = self.localize(q)
                 results.append(r)
-                if fh is not None:
-                    fh.write(json.dumps(r.to_json()) + "\n")
-                    fh.flush()
+                if log is not None:
+                    log.write(r)
+            if results_path is not None:
+                write_results(results_path, {r.query: r.pose for r in results if r.localized})
+                self.config.save(Path(results_path).with_suffix(".config.json"))
         finally:
-            if fh is not None:
-                fh.close()
-        if results_path is not None:
-            write_results(results_path, {r.query: r.pose for r in results if r.localized})
-            self.config.save(Path(results_path).with_suffix(".config.json"))
+            if log is not None:
+                log.close()
         return results
 
 
 def read_log(path: str | Path) -> list[LocalizationResult]:
-    p = Path(path)
-    if not p.is_file():
-        raise InLocError("log file not found", p)
-    return [LocalizationResult.from_json(json.loads(l)) for l in p.read_text().splitlines() if l.strip()]
+    """The records of a run log (``inloc.runlog``; a last line cut short by a kill is ignored)."""
+    from .runlog import read_log as _read
+
+    return _read(path)
 
 
 def queries_from_images(paths: Sequence[Path], camera_for) -> list[Query]:

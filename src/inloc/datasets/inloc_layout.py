@@ -142,8 +142,15 @@ def _read_floors(path: Path) -> dict[str, str]:
 
 # ------------------------------------------------------------------------------------------ reader
 def read_inloc_layout(root: str | Path, query_camera: Camera | None = None,
-                      query_dir: str = "query/iphone7") -> Dataset:
-    """Read an InLoc-layout folder (real InLoc data or one written by ``InLocWriter``)."""
+                      query_dir: str = "query/iphone7", skip_bad: bool = False) -> Dataset:
+    """Read an InLoc-layout folder (real InLoc data or one written by ``InLocWriter``).
+
+    Bad database inputs (a cutout name out of pattern, a missing .mat, an unreadable image header, a
+    missing or broken alignment) are all found in one pass: an InLocError lists every one, or, with
+    ``skip_bad``, each is left out with a warning. A query image that cannot be read is kept as a query
+    with its ``problem`` (it fails alone when localized)."""
+    from .rgbd_frames import report_bad
+
     root = Path(root)
     cut_root = root / "database" / "cutouts"
     if not cut_root.is_dir():
@@ -152,32 +159,43 @@ def read_inloc_layout(root: str | Path, query_camera: Camera | None = None,
     db_poses = read_results(root / "database" / "poses.txt") if (root / "database/poses.txt").is_file() else {}
     database: list[DatabaseImage] = []
     scans: dict[str, Scan] = {}
+    bad: list[InLocError] = []
     for floor_dir in sorted(p for p in cut_root.iterdir() if p.is_dir()):
         floor = floor_dir.name
         for scan_dir in sorted(p for p in floor_dir.iterdir() if p.is_dir()):
             jpgs = sorted(scan_dir.glob("*.jpg")) + sorted(scan_dir.glob("*.JPG"))
-            if not jpgs:
+            named = [(j, CUTOUT_RE.match(j.name)) for j in jpgs]
+            bad += [InLocError("cutout name does not match <scene>_cutout_<scan>_<yaw>_<pitch>.jpg", j)
+                    for j, m in named if not m]
+            named = [(j, m) for j, m in named if m]
+            if not named:
                 continue
-            m0 = CUTOUT_RE.match(jpgs[0].name)
-            if not m0:
-                raise InLocError("cutout name does not match <scene>_cutout_<scan>_<yaw>_<pitch>.jpg", jpgs[0])
-            scene, scan_id = m0["scene"], m0["scan"]
-            P = read_alignment(root / "database/alignments" / floor / "transformations" /
-                               f"{scene}_trans_{scan_id}.txt")
+            scene, scan_id = named[0][1]["scene"], named[0][1]["scan"]
+            try:
+                P = read_alignment(root / "database/alignments" / floor / "transformations" /
+                                   f"{scene}_trans_{scan_id}.txt")
+            except InLocError as e:
+                bad.append(InLocError(f"{e} (needed by the {len(named)} cutouts of scan {floor}/{scan_id})"))
+                continue
             scan_key = f"{floor}/{scan_id}"
             ptx = root / "scans" / floor / f"{scene}_scan_{scan_id}.ptx.mat"
             if ptx.is_file():
                 scans[scan_key] = Scan(scan_key, floor, MatScanPoints(ptx, P), P)
             floor_to_scan = Pose(P[:3, :3], P[:3, 3]).inverse()
-            for jpg in jpgs:
-                m = CUTOUT_RE.match(jpg.name)
-                if not m:
-                    raise InLocError("cutout name does not match <scene>_cutout_<scan>_<yaw>_<pitch>.jpg", jpg)
+            for jpg, m in named:
                 name = str(jpg.relative_to(cut_root))
-                cam = db_cams.get(name) or Camera.from_fov(*image_size(jpg), DB_FOV_DEG)
-                pose = db_poses.get(name) or cutout_pose_in_scan(int(m["yaw"]), int(m["pitch"])) @ floor_to_scan
                 mat = jpg.with_name(jpg.name + ".mat")
+                if not mat.is_file():
+                    bad.append(InLocError("cutout 3D file (.jpg.mat with XYZcut) not found", mat))
+                    continue
+                try:
+                    cam = db_cams.get(name) or Camera.from_fov(*image_size(jpg), DB_FOV_DEG)
+                except InLocError as e:
+                    bad.append(e)
+                    continue
+                pose = db_poses.get(name) or cutout_pose_in_scan(int(m["yaw"]), int(m["pitch"])) @ floor_to_scan
                 database.append(DatabaseImage(name, jpg, cam, pose, floor, scan_key, MatCutoutXYZ(mat, P)))
+    report_bad(bad, skip_bad, root)
     if not database:
         raise InLocError("no cutouts found under database/cutouts/<FLOOR>/<scan>/", root)
     queries = _read_queries(root, query_camera, query_dir)
@@ -198,8 +216,11 @@ def _read_queries(root: Path, query_camera: Camera | None, query_dir: str) -> li
         if p.suffix.lower() not in (".jpg", ".jpeg", ".png"):
             continue
         name = p.name
-        cam = query_camera or cams.get(name) or iphone7_camera(*image_size(p))
-        out.append(Query(name, p, cam, refs.get(name), floors.get(name)))
+        try:  # an unreadable query image fails alone when localized (Query.problem), not the whole layout
+            cam, problem = query_camera or cams.get(name) or iphone7_camera(*image_size(p)), None
+        except InLocError as e:
+            cam, problem = None, str(e)
+        out.append(Query(name, p, cam, refs.get(name), floors.get(name), problem))
     return out
 
 

@@ -246,13 +246,32 @@ class FramePoints:
 
 
 # ------------------------------------------------------------------------------------------- reader
+def report_bad(bad: list[InLocError], skip: bool, root: Path) -> None:
+    """Every bad input of a dataset at once: one InLocError listing them all, or (``skip``) a warning each."""
+    if not bad:
+        return
+    if skip:
+        import warnings
+
+        for e in bad:
+            warnings.warn(f"skipped: {e}", stacklevel=3)
+        return
+    raise InLocError(f"{len(bad)} bad input(s), fix them or pass --skip-bad (skip_bad=True) to leave them out:\n  "
+                     + "\n  ".join(str(e) for e in bad), root)
+
+
 def read_rgbd_frames(root: str | Path, frames: slice | range | None, color_camera: Camera,
                      depth_camera: Camera, depth_to_color: Pose | None = None, registered: bool = False,
-                     depth_scale: float = 1000.0, floor: str = "scene", as_queries: bool = False) -> Dataset:
+                     depth_scale: float = 1000.0, floor: str = "scene", as_queries: bool = False,
+                     skip_bad: bool = False) -> Dataset:
     """RGB-D frames -> Dataset. Database images carry the COLOUR camera's world -> camera pose
     (``depth_to_color @ depth pose``) and registered world XYZ; each frame is also a Scan named like the
     frame (``frame-000300``). ``registered=True``: depth already in the colour camera (extrinsic ignored).
-    ``as_queries=True``: the frames become Queries (colour camera, reference pose) and the database is empty."""
+    ``as_queries=True``: the frames become Queries (colour camera, reference pose) and the database is empty;
+    a frame whose pose cannot be read is still a query, without a reference pose.
+
+    Bad frames (unreadable or NaN pose, missing depth) are all found in one pass: an InLocError lists every
+    one of them, or, with ``skip_bad``, each is left out with a warning."""
     root = Path(root)
     if color_camera is None or depth_camera is None:
         raise InLocError("RGB-D frames need both colour and depth intrinsics", root)
@@ -274,21 +293,31 @@ def read_rgbd_frames(root: str | Path, frames: slice | range | None, color_camer
     database: list[DatabaseImage] = []
     queries: list[Query] = []
     scans: dict[str, Scan] = {}
+    bad: list[InLocError] = []
     for n in chosen:
         cpath = all_frames[n]
         stem = _stem(cpath)
-        pose_depth = read_frame_pose(cpath.with_name(f"{stem}.pose.txt"))
-        pose = pose_depth if d2c is None else d2c @ pose_depth
+        try:
+            pose_depth = read_frame_pose(cpath.with_name(f"{stem}.pose.txt"))
+            pose = pose_depth if d2c is None else d2c @ pose_depth
+        except InLocError as e:
+            if as_queries:  # the localizer never reads a query's pose
+                queries.append(Query(cpath.name, cpath, color_camera, None, floor))
+            else:
+                bad.append(e)
+            continue
         if as_queries:
             queries.append(Query(cpath.name, cpath, color_camera, pose, floor))
             continue
         dpath = cpath.with_name(f"{stem}.depth.png")
         if not dpath.is_file():
-            raise InLocError("depth file not found", dpath)
+            bad.append(InLocError("depth file not found", dpath))
+            continue
         src = RegisteredDepthXYZ(dpath, color_camera if registered else depth_camera, color_camera, d2c,
                                  pose, float(depth_scale))
         database.append(DatabaseImage(cpath.name, cpath, color_camera, pose, floor, stem, src))
         scans[stem] = Scan(stem, floor, FramePoints(src, cpath))
+    report_bad(bad, skip_bad, root)
     if database:  # fail early on a wrong depth file rather than deep inside a build
         database[0].xyz_source.load()
     return Dataset(root.name, database, queries, scans, (floor,) if queries else ())

@@ -24,6 +24,7 @@ class SourceSpec:
     depth_to_color: str | None = None      # rgbd: "tx,ty,tz" metres or a 4x4 file (default: 7-Scenes Kinect)
     registered: bool = False               # rgbd: depth already in the colour camera
     floor: str = "scene"
+    skip_bad: bool = False                 # leave out bad inputs with a warning (default: list them all, stop)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -49,14 +50,15 @@ def load_source(spec: SourceSpec, as_queries: bool = False) -> Dataset:
     if spec.kind == "inloc":
         from .inloc_layout import read_inloc_layout
 
-        return read_inloc_layout(spec.root)
+        return read_inloc_layout(spec.root, skip_bad=spec.skip_bad)
     if spec.kind == "rgbd":
         from . import rgbd_frames as rf
 
         color, depth, d2c = _rgbd_calibration(spec)
         return rf.read_rgbd_frames(spec.root, rf.parse_frame_range(spec.frames), color_camera=color,
                                    depth_camera=depth, depth_to_color=d2c, registered=spec.registered,
-                                   floor=spec.floor, as_queries=as_queries)
+                                   floor=spec.floor, as_queries=as_queries,
+                                   skip_bad=spec.skip_bad)
     raise InLocError(f"unknown dataset kind {spec.kind!r}")
 
 
