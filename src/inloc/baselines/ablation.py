@@ -153,7 +153,15 @@ def run_ablation(db_dir: str | Path, queries: Sequence[Query], reference: dict[s
 
     est: dict[str, dict[str, Pose | None]] = {r: {} for r in rows}
     for q in tqdm(queries, desc="ablation", disable=not progress):
-        rgb = q.load_image()
+        try:
+            if q.camera is None:
+                raise InLocError(q.problem or "no camera", q.image_path)
+            rgb = q.load_image()
+        except InLocError as e:  # an unreadable query is a miss of every row, not the end of the run
+            errors.append(f"query {q.name}: {e}")
+            for r in rows:
+                est[r][q.name] = None
+            continue
         qf = None
         if sparse_rows:
             t = time.perf_counter()
