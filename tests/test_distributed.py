@@ -87,7 +87,7 @@ def test_distributed_localize_survives_a_lost_worker_and_an_interrupt(tiny_build
 
     import dask
 
-    from inloc.distributed import TASK_FAILED
+    from inloc.runlog import TASK_FAILED
     from inloc.localizer import read_log
 
     ds = read_inloc_layout(tiny_building)

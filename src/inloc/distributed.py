@@ -115,9 +115,6 @@ def _localize_task(db_dir: str, config_json: str, query: Query) -> dict:
     return _WORKER_LOCALIZERS[key].localize(query).to_json()
 
 
-TASK_FAILED = "distributed_task_failed"  # evidence key of a record whose task died: such queries re-run on resume
-
-
 def localize_distributed(db_dir: str | Path, queries: Sequence[Query], client, config: Config | None = None,
                          results_path: str | Path | None = None, progress: bool = True,
                          log_path: str | Path | None = None):
@@ -132,7 +129,7 @@ def localize_distributed(db_dir: str | Path, queries: Sequence[Query], client, c
     from tqdm import tqdm
 
     from .localizer import LocalizationResult, Localizer
-    from .runlog import RunLog
+    from .runlog import TASK_FAILED, RunLog
 
     loc = Localizer(db_dir, config)  # validates the store here, and gives the effective config
     loc.close()
@@ -141,7 +138,7 @@ def localize_distributed(db_dir: str | Path, queries: Sequence[Query], client, c
                                                 if results_path else None)
     out: list = [None] * len(queries)
     with (RunLog(log_path) if log_path is not None else contextlib.nullcontext()) as log:
-        done = {n: r for n, r in (log.done.items() if log is not None else ()) if TASK_FAILED not in r.evidence}
+        done = log.done if log is not None else {}
         todo = []
         for k, q in enumerate(queries):
             if q.name in done:

@@ -15,6 +15,10 @@ from pathlib import Path
 
 from .errors import InLocError
 
+# evidence key of a record whose task died (``inloc.distributed``: lost worker, task error): not a verdict on
+# the query, so a resumed run (single-process or distributed) runs that query again
+TASK_FAILED = "distributed_task_failed"
+
 
 def parse_log(text: str, path: Path, allow_partial_last: bool = False) -> list:
     """LocalizationResults of a log's text; a corrupt line raises InLocError naming its number."""
@@ -43,7 +47,8 @@ def read_log(path: str | Path) -> list:
 
 
 class RunLog:
-    """An open, exclusively locked log: ``done`` (what an earlier run finished), ``write`` (append one)."""
+    """An open, exclusively locked log: ``done`` (what an earlier run finished, by query name; records of
+    tasks that died are left out so they run again), ``write`` (append one)."""
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
@@ -61,7 +66,7 @@ class RunLog:
             keep = text.rfind("\n") + 1
             self._fh.truncate(keep)
             text = text[:keep]
-        self.done = {r.query: r for r in parse_log(text, self.path)}
+        self.done = {r.query: r for r in parse_log(text, self.path) if TASK_FAILED not in r.evidence}
         self._fh.seek(0, os.SEEK_END)
 
     def write(self, result) -> None:

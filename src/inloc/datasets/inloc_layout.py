@@ -124,7 +124,10 @@ def _read_cameras(path: Path) -> dict[str, Camera]:
             p = line.split()
             if len(p) != 7:
                 raise InLocError(f"line {ln}: expected 'name width height fx fy cx cy'", path)
-            cams[p[0]] = Camera(float(p[3]), float(p[4]), float(p[5]), float(p[6]), int(p[1]), int(p[2]))
+            try:
+                cams[p[0]] = Camera(float(p[3]), float(p[4]), float(p[5]), float(p[6]), int(p[1]), int(p[2]))
+            except (ValueError, InLocError) as e:
+                raise InLocError(f"line {ln}: {e}", path) from None
     return cams
 
 
