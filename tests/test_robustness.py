@@ -149,11 +149,11 @@ def test_a_12000x9000_photo_is_decoded_at_reduced_scale(tmp_path):
     gray[::50] = 255
     assert cv2.imwrite(str(path), gray)
     del gray
-    code = ("import resource, sys; from inloc.datasets.imageio import read_rgb; "
-            f"img = read_rgb({str(path)!r}, 1600); "
-            "print(img.shape, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
-    base = ("import resource, numpy, cv2, PIL.Image; import inloc.datasets.imageio; "
-            "print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)")
+    # VmHWM: this process's own peak (ru_maxrss would carry over the parent's peak across fork + exec)
+    peak = "[int(l.split()[1]) for l in open('/proc/self/status') if l.startswith('VmHWM')][0]"
+    code = (f"from inloc.datasets.imageio import read_rgb; img = read_rgb({str(path)!r}, 1600); "
+            f"print(img.shape, {peak})")
+    base = f"import numpy, cv2, PIL.Image; import inloc.datasets.imageio; print({peak})"
     env = {"PYTHONPATH": str(Path(__file__).parents[1] / "src"), "PATH": "/usr/bin:/bin"}
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
     b = subprocess.run([sys.executable, "-c", base], capture_output=True, text=True, env=env, timeout=120)

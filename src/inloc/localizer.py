@@ -7,7 +7,6 @@ top-n -> one P3P-LO-RANSAC per candidate -> DensePV score per candidate pose -> 
 """
 from __future__ import annotations
 
-import json
 import time
 import traceback
 from collections import OrderedDict
