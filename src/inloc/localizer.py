@@ -7,7 +7,6 @@ top-n -> one P3P-LO-RANSAC per candidate -> DensePV score per candidate pose -> 
 """
 from __future__ import annotations
 
-import json
 import multiprocessing
 import threading
 import time
@@ -39,6 +38,7 @@ from .retrieval import load_global_describer, make_global_describer
 from .retrieval.densevlad import DenseVLAD
 from .retrieval.index import GlobalIndex
 from .store import Store
+from .runlog import TASK_FAILED
 from .threads import pin_library_threads, thread_map
 from .verify.acceptance import CandidateEvidence, decide
 from .verify.points import CandidatePoints, shuffled
@@ -217,7 +217,7 @@ def build_database(source: str | Path | SourceSpec | Dataset, config: Config | s
         elif pool is not None:
             mapper = lambda ts, cfg, desc: _pool_shards(pool, ts, cfg, desc)  # noqa: E731
         else:
-            mapper = lambda ts, cfg, desc: ((i, compute_shard(imgs, cfg, desc, cnn)) for i, imgs in ts)  # noqa: E731
+            mapper = lambda ts, cfg, desc: _local_shards(ts, cfg, desc, cnn)  # noqa: E731
         bar = tqdm(total=len(db), desc="features", disable=not progress,
                    initial=(n_shards - len(todo)) * shard_size)
         for i, recs in mapper(tasks, config, describer):  # the caller's process is the only writer
@@ -305,22 +305,49 @@ def _vocabulary_describer(config: Config, store: Store, db: Sequence[DatabaseIma
 
 def compute_shard(images: Sequence[DatabaseImage], config: Config, describer, cnn=None) -> list[tuple]:
     """Feature records (name, dense grids, raw global descriptor, world points at the fine cell centres)
-    of a run of database images (``Store.write_shard``)."""
+    of a run of database images (``Store.write_shard``). Every image is tried: one InLocError lists all the
+    images of the shard that could not be read."""
     if cnn is None and (config.retrieval.method == "netvlad" or config.dense.kind == "vgg16"):
         cnn = load_cnn(config)
-    out = []
+    out, bad = [], []
     for d in images:
-        g, glob = describe_image(d.load_image(), config, describer, cnn, raw=True)
-        X, ok = lift_points(g.fine_xy, d.load_xyz(), "nearest")
+        try:
+            rgb, xyz = d.load_image(), d.load_xyz()
+        except InLocError as e:
+            bad.append(str(e))
+            continue
+        g, glob = describe_image(rgb, config, describer, cnn, raw=True)
+        X, ok = lift_points(g.fine_xy, xyz, "nearest")
         X[~ok] = np.nan
         out.append((d.name, for_storage(g, config.dense.storage_dtype), glob, X.astype(np.float32)))
+    if bad:
+        raise InLocError("\n  ".join(bad))
     return out
+
+
+def _local_shards(tasks, config: Config, describer, cnn):
+    """The in-process ``map_shards``: every shard is computed; the bad images of all of them are reported
+    together at the end (the good shards are written by then, so a fixed re-run resumes)."""
+    bad = []
+    for i, imgs in tasks:
+        try:
+            recs = compute_shard(imgs, config, describer, cnn)
+        except InLocError as e:
+            bad.append(str(e))
+            continue
+        yield i, recs
+    if bad:
+        raise InLocError("database images that cannot be read (fix or remove them, then run the build again; "
+                         "finished shards are kept):\n  " + "\n  ".join(bad))
 
 
 def _iter_images(db: Sequence[DatabaseImage], idx: Iterable[int], progress: bool, desc: str):
     idx = list(idx)
     for i in tqdm(idx, desc=desc, disable=not progress):
-        yield db[i].load_image()
+        try:
+            yield db[i].load_image()
+        except InLocError:  # an unreadable image is reported with all the others by the feature shards
+            continue
 
 
 # ------------------------------------------------------------------------------------- localize
@@ -369,9 +396,10 @@ class Localizer:
         self.store.require_complete()
         built = self.store.read_config()
         cfg = built if config is None else (get_config(config) if isinstance(config, str) else config)
-        # Feature settings are fixed at build time: always use the built ones.
-        cfg.retrieval.method, cfg.retrieval.densevlad = built.retrieval.method, built.retrieval.densevlad
-        cfg.dense, cfg.image = built.dense, built.image
+        # Feature settings are fixed at build time: always use the built ones (in a new Config: the
+        # caller's object is never modified).
+        cfg = cfg.replace(**{"retrieval.method": built.retrieval.method, "retrieval.densevlad": built.retrieval.densevlad,
+                             "dense": built.dense, "image": built.image})
         self.config = cfg
         if dataset is None:
             dataset = load_source(self.store.read_source())
@@ -395,6 +423,16 @@ class Localizer:
         self._coarse_lock = threading.Lock()
         if cfg.pin_library_threads:
             pin_library_threads()
+
+    def close(self) -> None:
+        """Close the store's open files (also on leaving a ``with Localizer(...) as loc:`` block)."""
+        self.store.close()
+
+    def __enter__(self) -> "Localizer":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
     def points_for(self, db_image: DatabaseImage, pose: Pose | None) -> tuple[np.ndarray, np.ndarray]:
         """The coloured points DensePV renders for a candidate (config ``pv.point_source``)."""
@@ -457,7 +495,10 @@ class Localizer:
         except Exception as e:  # a bug or a library failure must not kill a batch
             res = LocalizationResult(query.name, "failed", reason=f"{type(e).__name__}: {e}",
                                      evidence={"traceback": traceback.format_exc(limit=5)})
-        res.camera = query.camera
+        try:  # the camera of the pixels the pose and inliers refer to (scaled when image.max_side shrank it)
+            res.camera = query.working_camera(self.config.image.max_side)
+        except InLocError:
+            res.camera = None
         return res
 
     def _localize(self, query: Query, floor: str | None) -> LocalizationResult:
@@ -466,11 +507,7 @@ class Localizer:
         timer = StageTimer()
         t0 = time.perf_counter()
         with timer("load"):
-            rgb = query.load_image()
-            cam = query.camera
-            if (cam.width, cam.height) != (rgb.shape[1], rgb.shape[0]):
-                raise InLocError(f"query image is {rgb.shape[1]}x{rgb.shape[0]} but its camera is "
-                                 f"{cam.width}x{cam.height} (wrong intrinsics?)", query.image_path)
+            rgb, cam = query.load(cfg.image.max_side)  # size checked against the camera; shrunk to image.max_side
         with timer("features"):
             grids, glob = self._features(rgb)
         with timer("retrieval"):
@@ -662,37 +699,35 @@ class Localizer:
     def localize_batch(self, queries: Sequence[Query], results_path: str | Path | None = None,
                        log_path: str | Path | None = None, progress: bool = True,
                        workers: int = 1) -> list[LocalizationResult]:
-        """Localize many queries. One failure never stops the batch. Writes the submission file
-        (localized queries only, as the benchmark expects), a JSON-lines log of every query's evidence
-        (appended as each query finishes) and the config used. Resumable: queries already in the log are
-        not run again. ``workers`` > 1: that many local processes, each with its own Localizer on
+        """Localize many queries. One failure never stops the batch (a query that cannot be read gets its
+        'failed' record with the reason). Writes the submission file (localized queries only, as the
+        benchmark expects; rewritten whole, atomically, at the end), a JSON-lines log of every query's
+        evidence (appended and flushed as each query finishes; locked against a second writer) and the
+        config used. Resumable: queries already in the log are not run again (an interrupt loses nothing
+        finished). ``workers`` > 1: that many local processes, each with its own Localizer on
         ``num_threads=1`` (results identical to one process; the log is in completion order)."""
+        from .runlog import RunLog
+
         log_path = Path(log_path) if log_path else (Path(results_path).with_suffix(".log.jsonl")
                                                     if results_path else None)
-        done: dict[str, LocalizationResult] = {}
-        if log_path is not None and log_path.is_file():
-            for line in log_path.read_text().splitlines():
-                if line.strip():
-                    r = LocalizationResult.from_json(json.loads(line))
-                    done[r.query] = r
+        log = RunLog(log_path) if log_path is not None else None
+        done = dict(log.done) if log is not None else {}
         todo = [q for q in queries if q.name not in done]
-        fh = open(log_path, "a") if log_path is not None else None
         bar = tqdm(total=len(todo), desc="localize", disable=not progress)
         try:
             for r in self._run_queries(todo, workers):
                 done[r.query] = r
-                if fh is not None:
-                    fh.write(json.dumps(r.to_json()) + "\n")
-                    fh.flush()
+                if log is not None:
+                    log.write(r)
                 bar.update(1)
+            results = [done[q.name] for q in queries]
+            if results_path is not None:
+                write_results(results_path, {r.query: r.pose for r in results if r.localized})
+                self.config.save(Path(results_path).with_suffix(".config.json"))
         finally:
             bar.close()
-            if fh is not None:
-                fh.close()
-        results = [done[q.name] for q in queries]
-        if results_path is not None:
-            write_results(results_path, {r.query: r.pose for r in results if r.localized})
-            self.config.save(Path(results_path).with_suffix(".config.json"))
+            if log is not None:
+                log.close()
         return results
 
     def _run_queries(self, queries: Sequence[Query], workers: int) -> Iterator[LocalizationResult]:
@@ -708,9 +743,9 @@ class Localizer:
                 q = futures[f]
                 try:
                     r = LocalizationResult.from_json(f.result())
-                except Exception as e:  # a lost worker process: that query fails, the batch goes on
+                except Exception as e:  # a lost worker process: that query fails (re-run on resume)
                     r = LocalizationResult(q.name, "failed", reason=f"worker process failed: {type(e).__name__}: {e}",
-                                           camera=q.camera)
+                                           evidence={TASK_FAILED: True})
                 yield r
 
 
@@ -727,10 +762,10 @@ def _worker_localize(query: Query) -> dict:
 
 
 def read_log(path: str | Path) -> list[LocalizationResult]:
-    p = Path(path)
-    if not p.is_file():
-        raise InLocError("log file not found", p)
-    return [LocalizationResult.from_json(json.loads(l)) for l in p.read_text().splitlines() if l.strip()]
+    """The records of a run log (``inloc.runlog``; a last line cut short by a kill is ignored)."""
+    from .runlog import read_log as _read
+
+    return _read(path)
 
 
 def queries_from_images(paths: Sequence[Path], camera_for) -> list[Query]:
