@@ -3,7 +3,7 @@
     python benchmarks/real_frames.py --data /work/shared/data/7scenes-redkitchen \
         [--splits dense,sparse10,sparse20,wide0.75,wide1.0] [--presets default,fast] \
         [--db-frames 600:1000] [--query-frames 300:450:5] [--max-queries N] [--work /tmp/rf] \
-        [--baselines global_sparse,global_sparse_pv] [--json out.json]
+        [--baselines global_sparse,global_sparse_pv] [--set pnp.input=homography_inliers] [--json out.json]
 
 Split (default): database = frames 600-999, queries = frames 300-449 every 5th (30). Why: the two stretches
 are disjoint in time (>= 150 frames apart: no neighbouring, near-identical frames), yet the camera revisits
@@ -129,6 +129,20 @@ HEADER = ("| split | preset | db | nearest db (m, median) | recall 5cm5° / .25m
           "|---|---|---|---|---|---|---|---|---|---|")
 
 
+def parse_sets(items: list[str]) -> dict:
+    """``["a.b=1", "c.d=x"]`` -> ``{"a.b": 1, "c.d": "x"}`` (JSON values, else strings)."""
+    out = {}
+    for item in items:
+        key, sep, val = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--set expects KEY=VALUE, got {item!r}")
+        try:
+            out[key] = json.loads(val)
+        except json.JSONDecodeError:
+            out[key] = val
+    return out
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--data", required=True, help="7-Scenes-style RGB-D frames folder")
@@ -142,7 +156,12 @@ def main() -> None:
     p.add_argument("--baselines", default="", help="also run these inloc.baselines.ablation rows (comma list)")
     p.add_argument("--work", default="/tmp/inloc_real_frames", help="databases and logs (cached, resumable)")
     p.add_argument("--json", default=None, help="write every summary here")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="config override on every preset (repeatable; VALUE parsed as JSON, else a string), "
+                        "e.g. pnp.input=homography_inliers; query-time keys reuse the cached databases")
     a = p.parse_args()
+    overrides = parse_sets(a.set)
+    tag = "".join(f"_{k}={v}" for k, v in overrides.items()).replace("/", "-")  # logs of other settings apart
     correct = tuple(float(v) for v in a.correct.split(","))
 
     qds = read_frames(a.data, a.query_frames, as_queries=True)
@@ -158,7 +177,7 @@ def main() -> None:
         src, desc = split_source(split, a.data, a.db_frames, qc, a.wide_step)
         dataset = src if isinstance(src, Dataset) else None
         for preset in a.presets.split(","):
-            cfg = get_config(preset)
+            cfg = get_config(preset).replace(**overrides)
             db_dir = work / f"{split}_{preset}"
             t = time.perf_counter()
             built_now = not Store(db_dir).is_complete
@@ -167,7 +186,7 @@ def main() -> None:
             build_s = time.perf_counter() - t
             loc = Localizer(db_dir, cfg, dataset=dataset)
             t = time.perf_counter()
-            res = loc.localize_batch(queries, db_dir / f"results_{len(queries)}q.txt", progress=False)
+            res = loc.localize_batch(queries, db_dir / f"results_{len(queries)}q{tag}.txt", progress=False)
             s = summarize(res, queries, correct)
             s.update(split=split, preset=preset, database=desc, n_db=len(loc.db),
                      nearest_db_m=nearest_db_distance(loc, qc), build_s=build_s if built_now else None,

@@ -161,6 +161,10 @@ class PnPConfig:
     refine_iters: int = 10            # non-linear refinement rounds on the inliers (LO)
     min_matches: int = 6
     xyz_interpolation: str = "nearest"  # "nearest" | "bilinear" lookup of database 3D
+    input: str = "tentatives"         # matches P3P gets: "tentatives" = every fine tentative match |
+                                      # "homography_inliers" = only those the homography verification of
+                                      # the fine matches keeps (authors' code; ``matching.homography.
+                                      # inlier_matches``); measured in benchmarks/RESULTS.md "P3P input"
 
 
 @dataclass
@@ -189,6 +193,9 @@ class PVConfig:
     min_mask_fraction: float = 0.1          # below this fraction of rendered pixels the score is 0: a pose
                                             # that sees almost none of the map cannot be verified, and its
                                             # few descriptors gave wrong poses top scores (0 in `paper`)
+    missing_scans: str = "error"            # a database scan without its point-cloud file: "error" = the
+                                            # build fails naming the file | "skip" = build anyway with a
+                                            # warning; candidates of that scan get DensePV score 0
     shared_query_grid: bool = False         # True: query DenseRootSIFT once per query (normalised over the
                                             # whole image) instead of per candidate mask (paper); faster,
                                             # approximate at mask borders
@@ -352,6 +359,7 @@ def _paper() -> Config:
     c.dense.kind = "vgg16"
     c.dense.max_side = 1600
     c.homography.rerank_level = "fine"
+    c.pnp.input = "homography_inliers"  # the authors hand P3P the homography inliers only
     c.dense.storage_dtype = "float32"
     # pv.render_scale stays auto: it gives exactly the paper's 1/8 (504x378) for 4032x3024 queries and
     # the same pixel count for smaller ones

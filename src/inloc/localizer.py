@@ -27,14 +27,14 @@ from .errors import InLocError
 from .features.grids import extract_grids, for_storage, grids_from_cnn_maps
 from .geometry import Camera, Pose
 from .matching.coarse_to_fine import Matches, coarse_matches, match_coarse_to_fine
-from .matching.homography import rerank, verify
+from .matching.homography import inlier_matches, rerank, verify
 from .pose.pnp import estimate_pose, estimate_pose_points, lift_points
 from .retrieval import load_global_describer, make_global_describer
 from .retrieval.index import GlobalIndex
 from .store import Store
 from .threads import thread_map
 from .verify.acceptance import CandidateEvidence, decide
-from .verify.points import CandidatePoints, shuffled
+from .verify.points import CandidatePoints, check_scans, shuffled
 from .verify.pv import verify_candidates
 
 STATUSES = ("localized", "rejected", "failed")
@@ -185,6 +185,7 @@ def build_database(source: str | Path | SourceSpec | Dataset, config: Config | s
         spec = source if isinstance(source, SourceSpec) else make_spec(source)
         dataset = load_source(spec)
     dataset.require_database()
+    check_scans(dataset, config.pv)  # a missing scan fails here, before hours of features
     db = dataset.database
     config.save(store.config_path)
     if spec is not None:
@@ -421,8 +422,17 @@ class Localizer:
 
         # one P3P-LO-RANSAC per re-ranked candidate
         t = time.perf_counter()
+        pnp_in: dict[int, Matches] = {}  # the matches each candidate's P3P got (config pnp.input)
+
         def pose_of(k: int):
             m, i = matches[int(k)], int(idx[k])
+            if cfg.pnp.input == "homography_inliers":  # authors: a fresh verification of the fine matches
+                d = self.db[i]
+                m = inlier_matches(m, qgrids.image_size, (d.camera.width, d.camera.height),
+                                   self.store.fine_cells(i, self.shard_size), cfg.homography)
+            elif cfg.pnp.input != "tentatives":
+                raise InLocError(f"pnp.input must be 'tentatives' or 'homography_inliers', got {cfg.pnp.input!r}")
+            pnp_in[int(k)] = m
             X = self._fine_points(i, m)
             if X is not None:
                 return estimate_pose_points(m.q_xy, X, cam, cfg.pnp)
@@ -458,7 +468,7 @@ class Localizer:
         est = estimates[dec.best_index]
         res.pose, res.db_name = best.pose, best.db_name
         if est.ok and est.lifted is not None:
-            m = matches[int(order[dec.best_index])]
+            m = pnp_in[int(order[dec.best_index])]
             res.inlier_q_xy = est.q_xy[est.inlier_mask]
             res.inlier_db_xy = m.db_xy[est.lifted][est.inlier_mask]
         res.status = "localized" if dec.accepted else "rejected"

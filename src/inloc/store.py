@@ -149,6 +149,10 @@ class Store:
         f = self._shard_handle(index // shard_size)
         return read_grids(f[f"{index % shard_size:06d}"]["grids"], coarse_only)
 
+    def fine_cells(self, index: int, shard_size: int) -> int:
+        """Number of fine grid cells of image ``index`` (from the dataset's shape: nothing is read)."""
+        return int(self._shard_handle(index // shard_size)[f"{index % shard_size:06d}"]["grids"]["fine"].shape[0])
+
     def read_fine_xyz(self, index: int, shard_size: int) -> np.ndarray | None:
         """World points at the fine cell centres of image ``index``, or None (a store built without them)."""
         g = self._shard_handle(index // shard_size)[f"{index % shard_size:06d}"]

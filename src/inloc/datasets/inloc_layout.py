@@ -5,8 +5,15 @@ Layout (as in ../shared/reference/inloc-parameters.md)::
   database/cutouts/<FLOOR>/<scan>/<scene>_cutout_<scan>_<yaw>_<pitch>.jpg      (+ same name + .mat:
                                                           RGBcut, XYZcut in the SCAN frame, NaN = none)
   database/alignments/<FLOOR>/transformations/<scene>_trans_<scan>.txt    (P_after = lines 8-11)
-  scans/<FLOOR>/<scene>_scan_<scan>.ptx.mat                               (XYZ (scan frame), RGB)
+  database/scans/<FLOOR>/<scene>_scan_<scan>.ptx.mat     ONE cell array ``A`` of per-point columns:
+                       A{1..3} = X, Y, Z (scan frame), A{4} intensity, A{5..7} = R, G, B (0-255);
+                       MATLAB v5 or v7.3 (HDF5, ``inloc.datasets.matfile``). Also accepted: the same name
+                       under ``scans/<FLOOR>/`` and variables ``XYZ`` (Nx3) / ``RGB`` (Nx3) instead of ``A``
+                       (what this toolbox wrote before).
   query/iphone7/*.JPG
+
+A scan file that is missing is recorded in ``Dataset.missing_scans``; ``build_database`` refuses to build
+with DensePV on unless ``pv.missing_scans = "skip"`` (then it warns, and those candidates score 0).
 
 Optional sidecars written by our writer (absent in the real InLoc data, where defaults apply):
   database/cameras.txt   ``name width height fx fy cx cy``   (default: 60 deg FoV, centred)
@@ -31,6 +38,7 @@ import scipy.io
 from ..errors import InLocError
 from ..geometry import Camera, Pose
 from . import imageio
+from .matfile import load_cell, load_mat, mat_variables
 from .model import DatabaseImage, Dataset, Query, Scan
 from .panorama import cutout_pose_in_scan
 from .results import read_results, write_results
@@ -63,12 +71,8 @@ def image_size(path: Path) -> tuple[int, int]:
 
 # -------------------------------------------------------------------------------------- .mat files
 def read_mat(path: Path) -> dict:
-    if not Path(path).is_file():
-        raise InLocError("file not found", path)
-    try:
-        return scipy.io.loadmat(str(path))
-    except Exception as e:
-        raise InLocError(f"cannot read .mat file ({e})", path) from None
+    """Variables of a v5 or v7.3 .mat file (InLocError naming the file when missing / unreadable)."""
+    return load_mat(path)
 
 
 def _to_floor(xyz: np.ndarray, P_after: np.ndarray) -> np.ndarray:
@@ -92,23 +96,80 @@ class MatCutoutXYZ:
         return _to_floor(xyz, self.P_after).astype(np.float32)
 
 
+SCAN_COLUMNS = [0, 1, 2, 4, 5, 6]  # A{1..3} = XYZ, A{5..7} = RGB (0-based; A{4}, intensity, unused)
+
+
+def read_scan_mat(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(Nx3 float32 XYZ in the SCAN frame, Nx3 uint8 RGB) of a scan ``.ptx.mat``: the authors' cell ``A``
+    (v5 or v7.3) or, from older exports, variables ``XYZ`` / ``RGB``. Points with a non-finite coordinate
+    and PTX "no return" points (exactly 0, 0, 0: the scanner's own centre) are dropped."""
+    names = mat_variables(path)
+    if "A" in names:
+        cols = load_cell(path, "A", SCAN_COLUMNS)
+        n = len(cols[0])
+        if any(len(c) != n for c in cols):
+            raise InLocError(f"cell A: columns A{{1..3}}, A{{5..7}} differ in length {[len(c) for c in cols]}", path)
+        xyz = np.stack(cols[:3], axis=1).astype(np.float32)
+        rgb = np.stack(cols[3:], axis=1)
+    elif "XYZ" in names and "RGB" in names:
+        m = load_mat(path, ["XYZ", "RGB"])
+        xyz = np.asarray(m["XYZ"], dtype=np.float32).reshape(-1, 3)
+        rgb = np.asarray(m["RGB"]).reshape(-1, 3)
+        if len(rgb) != len(xyz):
+            raise InLocError(f"XYZ has {len(xyz)} points but RGB {len(rgb)}", path)
+    else:
+        raise InLocError(f"scan .mat needs a cell array 'A' (A{{1..3}} XYZ, A{{5..7}} RGB) or variables "
+                         f"'XYZ' and 'RGB'; it has {names}", path)
+    if rgb.dtype != np.uint8:  # doubles 0-255 (authors) or 0-1
+        rgb = np.asarray(rgb, np.float64)
+        scale = 255.0 if rgb.size and np.nanmax(rgb) <= 1.0 else 1.0
+        rgb = np.clip(np.nan_to_num(rgb * scale) + 0.5, 0, 255).astype(np.uint8)
+    ok = np.all(np.isfinite(xyz), axis=1) & np.any(xyz != 0, axis=1)
+    return xyz[ok], rgb[ok]
+
+
+def write_scan_mat(path: Path, xyz_scan: np.ndarray, rgb: np.ndarray) -> None:
+    """A scan ``.ptx.mat`` in the authors' format: one 1x7 cell ``A`` of N x 1 columns (MATLAB v5,
+    uncompressed: scans are large and zlib would dominate the write). XYZ and intensity as single,
+    RGB as uint8 (MATLAB's ``[A{1},A{2},A{3}]`` reads any numeric class); intensity = grey level / 255."""
+    xyz = np.asarray(xyz_scan, np.float32).reshape(-1, 3)
+    col = np.asarray(rgb, np.uint8).reshape(-1, 3)
+    if len(col) != len(xyz):
+        raise InLocError(f"scan: {len(xyz)} points but {len(col)} colours", path)
+    inten = (col.astype(np.float32) @ np.array([0.299, 0.587, 0.114], np.float32)) / 255.0
+    A = np.empty((1, 7), dtype=object)
+    for k, c in enumerate([xyz[:, 0], xyz[:, 1], xyz[:, 2], inten, col[:, 0], col[:, 1], col[:, 2]]):
+        A[0, k] = np.ascontiguousarray(c).reshape(-1, 1)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with imageio.atomic_path(path) as tmp, open(tmp, "wb") as fh:
+        scipy.io.savemat(fh, {"A": A}, do_compression=False)
+
+
 @dataclass(frozen=True)
 class MatScanPoints:
-    """A scan point cloud ``.ptx.mat`` (XYZ in the scan frame, RGB), transformed to the floor frame."""
+    """A scan point cloud ``.ptx.mat`` (see ``read_scan_mat``), transformed to the floor frame."""
 
     path: Path
     P_after: np.ndarray
 
+    def check(self) -> None:
+        """Cheap readability check (variable headers only): InLocError naming the file."""
+        names = mat_variables(self.path)
+        if "A" not in names and not {"XYZ", "RGB"} <= set(names):
+            raise InLocError(f"scan .mat needs a cell array 'A' or variables 'XYZ' and 'RGB'; it has {names}",
+                             self.path)
+
     def load(self) -> tuple[np.ndarray, np.ndarray]:
-        m = read_mat(self.path)
-        if "XYZ" not in m or "RGB" not in m:
-            raise InLocError("scan .mat needs variables 'XYZ' and 'RGB'", self.path)
-        xyz = np.asarray(m["XYZ"], dtype=np.float32).reshape(-1, 3)
-        rgb = np.asarray(m["RGB"]).reshape(-1, 3)
-        if rgb.dtype != np.uint8:
-            rgb = np.clip(rgb * (255 if rgb.max() <= 1.0 else 1), 0, 255).astype(np.uint8)
-        ok = np.all(np.isfinite(xyz), axis=1)
-        return _to_floor(xyz[ok], self.P_after).astype(np.float32), rgb[ok]
+        xyz, rgb = read_scan_mat(self.path)
+        return _to_floor(xyz, self.P_after).astype(np.float32), rgb
+
+
+def scan_path(root: Path, floor: str, scene: str, scan_id: str) -> Path:
+    """Where the scan's point cloud is: ``database/scans/`` (the release), else ``scans/`` (older
+    exports); the ``database/scans/`` path when neither exists (for the error message)."""
+    name = f"{scene}_scan_{scan_id}.ptx.mat"
+    new, old = root / "database" / "scans" / floor / name, root / "scans" / floor / name
+    return old if (not new.is_file() and old.is_file()) else new
 
 
 def read_alignment(path: Path) -> np.ndarray:
@@ -162,6 +223,7 @@ def read_inloc_layout(root: str | Path, query_camera: Camera | None = None,
     db_poses = read_results(root / "database" / "poses.txt") if (root / "database/poses.txt").is_file() else {}
     database: list[DatabaseImage] = []
     scans: dict[str, Scan] = {}
+    missing: dict[str, Path] = {}
     for floor_dir in sorted(p for p in cut_root.iterdir() if p.is_dir()):
         floor = floor_dir.name
         for scan_dir in sorted(p for p in floor_dir.iterdir() if p.is_dir()):
@@ -175,9 +237,11 @@ def read_inloc_layout(root: str | Path, query_camera: Camera | None = None,
             P = read_alignment(root / "database/alignments" / floor / "transformations" /
                                f"{scene}_trans_{scan_id}.txt")
             scan_key = f"{floor}/{scan_id}"
-            ptx = root / "scans" / floor / f"{scene}_scan_{scan_id}.ptx.mat"
+            ptx = scan_path(root, floor, scene, scan_id)
             if ptx.is_file():
                 scans[scan_key] = Scan(scan_key, floor, MatScanPoints(ptx, P), P)
+            else:
+                missing[scan_key] = ptx
             floor_to_scan = Pose(P[:3, :3], P[:3, 3]).inverse()
             for jpg in jpgs:
                 m = CUTOUT_RE.match(jpg.name)
@@ -192,7 +256,7 @@ def read_inloc_layout(root: str | Path, query_camera: Camera | None = None,
         raise InLocError("no cutouts found under database/cutouts/<FLOOR>/<scan>/", root)
     queries = _read_queries(root, query_camera, query_dir)
     floors_q = sorted({q.floor for q in queries if q.floor})
-    return Dataset(root.name, database, queries, scans, tuple(floors_q))
+    return Dataset(root.name, database, queries, scans, tuple(floors_q), missing)
 
 
 def _read_queries(root: Path, query_camera: Camera | None, query_dir: str) -> list[Query]:
@@ -251,11 +315,7 @@ class InLocWriter:
         (d / f"{scene}_trans_{scan_id}.txt").write_text(
             "P_before\n" + fmt(P) + "\nP_after\n" + fmt(P))
         if xyz_scan is not None:
-            sd = self.stage / "scans" / floor
-            sd.mkdir(parents=True, exist_ok=True)
-            scipy.io.savemat(str(sd / f"{scene}_scan_{scan_id}.ptx.mat"),
-                             {"XYZ": np.asarray(xyz_scan, np.float32), "RGB": np.asarray(rgb, np.uint8)},
-                             do_compression=True)
+            write_scan_mat(self.stage / "database/scans" / floor / f"{scene}_scan_{scan_id}.ptx.mat", xyz_scan, rgb)
 
     def add_cutout(self, floor: str, scene: str, scan_id: str, yaw: int, pitch: int, rgb: np.ndarray,
                    xyz_scan: np.ndarray, camera: Camera, pose_floor: Pose) -> str:

@@ -114,6 +114,8 @@ class Dataset:
     queries: list[Query] = field(default_factory=list)
     scans: dict[str, Scan] = field(default_factory=dict)
     query_floors: tuple[str, ...] = ()  # floors on which queries were taken (others are confusers)
+    missing_scans: dict[str, Path] = field(default_factory=dict)  # scan -> its expected point-cloud file,
+                                                                  # absent on disk (``build_database`` decides)
 
     def __post_init__(self) -> None:
         names = [d.name for d in self.database]

@@ -76,6 +76,18 @@ def verify(matches: Matches, q_size: tuple[int, int], db_size: tuple[int, int], 
     return res
 
 
+def inlier_matches(matches: Matches, q_size: tuple[int, int], db_size: tuple[int, int], fine_cells: int,
+                   cfg: HomographyConfig) -> Matches:
+    """The matches a fresh :func:`verify` keeps (union of its accepted homographies' inliers): the
+    authors' P3P input (``pnp.input = "homography_inliers"``). Empty when no homography is accepted, as
+    in the authors' code (the candidate then gets no pose); all of them when verification is disabled.
+    Run on the FINE matches even when the shortlist was re-ranked on coarse ones (``rerank_level``):
+    coarse inliers are other points, and one RANSAC per pose candidate is cheap next to matching."""
+    if not cfg.enabled:
+        return matches
+    return matches.subset(verify(matches, q_size, db_size, fine_cells, cfg).inlier_mask)
+
+
 def rerank(retrieval_scores: np.ndarray, n_inliers: np.ndarray, cfg: HomographyConfig) -> np.ndarray:
     """Indices of the ``cfg.rerank_top`` best candidates by ``weight * score + inliers`` (stable)."""
     s = np.asarray(retrieval_scores, np.float64).reshape(-1)

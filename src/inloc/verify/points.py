@@ -14,18 +14,46 @@ per-candidate random choice over tens of millions of points (that alone cost mor
 from __future__ import annotations
 
 import threading
+import warnings
 from collections import OrderedDict
 from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 
 from ..config import PVConfig
-from ..datasets.model import DatabaseImage, Scan
+from ..datasets.model import Dataset, DatabaseImage, Scan
 from ..errors import InLocError
 from ..geometry import Pose
 
 Points = tuple[np.ndarray, np.ndarray]  # (N,3) float32 world xyz, (N,3) uint8 rgb
 EMPTY: Points = (np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8))
+
+
+def check_scans(dataset: Dataset, cfg: PVConfig) -> list[str]:
+    """The database scans DensePV has no point cloud for. With DensePV on they are an InLocError naming
+    the (first) missing file, unless ``cfg.missing_scans == "skip"``: then a warning, and those
+    candidates score 0. Called by ``build_database`` before any feature is computed."""
+    if cfg.missing_scans not in ("error", "skip"):
+        raise InLocError(f"pv.missing_scans must be 'error' or 'skip', got {cfg.missing_scans!r}")
+    needed = dict.fromkeys(d.scan for d in dataset.database if d.scan)
+    absent = [s for s in needed if s not in dataset.scans]
+    if not cfg.enabled:
+        return absent
+    for s in needed:  # unreadable files fail now, not after the features (sources may offer a cheap check)
+        check = getattr(dataset.scans[s].points, "check", None) if s in dataset.scans else None
+        if check is not None:
+            check()
+    if not absent:
+        return absent
+    where = dataset.missing_scans.get(absent[0])
+    msg = (f"{len(absent)} of {len(needed)} scans have no point cloud for DensePV (first: {absent[0]!r}"
+           + (f", expected at {where}" if where else "") + ")")
+    if cfg.missing_scans == "error":
+        raise InLocError(msg + "; set pv.missing_scans=skip to build without them (their candidates then "
+                         "score 0 in DensePV) or pv.enabled=false")
+    warnings.warn(f"{msg}: building WITHOUT their DensePV points; their candidates will score 0 "
+                  "(pv.missing_scans = 'skip')", stacklevel=2)
+    return absent
 
 
 def scan_centres(db: Sequence[DatabaseImage]) -> dict[str, tuple[str, np.ndarray]]:
@@ -75,8 +103,9 @@ class ScanCache:
     """Thread-safe LRU of loaded scan point clouds, each shuffled once (see the module docstring)."""
 
     def __init__(self, scans: Mapping[str, Scan], capacity: int, seed: int = 0,
-                 stored: Callable[[str], Points | None] | None = None) -> None:
+                 stored: Callable[[str], Points | None] | None = None, allow_missing: bool = False) -> None:
         self.scans, self.capacity, self.seed, self.stored = scans, max(1, capacity), seed, stored
+        self.allow_missing = allow_missing  # a scan without points yields none (pv.missing_scans = "skip")
         self._cache: OrderedDict[str, Points] = OrderedDict()
         self._lock = threading.Lock()
 
@@ -91,6 +120,8 @@ class ScanCache:
         pts = self.stored(name) if self.stored is not None else None
         if pts is None:
             if name not in self.scans:
+                if self.allow_missing:
+                    return EMPTY
                 raise InLocError(f"scan {name!r} has no point cloud in the dataset (DensePV needs it)")
             pts = shuffled(*self.scans[name].load(), seed=self.seed)
         self._cache[name] = pts
@@ -106,7 +137,7 @@ class CandidatePoints:
                  stored: Callable[[str], Points | None] | None = None) -> None:
         self.cfg = cfg
         self.centres = scan_centres(db)
-        self.cache = ScanCache(scans, cfg.cache_scans, stored=stored)
+        self.cache = ScanCache(scans, cfg.cache_scans, stored=stored, allow_missing=cfg.missing_scans == "skip")
 
     def __call__(self, db_image: DatabaseImage, pose: Pose | None) -> Points:
         names = select_scans(db_image, pose, self.centres, self.cfg)
