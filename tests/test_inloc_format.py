@@ -209,3 +209,69 @@ def test_missing_scan_fails_the_build_naming_the_file(tmp_path):
 
     with pytest.warns(UserWarning, match="WITHOUT their DensePV points"):
         assert check_scans(ds, get_config("default").replace(**{"pv.missing_scans": "skip"}).pv) == ["DUC1/024"]
+
+
+# ----------------------------------------------------------------------------------- end to end
+IPHONE7_HFOV = float(np.rad2deg(2 * np.arctan(2016 / 3136)))  # f = 4032 * 28/36 px over 4032 px
+
+
+@pytest.fixture(scope="module")
+def authors_layout(tmp_path_factory) -> tuple[Path, object]:
+    """The synthetic ``tiny`` building's query floor F1 written BY THIS TEST in the authors' formats:
+    2 scans -> 24 cutouts (pitch 0) 320x240 jpg + ``.jpg.mat`` (RGBcut uint8, XYZcut double, scan frame),
+    alignment text files, scans as v7.3 ``.ptx.mat`` cell A (doubles), one query ``query/iphone7/IMG_0731.JPG``
+    with the iPhone 7 field of view (the reader's default intrinsics; no sidecar files at all)."""
+    from inloc.datasets.panorama import cutout_camera, panorama_to_cutouts
+    from inloc.datasets.synthetic import build_building, get_preset, make_query_specs, render_query, scan_pano
+    from inloc.datasets.synthetic.generate import pano_xyz, scan_cloud
+
+    root = tmp_path_factory.mktemp("authors") / "InLoc"
+    cfg = get_preset("tiny").replace(pano_width=1024, query_fov_deg=IPHONE7_HFOV)
+    b = build_building(cfg, 0)
+    floor = b.floors[0]
+    cam = cutout_camera(320, 240, 60.0)
+    for s in floor.scans:
+        rgb, rng = scan_pano(b, floor.name, s.scan_id)
+        xyz = pano_xyz(rng)
+        cdir = root / "database/cutouts" / floor.name / s.scan_id
+        cdir.mkdir(parents=True)
+        for c in panorama_to_cutouts(rgb, xyz, cam, pitches=(0,)):
+            name = f"{floor.name}_cutout_{s.scan_id}_{c.yaw}_{c.pitch}.jpg"
+            cv2.imwrite(str(cdir / name), cv2.cvtColor(c.rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95])
+            scipy.io.savemat(str(cdir / (name + ".mat")), {"RGBcut": c.rgb, "XYZcut": c.xyz.astype(np.float64)})
+        write_alignment(root / "database/alignments" / floor.name / "transformations" /
+                        f"{floor.name}_trans_{s.scan_id}.txt", s.P_after, np.eye(4))
+        (root / "database/scans" / floor.name).mkdir(parents=True, exist_ok=True)
+        pts, col = scan_cloud(rgb, xyz, 1)
+        write_v73(root / "database/scans" / floor.name / f"{floor.name}_scan_{s.scan_id}.ptx.mat",
+                  {"A": scan_columns(pts, col)})
+    spec = next(q for q in make_query_specs(b) if q.floor == floor.name)
+    (root / "query/iphone7").mkdir(parents=True)
+    cv2.imwrite(str(root / "query/iphone7/IMG_0731.JPG"), cv2.cvtColor(render_query(b, spec).rgb, cv2.COLOR_RGB2BGR),
+                [cv2.IMWRITE_JPEG_QUALITY, 92])
+    return root, spec
+
+
+def test_authors_layout_builds_and_localizes_with_densepv(authors_layout, tmp_path):
+    from inloc.config import get_config
+    from inloc.datasets.results import read_results
+    from inloc.geometry import pose_error
+    from inloc.localizer import Localizer, build_database
+
+    root, spec = authors_layout
+    ds = read_inloc_layout(root)
+    assert len(ds.database) == 24 and sorted(ds.scans) == ["F1/000", "F1/001"] and not ds.missing_scans
+    q = ds.queries[0]
+    assert q.name == "IMG_0731.JPG"
+    assert abs(q.camera.fx - spec.camera.fx) < 1e-6 * spec.camera.fx  # iPhone 7 intrinsics, scaled
+    cfg = get_config("default").replace(**{"retrieval.top_k": 10, "homography.rerank_top": 5})
+    store = build_database(root, cfg, tmp_path / "db", progress=False)
+    assert len(list((store.root / "points").glob("*.xyz.npy"))) == 2  # both v7.3 scans stored for DensePV
+    loc = Localizer(store.root)
+    res = loc.localize_batch([q], tmp_path / "results.txt", progress=False)[0]
+    assert res.status == "localized", res.reason
+    dp, dr = pose_error(spec.pose, res.pose)
+    assert dp < 0.25 and dr < 5.0, (dp, dr)
+    best = next(c for c in res.candidates if c.db_name == res.db_name)
+    assert best.pv_score > 0  # DensePV rendered the scan read from the v7.3 file
+    assert list(read_results(tmp_path / "results.txt")) == ["IMG_0731.JPG"]
