@@ -275,3 +275,74 @@ def test_authors_layout_builds_and_localizes_with_densepv(authors_layout, tmp_pa
     best = next(c for c in res.candidates if c.db_name == res.db_name)
     assert best.pv_score > 0  # DensePV rendered the scan read from the v7.3 file
     assert list(read_results(tmp_path / "results.txt")) == ["IMG_0731.JPG"]
+
+
+# --------------------------------------------------------------------------------- `paper` preset
+class _SpyCNN:
+    """Records the image size it is given; returns maps of the right strides."""
+
+    def __init__(self):
+        self.sizes = []
+
+    def forward_all(self, rgb):
+        h, w = rgb.shape[:2]
+        self.sizes.append((w, h))
+        rng = np.random.default_rng(0)
+        return {"conv3": rng.normal(size=(4, h // 8, w // 8)).astype(np.float32),
+                "conv5": rng.normal(size=(4, h // 16, w // 16)).astype(np.float32),
+                "global": np.ones(8, np.float32) / np.sqrt(8)}
+
+
+def test_paper_resizes_before_the_cnn_and_keeps_original_pixels():
+    from inloc.config import get_config
+    from inloc.localizer import describe_image
+
+    cfg = get_config("paper")
+    cnn = _SpyCNN()
+    g, glob = describe_image(np.zeros((3024, 4032, 3), np.uint8), cfg, None, cnn, raw=True)
+    assert cnn.sizes == [(1600, 1200)]  # image.max_side (authors: 1600 px long side), not 4032x3024
+    assert g.image_size == (4032, 3024) and g.fine_shape == (150, 200)
+    assert g.fine_xy[:, 0].max() > 4000 and g.coarse_xy[:, 1].max() > 2900  # cells in original pixels
+    describe_image(np.zeros((1200, 1600, 3), np.uint8), cfg, None, cnn, raw=True)
+    assert cnn.sizes[-1] == (1600, 1200)  # cutouts go through as they are
+
+
+def test_paper_one_network_and_weights_checksum(authors_layout, tmp_path, monkeypatch):
+    import hashlib
+    import json
+
+    import inloc.features.vgg16 as vgg16
+    import inloc.retrieval.netvlad as rn
+    from inloc.config import get_config
+    from inloc.features.vgg16 import random_weights
+    from inloc.localizer import Localizer, build_database
+
+    root, _ = authors_layout
+    w = random_weights("matlab", tmp_path / "Pitts30K_struct.mat", seed=0, width_div=16, clusters=8, whiten_dim=16)
+    loads = []
+    real = vgg16.load_netvlad
+
+    def counting(*a, **k):
+        loads.append(a)
+        return real(*a, **k)
+
+    monkeypatch.setattr(vgg16, "load_netvlad", counting)
+    monkeypatch.setattr(rn, "load_netvlad", counting)
+    cfg = get_config("paper").replace(**{"retrieval.netvlad_weights": str(w), "retrieval.top_k": 5,
+                                         "homography.rerank_top": 2})
+    store = build_database(root, cfg, tmp_path / "db", progress=False)
+    assert len(loads) == 1  # one network for dense features and the global describer
+    rec = json.loads(store.weights_path.read_text())
+    assert rec["sha256"] == hashlib.sha256(w.read_bytes()).hexdigest()
+    loc = Localizer(store.root)
+    assert len(loads) == 2 and loc.describer.model is loc.cnn
+    q = read_inloc_layout(root).queries[0]
+    res = loc.localize(q)
+    assert len(res.shortlist) == 5 and "Error" not in (res.reason or "")  # went through the whole pipeline
+    # other weights at the same path: refused, clearly
+    random_weights("matlab", w, seed=1, width_div=16, clusters=8, whiten_dim=16)
+    with pytest.raises(InLocError, match="not the ones this database was built with"):
+        Localizer(store.root)
+    # and a resumed build with other weights too
+    with pytest.raises(InLocError, match="sha256"):
+        build_database(root, cfg, tmp_path / "db", progress=False)

@@ -30,6 +30,7 @@ from .matching.coarse_to_fine import Matches, coarse_matches, match_coarse_to_fi
 from .matching.homography import inlier_matches, rerank, verify
 from .pose.pnp import estimate_pose, estimate_pose_points, lift_points
 from .retrieval import load_global_describer, make_global_describer
+from .retrieval.densevlad import resize_max_side
 from .retrieval.index import GlobalIndex
 from .store import Store
 from .threads import thread_map
@@ -141,7 +142,8 @@ def _check_same_config(store: Store, config: Config) -> None:
 
 
 def load_cnn(config: Config):
-    """The VGG16/NetVLAD network when the config needs it (paper preset), else None."""
+    """The VGG16/NetVLAD network when the config needs it (paper preset), else None. ONE instance serves
+    the dense features and the global describer (``make_global_describer(cfg, cnn)``)."""
     if config.retrieval.method == "netvlad" or config.dense.kind == "vgg16":
         from .features.vgg16 import load_netvlad
 
@@ -149,10 +151,16 @@ def load_cnn(config: Config):
     return None
 
 
+def cnn_input(rgb: np.ndarray, config: Config) -> np.ndarray:
+    """The image the CNN sees: long side at most ``image.max_side`` (antialiased), as the authors resize
+    4032x3024 queries to 1600x1200; feature cells still map to ORIGINAL pixels (``grids_from_cnn_maps``)."""
+    return resize_max_side(np.asarray(rgb), config.image.max_side)
+
+
 def describe_image(rgb: np.ndarray, config: Config, describer, cnn, raw: bool) -> tuple:
     """(dense grids, global descriptor) of one image; one CNN pass serves both when a CNN is used."""
     if cnn is not None:
-        maps = cnn.forward_all(rgb)
+        maps = cnn.forward_all(cnn_input(rgb, config))
         g = grids_from_cnn_maps(maps["conv3"], maps["conv5"], (rgb.shape[1], rgb.shape[0]), config.dense) \
             if config.dense.kind == "vgg16" else extract_grids(rgb, config.dense)
         glob = np.asarray(maps["global"], np.float32) if config.retrieval.method == "netvlad" else None
@@ -194,7 +202,9 @@ def build_database(source: str | Path | SourceSpec | Dataset, config: Config | s
     store.write_json(store.root / "build.json", {"shard_size": shard_size, "n_images": len(db)})
 
     cnn = load_cnn(config)
-    describer = _vocabulary_describer(config, store, db, progress)
+    if cnn is not None:
+        store.pin_weights(cnn.source)  # localizing with another weights file is refused (``check_weights``)
+    describer = _vocabulary_describer(config, store, db, progress, cnn)
     n_shards = (len(db) + shard_size - 1) // shard_size
     todo = [i for i in range(n_shards) if not store.shard_path(i).is_file()]
     if max_shards is not None:
@@ -243,10 +253,10 @@ def _store_scan_points(store: Store, dataset: Dataset, config: Config, progress:
         store.write_points(s, *shuffled(*dataset.scans[s].load(), cap=config.pv.max_points))
 
 
-def _vocabulary_describer(config: Config, store: Store, db: Sequence[DatabaseImage], progress: bool):
+def _vocabulary_describer(config: Config, store: Store, db: Sequence[DatabaseImage], progress: bool, cnn=None):
     """The global describer ready to give raw descriptors: for DenseVLAD, its vocabulary is learned on
     (a spread sample of) the database first and saved, so a resumed build reuses it."""
-    describer = make_global_describer(config)
+    describer = make_global_describer(config, cnn)
     if config.retrieval.method != "densevlad":
         return describer
     if store.describer_path.is_file():
@@ -262,7 +272,7 @@ def compute_shard(images: Sequence[DatabaseImage], config: Config, describer, cn
     """Feature records (name, dense grids, raw global descriptor, world points at the fine cell centres)
     of a run of database images (``Store.write_shard``)."""
     if cnn is None and (config.retrieval.method == "netvlad" or config.dense.kind == "vgg16"):
-        cnn = load_cnn(config)
+        cnn = getattr(describer, "model", None) or load_cnn(config)  # a shipped NetVLAD describer's network
     out = []
     for d in images:
         g, glob = describe_image(d.load_image(), config, describer, cnn, raw=True)
@@ -305,8 +315,10 @@ class Localizer:
         self.floors = np.array([d.floor for d in self.db])
         self.shard_size = int(self.store.read_json(self.store.root / "build.json")["shard_size"])
         self.cnn = load_cnn(cfg)
+        if self.cnn is not None:
+            self.store.check_weights(self.cnn.source)
         self.describer = load_global_describer(cfg, self.store.describer_path) \
-            if cfg.retrieval.method == "densevlad" else make_global_describer(cfg)
+            if cfg.retrieval.method == "densevlad" else make_global_describer(cfg, self.cnn)
         self.index = GlobalIndex.load(self.store.index_path)
         self._points = CandidatePoints(dataset.scans, self.db, cfg.pv, stored=self.store.read_points)
         self._coarse_cache: OrderedDict[int, object] = OrderedDict()
@@ -332,7 +344,7 @@ class Localizer:
         shortlist ``localize`` starts from. Baselines use it to share the retrieval stage."""
         rgb = query.load_image() if isinstance(query, Query) else np.asarray(query)
         if self.cnn is not None and self.config.retrieval.method == "netvlad":
-            glob = np.asarray(self.cnn.forward_all(rgb)["global"], np.float32)
+            glob = np.asarray(self.cnn.forward_all(cnn_input(rgb, self.config))["global"], np.float32)
         else:
             glob = self.describer.describe(rgb)
         idx, scores = self.search(glob, floor)

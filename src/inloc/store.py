@@ -10,6 +10,7 @@ Layout of a store folder::
   points/<scan>.{xyz,rgb}.npy   each scan's coloured points for DensePV, shuffled (fixed seed) and capped at
                       ``pv.max_points``, uncompressed: memory-mapped at query time instead of decoding a
                       compressed .mat or re-registering an RGB-D frame per load
+  weights.json        the CNN weights file the features were computed with (path, sha256), if a CNN is used
   global.h5           final global descriptors (after PCA-whitening)
   index.faiss         the retrieval index over them
   COMPLETE            written last: a store without it is an unfinished build (``build`` resumes it)
@@ -36,6 +37,18 @@ from .errors import InLocError
 from .features.grids import DenseGrids, read_grids, write_grids
 
 
+def file_sha256(path: str | Path, chunk: int = 1 << 22) -> str:
+    """Hex sha256 of a file, read in chunks (weights files are ~0.5-1 GB)."""
+    h = hashlib.sha256()
+    try:
+        with open(path, "rb") as fh:
+            for block in iter(lambda: fh.read(chunk), b""):
+                h.update(block)
+    except OSError as e:
+        raise InLocError(f"cannot read file to checksum it ({e})", Path(path)) from None
+    return h.hexdigest()
+
+
 class Store:
     def __init__(self, root: str | Path) -> None:
         self.root = Path(root)
@@ -48,6 +61,27 @@ class Store:
     global_path = property(lambda self: self.root / "global.h5")
     index_path = property(lambda self: self.root / "index.faiss")
     complete_path = property(lambda self: self.root / "COMPLETE")
+    weights_path = property(lambda self: self.root / "weights.json")
+
+    # CNN weights pinning ---------------------------------------------------------------------------
+    def pin_weights(self, weights_file: str | Path) -> None:
+        """Record the weights file's sha256 (a resumed build must use the same file: checked instead)."""
+        if self.weights_path.is_file():
+            self.check_weights(weights_file)
+            return
+        self.write_json(self.weights_path, {"path": str(weights_file), "sha256": file_sha256(weights_file)})
+
+    def check_weights(self, weights_file: str | Path) -> None:
+        """InLocError unless ``weights_file`` has the sha256 recorded at build time."""
+        rec = self.read_json(self.weights_path) if self.weights_path.is_file() else None
+        if rec is None:
+            raise InLocError("this database records no CNN weights (built without a CNN, or by an older "
+                             "version): rebuild it with the weights to localize with them", self.root)
+        got = file_sha256(weights_file)
+        if got != rec["sha256"]:
+            raise InLocError(f"CNN weights {weights_file} (sha256 {got[:12]}...) are not the ones this database "
+                             f"was built with ({rec['path']}, sha256 {rec['sha256'][:12]}...): features would not "
+                             "match; use those weights (retrieval.netvlad_weights) or rebuild", self.root)
 
     def points_paths(self, scan: str) -> tuple[Path, Path]:
         safe = re.sub(r"[^A-Za-z0-9_.-]", "_", scan)[-60:] + "-" + hashlib.sha1(scan.encode()).hexdigest()[:10]

@@ -16,8 +16,9 @@ from .index import GlobalIndex, pack_signs
 __all__ = ["DenseVLAD", "GlobalIndex", "pack_signs", "make_global_describer", "load_global_describer"]
 
 
-def make_global_describer(cfg: Config):
-    """A fresh describer of ``cfg.retrieval.method`` ("densevlad" | "netvlad")."""
+def make_global_describer(cfg: Config, model=None):
+    """A fresh describer of ``cfg.retrieval.method`` ("densevlad" | "netvlad"). ``model``: an already
+    loaded ``NetVLADModel`` to share (the dense features' network: the weights are loaded once)."""
     r = cfg.retrieval
     if r.method == "densevlad":
         return DenseVLAD(r.densevlad)
@@ -25,7 +26,7 @@ def make_global_describer(cfg: Config):
         from .netvlad import NetVLADDescriber
 
         return NetVLADDescriber(r.netvlad_weights, r.netvlad_format, cfg.image.max_side,
-                                r.netvlad_bf16, r.netvlad_channels_last)
+                                r.netvlad_bf16, r.netvlad_channels_last, model=model)
     raise InLocError(f"unknown retrieval method {r.method!r} (densevlad | netvlad)")
 
 
