@@ -346,3 +346,20 @@ def test_paper_one_network_and_weights_checksum(authors_layout, tmp_path, monkey
     # and a resumed build with other weights too
     with pytest.raises(InLocError, match="sha256"):
         build_database(root, cfg, tmp_path / "db", progress=False)
+
+
+def test_our_writer_writes_the_authors_scan_format(tmp_path):
+    """InLocWriter (used by `inloc synth` / export_dataset) writes database/scans/<FLOOR>/..ptx.mat with ONE
+    1x7 cell A, as the authors read it (``XYZ = [A{1},A{2},A{3}]'``), checked with scipy directly."""
+    from inloc.datasets.inloc_layout import InLocWriter
+
+    xyz = np.array([[1.0, 2.0, 3.0], [4.0, 5.0, 6.5]], np.float32)
+    rgb = np.array([[1, 2, 3], [200, 100, 50]], np.uint8)
+    with InLocWriter(tmp_path / "L") as w:
+        w.add_scan("F1", "F1", "007", P_AFTER, xyz, rgb)
+    path = tmp_path / "L/database/scans/F1/F1_scan_007.ptx.mat"
+    A = scipy.io.loadmat(str(path))["A"]
+    assert A.shape == (1, 7) and set(scipy.io.loadmat(str(path))) >= {"A"}
+    np.testing.assert_allclose(np.hstack([A[0, 0], A[0, 1], A[0, 2]]), xyz)
+    np.testing.assert_array_equal(np.hstack([A[0, 4], A[0, 5], A[0, 6]]), rgb)
+    assert not (tmp_path / "L/scans").exists()

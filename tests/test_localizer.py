@@ -181,3 +181,31 @@ def test_coarse_grid_cache_is_bounded_and_exact(tiny_db):
         loc._coarse_grids(i)
     assert len(loc._coarse_cache) == 2 and list(loc._coarse_cache) == [3, 4]
     assert loc._coarse_bytes == sum(g.nbytes() for g in loc._coarse_cache.values())
+
+
+def test_pnp_on_homography_inliers(tiny_building, tiny_db, tiny_results):
+    """pnp.input = "homography_inliers" (paper): every PnP inlier of the answer is an inlier of a fresh
+    homography verification of the candidate's fine matches, and the tiny queries still localize."""
+    from inloc.localizer import describe_image
+    from inloc.matching import match_coarse_to_fine
+    from inloc.matching.homography import inlier_matches
+
+    cfg = get_config("default").replace(**{"pnp.input": "homography_inliers"})
+    loc = Localizer(tiny_db, cfg)
+    ds = read_inloc_layout(tiny_building)
+    res = [loc.localize(Query(q.name, q.image_path, q.camera)) for q in ds.queries]
+    assert _recall({r.query: r.pose for r in res if r.localized}, ds) >= 0.5
+    r, q = next((r, q) for r, q in zip(res, ds.queries) if r.localized)
+    i = loc.names.index(r.db_name)
+    qg, _ = describe_image(q.load_image(), loc.config, loc.describer, None, raw=False)
+    fine = match_coarse_to_fine(qg, loc.store.read_grids(i, loc.shard_size), loc.config.matching)
+    kept = inlier_matches(fine, qg.image_size, (loc.db[i].camera.width, loc.db[i].camera.height),
+                          loc.store.fine_cells(i, loc.shard_size), loc.config.homography)
+    assert 0 < len(kept) < len(fine)
+    kept_pairs = {(tuple(a), tuple(b)) for a, b in zip(np.round(kept.q_xy, 2), np.round(kept.db_xy, 2))}
+    got = {(tuple(a), tuple(b)) for a, b in zip(np.round(r.inlier_q_xy, 2), np.round(r.inlier_db_xy, 2))}
+    assert got and got <= kept_pairs
+    # an unknown value is a clear failure record
+    bad = loc.config.replace(**{"pnp.input": "everything"})
+    loc.config = bad
+    assert "pnp.input" in (loc.localize(Query(q.name, q.image_path, q.camera)).reason or "")

@@ -270,3 +270,37 @@ def test_rerank():
     assert rerank(np.array([0.1, 0.3, 0.2]), np.zeros(3), cfg).tolist() == [1, 2, 0]
     with pytest.raises(InLocError):
         rerank(np.zeros(3), np.zeros(4), cfg)
+
+
+def test_inlier_matches_keeps_the_two_planes_only():
+    """Two planes (two homographies) + random outliers: the P3P input of the authors is the union of the
+    accepted homographies' inliers, nothing else; disabled verification passes everything."""
+    from inloc.matching.coarse_to_fine import Matches
+    from inloc.matching.homography import inlier_matches
+
+    rng = np.random.default_rng(0)
+    H1 = np.array([[1.05, 0.02, 12.0], [-0.03, 0.98, -7.0], [1e-5, 2e-5, 1.0]])
+    H2 = np.array([[0.9, -0.1, 60.0], [0.08, 1.1, 20.0], [-2e-5, 1e-5, 1.0]])
+
+    def warp(H, x):
+        y = np.c_[x, np.ones(len(x))] @ H.T
+        return y[:, :2] / y[:, 2:]
+
+    a, b = rng.uniform(0, 600, (300, 2)), rng.uniform(0, 600, (200, 2))
+    out_q, out_d = rng.uniform(0, 640, (150, 2)), rng.uniform(0, 640, (150, 2))
+    q = np.r_[a, b, out_q].astype(np.float32)
+    d = np.r_[warp(H1, a), warp(H2, b), out_d].astype(np.float32)
+    m = Matches(q, d, np.ones(len(q), np.float32), np.zeros((0, 2), np.int64),
+                np.arange(len(q)), np.arange(len(q)) + 1000)
+    cfg = get_config().homography
+    cfg.threshold_rel, cfg.min_inliers_rel = 3.0 / 640, 0.0  # a tight threshold: few outliers by chance
+    kept = inlier_matches(m, (640, 480), (640, 480), 1000, cfg)
+    truth = np.r_[np.ones(500, bool), np.zeros(150, bool)]
+    got = np.isin(np.arange(len(q)), kept.q_idx)
+    assert got[:500].mean() > 0.98 and got[500:].mean() < 0.05
+    assert np.array_equal(kept.db_idx, kept.q_idx + 1000)  # the subset keeps the cell indices together
+    assert (got & truth).sum() == len(kept) - (got & ~truth).sum()
+    cfg.min_inliers_rel = 1.0  # no homography accepted (> 1000 inliers needed): P3P gets nothing
+    assert len(inlier_matches(m, (640, 480), (640, 480), 1000, cfg)) == 0
+    cfg.enabled = False
+    assert len(inlier_matches(m, (640, 480), (640, 480), 1000, cfg)) == len(m)
