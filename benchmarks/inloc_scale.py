@@ -10,6 +10,11 @@ cost as the published weights, meaningless features. Prints, per preset: CPU sec
 image (the build minus the one-off DenseVLAD vocabulary / whitening, which are measured separately), feature
 store bytes per image, stored scan points, the process's peak RSS, and the extrapolation to 9,972 cutouts
 and 277 scans. CPU seconds (user + sys of all threads) are the robust figure on a shared machine.
+
+Query side: one 4032x3024 query (a cutout upsampled: timing only) is localized against the small database;
+the stage times are printed with the per-candidate costs (matching + homography per shortlisted image, PnP +
+DensePV per pose candidate), from which a top-100 -> 10 query at full scale is extrapolated for ``paper``
+(whose fine matching runs on all 100); ``default`` matches coarse-only for 90 of them (see RESULTS.md).
 """
 from __future__ import annotations
 
@@ -28,7 +33,8 @@ from inloc.datasets.inloc_layout import write_scan_mat
 from inloc.datasets.panorama import cutout_camera, panorama_to_cutouts
 from inloc.datasets.synthetic import build_building, get_preset, scan_pano
 from inloc.datasets.synthetic.generate import pano_xyz, scan_cloud
-from inloc.localizer import build_database
+from inloc.datasets.inloc_layout import read_inloc_layout
+from inloc.localizer import Localizer, build_database
 
 N_CUTOUTS, N_SCANS = 9972, 277
 
@@ -52,6 +58,11 @@ def write_layout(root: Path, n: int, pano_width: int) -> None:
     M = "".join(" ".join(f"{v:.10f}" for v in row) + "\n" for row in s.P_after)
     (a / f"{f.name}_trans_{s.scan_id}.txt").write_text("P_before\n" + M + "\nP_after\n" + M)
     write_scan_mat(root / "database/scans" / f.name / f"{f.name}_scan_{s.scan_id}.ptx.mat", *scan_cloud(rgb, xyz, 1))
+    q = root / "query/iphone7"
+    q.mkdir(parents=True)
+    first = sorted(d.glob("*.jpg"))[0]
+    big = cv2.resize(cv2.imread(str(first)), (4032, 3024), interpolation=cv2.INTER_CUBIC)
+    cv2.imwrite(str(q / "IMG_0731.JPG"), big, [cv2.IMWRITE_JPEG_QUALITY, 92])
 
 
 def du(path: Path, pattern: str = "**/*") -> int:
@@ -102,6 +113,19 @@ def main() -> None:
               f"features {feat * N_CUTOUTS / 2**30:.0f} GiB; scan points at pv.max_points "
               f"({cfg.pv.max_points:,}, 15 B each) x {N_SCANS} scans = "
               f"{cfg.pv.max_points * 15 * N_SCANS / 2**30:.1f} GiB")
+        loc = Localizer(db)
+        q = read_inloc_layout(data).queries[0]
+        c0 = cpu()
+        r = loc.localize(q)
+        T, n = r.timings, max(1, len(r.shortlist))
+        per_pair = (T.get("matching", 0) + T.get("homography", 0)) / n
+        per_pose = (T.get("pnp", 0) + T.get("pv", 0)) / max(1, len(r.candidates))
+        print(f"[{preset}] 4032x3024 query vs {n} images: {r.status}; {cpu() - c0:.1f} CPU s; stages (wall s) "
+              + ", ".join(f"{k} {v:.2f}" for k, v in T.items())
+              + f"; per shortlisted image {per_pair:.2f} s, per pose candidate {per_pose:.2f} s; "
+              f"top-{cfg.retrieval.top_k} -> {cfg.homography.rerank_top} at this per-pair cost: "
+              f"{T.get('load', 0) + T.get('features', 0) + cfg.retrieval.top_k * per_pair + cfg.homography.rerank_top * per_pose:.0f} s")
+        loc.store.close()
 
 
 if __name__ == "__main__":
