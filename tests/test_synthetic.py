@@ -102,6 +102,14 @@ def test_cutout_points_land_on_the_same_surface_in_the_query(tiny):
         assert np.allclose(q.pose.matrix(), spec.pose.matrix(), atol=1e-9)
 
 
+def _array_bytes(v) -> bytes:
+    """The data of a loaded .mat variable; a cell array (object dtype: the scans' ``A``) element by element."""
+    v = np.asarray(v)
+    if v.dtype == object:
+        return b"".join(_array_bytes(e) for e in v.ravel())
+    return np.ascontiguousarray(v).tobytes()
+
+
 def test_same_seed_identical_files_different_seed_different_building(tmp_path):
     a = generate(MICRO, 3, tmp_path / "a", progress=False, workers=3)
     c = generate(MICRO, 3, tmp_path / "c", progress=False, workers=1)
@@ -112,8 +120,7 @@ def test_same_seed_identical_files_different_seed_different_building(tmp_path):
             if p.is_file():
                 if p.suffix == ".mat":  # the MAT header carries a creation date: hash the variables
                     m = scipy.io.loadmat(str(p))
-                    data = b"".join(k.encode() + np.ascontiguousarray(m[k]).tobytes()
-                                    for k in sorted(m) if not k.startswith("__"))
+                    data = b"".join(k.encode() + _array_bytes(m[k]) for k in sorted(m) if not k.startswith("__"))
                 else:
                     data = p.read_bytes()
                 out[str(p.relative_to(root))] = hashlib.sha256(data).hexdigest()
