@@ -5,7 +5,6 @@ alignment text, scan ``.ptx.mat`` holding ONE cell array ``A`` in MATLAB v5 (sci
 localizes a query end to end (DensePV on the v7.3 scan)."""
 from __future__ import annotations
 
-import time
 from pathlib import Path
 
 import cv2
