@@ -239,3 +239,31 @@ def test_speed_options_keep_the_tiny_answers(tiny_building, tiny_db, tiny_result
         if old.pose is not None and pose_error(ref[old.query], old.pose)[0] < 0.25:   # right answers stay right
             assert pose_error(ref[new.query], new.pose)[0] < 0.25
     assert any(r.evidence["n_verified"] < len(r.shortlist) for r in res)   # the options did skip work
+
+
+def test_pnp_on_homography_inliers(tiny_building, tiny_db, tiny_results):
+    """pnp.input = "homography_inliers" (paper): every PnP inlier of the answer is an inlier of a fresh
+    homography verification of the candidate's fine matches, and the tiny queries still localize."""
+    from inloc.localizer import describe_image
+    from inloc.matching import match_coarse_to_fine
+    from inloc.matching.homography import inlier_matches
+
+    cfg = get_config("default").replace(**{"pnp.input": "homography_inliers"})
+    loc = Localizer(tiny_db, cfg)
+    ds = read_inloc_layout(tiny_building)
+    res = [loc.localize(Query(q.name, q.image_path, q.camera)) for q in ds.queries]
+    assert _recall({r.query: r.pose for r in res if r.localized}, ds) >= 0.5
+    r, q = next((r, q) for r, q in zip(res, ds.queries) if r.localized)
+    i = loc.names.index(r.db_name)
+    qg, _ = describe_image(q.load_image(), loc.config, loc.describer, None, raw=False)
+    fine = match_coarse_to_fine(qg, loc.store.read_grids(i, loc.shard_size), loc.config.matching)
+    kept = inlier_matches(fine, qg.image_size, (loc.db[i].camera.width, loc.db[i].camera.height),
+                          loc.store.fine_cells(i, loc.shard_size), loc.config.homography)
+    assert 0 < len(kept) < len(fine)
+    kept_pairs = {(tuple(a), tuple(b)) for a, b in zip(np.round(kept.q_xy, 2), np.round(kept.db_xy, 2))}
+    got = {(tuple(a), tuple(b)) for a, b in zip(np.round(r.inlier_q_xy, 2), np.round(r.inlier_db_xy, 2))}
+    assert got and got <= kept_pairs
+    # an unknown value is a clear failure record
+    bad = loc.config.replace(**{"pnp.input": "everything"})
+    loc.config = bad
+    assert "pnp.input" in (loc.localize(Query(q.name, q.image_path, q.camera)).reason or "")

@@ -32,16 +32,16 @@ from .features.grids import DenseGrids, extract_grids, for_storage, grids_from_c
 from .geometry import Camera, Pose, pose_error
 from .matching.coarse_to_fine import (CoarseCells, Matches, coarse_cell_matches, coarse_mutual_nn_many,
                                       match_coarse_to_fine)
-from .matching.homography import rerank, verify
+from .matching.homography import inlier_matches, rerank, verify
 from .pose.pnp import PoseEstimate, estimate_pose, estimate_pose_points, lift_points
 from .retrieval import load_global_describer, make_global_describer
-from .retrieval.densevlad import DenseVLAD
+from .retrieval.densevlad import DenseVLAD, resize_max_side
 from .retrieval.index import GlobalIndex
 from .store import Store
 from .runlog import TASK_FAILED
 from .threads import pin_library_threads, thread_map
 from .verify.acceptance import CandidateEvidence, decide
-from .verify.points import CandidatePoints, shuffled
+from .verify.points import CandidatePoints, check_scans, shuffled
 from .verify.pv import PVResult, verify_candidates
 
 STATUSES = ("localized", "rejected", "failed")
@@ -148,7 +148,8 @@ def _check_same_config(store: Store, config: Config) -> None:
 
 
 def load_cnn(config: Config):
-    """The VGG16/NetVLAD network when the config needs it (paper preset), else None."""
+    """The VGG16/NetVLAD network when the config needs it (paper preset), else None. ONE instance serves
+    the dense features and the global describer (``make_global_describer(cfg, cnn)``)."""
     if config.retrieval.method == "netvlad" or config.dense.kind == "vgg16":
         from .features.vgg16 import load_netvlad
 
@@ -156,12 +157,18 @@ def load_cnn(config: Config):
     return None
 
 
+def cnn_input(rgb: np.ndarray, config: Config) -> np.ndarray:
+    """The image the CNN sees: long side at most ``image.max_side`` (antialiased), as the authors resize
+    4032x3024 queries to 1600x1200; feature cells still map to ORIGINAL pixels (``grids_from_cnn_maps``)."""
+    return resize_max_side(np.asarray(rgb), config.image.max_side)
+
+
 def describe_image(rgb: np.ndarray, config: Config, describer, cnn, raw: bool) -> tuple:
     """(dense grids, global descriptor) of one image; one CNN pass serves both when a CNN is used, and
     without one the dense SIFT computations the two share are done once (``SiftMemo``)."""
     glob = None
     if cnn is not None:
-        maps = cnn.forward_all(rgb)
+        maps = cnn.forward_all(cnn_input(rgb, config))
         g = grids_from_cnn_maps(maps["conv3"], maps["conv5"], (rgb.shape[1], rgb.shape[0]), config.dense) \
             if config.dense.kind == "vgg16" else extract_grids(rgb, config.dense)
         glob = np.asarray(maps["global"], np.float32) if config.retrieval.method == "netvlad" else None
@@ -197,6 +204,7 @@ def build_database(source: str | Path | SourceSpec | Dataset, config: Config | s
         spec = source if isinstance(source, SourceSpec) else make_spec(source)
         dataset = load_source(spec)
     dataset.require_database()
+    check_scans(dataset, config.pv)  # a missing scan fails here, before hours of features
     db = dataset.database
     config.save(store.config_path)
     if spec is not None:
@@ -205,7 +213,9 @@ def build_database(source: str | Path | SourceSpec | Dataset, config: Config | s
     store.write_json(store.root / "build.json", {"shard_size": shard_size, "n_images": len(db)})
 
     cnn = load_cnn(config)
-    describer = _vocabulary_describer(config, store, db, progress)
+    if cnn is not None:
+        store.pin_weights(cnn.source)  # localizing with another weights file is refused (``check_weights``)
+    describer = _vocabulary_describer(config, store, db, progress, cnn)
     n_shards = (len(db) + shard_size - 1) // shard_size
     todo = [i for i in range(n_shards) if not store.shard_path(i).is_file()]
     if max_shards is not None:
@@ -288,10 +298,10 @@ def _pool_shards(pool: ProcessPoolExecutor, tasks, config: Config, describer):
         yield futures[f], f.result()
 
 
-def _vocabulary_describer(config: Config, store: Store, db: Sequence[DatabaseImage], progress: bool):
+def _vocabulary_describer(config: Config, store: Store, db: Sequence[DatabaseImage], progress: bool, cnn=None):
     """The global describer ready to give raw descriptors: for DenseVLAD, its vocabulary is learned on
     (a spread sample of) the database first and saved, so a resumed build reuses it."""
-    describer = make_global_describer(config)
+    describer = make_global_describer(config, cnn)
     if config.retrieval.method != "densevlad":
         return describer
     if store.describer_path.is_file():
@@ -308,7 +318,7 @@ def compute_shard(images: Sequence[DatabaseImage], config: Config, describer, cn
     of a run of database images (``Store.write_shard``). Every image is tried: one InLocError lists all the
     images of the shard that could not be read."""
     if cnn is None and (config.retrieval.method == "netvlad" or config.dense.kind == "vgg16"):
-        cnn = load_cnn(config)
+        cnn = getattr(describer, "model", None) or load_cnn(config)  # a shipped NetVLAD describer's network
     out, bad = [], []
     for d in images:
         try:
@@ -379,6 +389,7 @@ class _QueryState:
     pruned: set = field(default_factory=set)              # skipped by homography.prune (cannot reach the top)
     cells: CoarseCells | None = None      # the query's coarse cells (coarse re-ranking)
     fine: dict[int, Matches] = field(default_factory=dict)         # fine matches of candidates
+    pnp_in: dict[int, Matches] = field(default_factory=dict)       # the matches each P3P got (pnp.input)
     poses: dict[int, PoseEstimate] = field(default_factory=dict)   # P3P-LO-RANSAC per candidate
     pv: dict[int, PVResult] = field(default_factory=dict)          # DensePV per candidate
 
@@ -414,8 +425,10 @@ class Localizer:
         self.floors = np.array([d.floor for d in self.db])
         self.shard_size = int(self.store.read_json(self.store.root / "build.json")["shard_size"])
         self.cnn = load_cnn(cfg)
+        if self.cnn is not None:
+            self.store.check_weights(self.cnn.source)
         self.describer = load_global_describer(cfg, self.store.describer_path) \
-            if cfg.retrieval.method == "densevlad" else make_global_describer(cfg)
+            if cfg.retrieval.method == "densevlad" else make_global_describer(cfg, self.cnn)
         self.index = GlobalIndex.load(self.store.index_path)
         self._points = CandidatePoints(dataset.scans, self.db, cfg.pv, stored=self.store.read_points)
         self._coarse_cache: OrderedDict[int, CoarseCells] = OrderedDict()
@@ -454,7 +467,7 @@ class Localizer:
         shortlist ``localize`` starts from. Baselines use it to share the retrieval stage."""
         rgb = query.load_image() if isinstance(query, Query) else np.asarray(query)
         if self.cnn is not None and self.config.retrieval.method == "netvlad":
-            glob = np.asarray(self.cnn.forward_all(rgb)["global"], np.float32)
+            glob = np.asarray(self.cnn.forward_all(cnn_input(rgb, self.config))["global"], np.float32)
         else:
             glob = self.describer.describe(rgb)
         idx, scores = self.search(glob, floor)
@@ -547,7 +560,7 @@ class Localizer:
         res.pose, res.db_name = best.pose, best.db_name
         if est.ok and est.lifted is not None:
             res.inlier_q_xy = est.q_xy[est.inlier_mask]
-            res.inlier_db_xy = st.fine[k].db_xy[est.lifted][est.inlier_mask]
+            res.inlier_db_xy = st.pnp_in[k].db_xy[est.lifted][est.inlier_mask]
         res.status = "localized" if dec.accepted else "rejected"
         res.reason = None if dec.accepted else dec.reason
         return res
@@ -635,6 +648,11 @@ class Localizer:
 
         def pose_of(k: int) -> PoseEstimate:
             m, i = st.fine[k], int(st.idx[k])
+            if cfg.pnp.input == "homography_inliers":  # authors: a fresh verification of the fine matches
+                d = self.db[i]
+                m = inlier_matches(m, st.grids.image_size, (d.camera.width, d.camera.height),
+                                   self.store.fine_cells(i, self.shard_size), cfg.homography)
+            st.pnp_in[k] = m
             X = self._fine_points(i, m)
             if X is not None:
                 return estimate_pose_points(m.q_xy, X, st.camera, cfg.pnp)
