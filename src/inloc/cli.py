@@ -177,12 +177,10 @@ def _load_queries(a, store):
         raise InLocError("query path not found", q)
     if not files:
         raise InLocError("no query images found", q)
-    out = []
-    for f in files:
-        w, h = inloc_layout.image_size(f)
-        cam = rgbd_frames.parse_intrinsics(intr, w, h) if intr else inloc_layout.iphone7_camera(w, h)
-        out.append(Query(f.name, f, cam))
-    return out
+    from .datasets.query_camera import camera_for_file
+
+    cam_cfg = _config_from_args(a).query_camera
+    return [Query(f.name, f, camera_for_file(f, intr, cam_cfg)) for f in files]
 
 
 def _cmd_localize(sub) -> None:
@@ -218,6 +216,62 @@ def _cmd_localize(sub) -> None:
             res = loc.localize_batch(queries, a.out)
         counts = {s: sum(r.status == s for r in res) for s in ("localized", "rejected", "failed")}
         print(f"{len(res)} queries: " + ", ".join(f"{v} {k}" for k, v in counts.items()) + f" -> {a.out}")
+    p.set_defaults(func=run)
+
+
+# ------------------------------------------------------------------------------- service (issue 15)
+def _cmd_serve(sub) -> None:
+    p = sub.add_parser("serve", help="run the HTTP localization service (and its web page) on a database",
+                       description="Load the database once and answer POST /localize (multipart image, optional "
+                       "intrinsics fx,fy,cx,cy and floor) with the pose as JSON; GET /health, GET /map; a web "
+                       "page at /. Needs the extra inloc[serve] (FastAPI, uvicorn). Limits: config section serve.")
+    p.add_argument("db", help="database folder made by `inloc build`")
+    p.add_argument("--host", help="bind address (default: serve.host = 127.0.0.1, this machine only)")
+    p.add_argument("--port", type=int, help="port (default: serve.port = 8000)")
+    p.add_argument("--example", help="an image the web page offers as 'try the example' (read once at start)")
+    _add_config_args(p)
+
+    def run(a):
+        from .localizer import Localizer
+        from .service import create_app, serve
+
+        loc = Localizer(a.db, _config_from_args(a) if (a.set or a.preset != "default") else None)
+        scfg = loc.config.serve
+        host, port = a.host or scfg.host, a.port if a.port is not None else scfg.port
+        print(f"inloc serve: {len(loc.db)} database images, preset {loc.config.name} -> http://{host}:{port}/")
+        serve(create_app(loc, example=a.example), host, port, scfg)
+    p.set_defaults(func=run)
+
+
+def _cmd_query(sub) -> None:
+    p = sub.add_parser("query", help="send one image to a running `inloc serve`; print the answer",
+                       description="POST IMAGE to URL/localize and print status, pose (world->camera q t), "
+                       "camera centre and evidence; --json prints the full answer.")
+    p.add_argument("url", help="service address, e.g. http://127.0.0.1:8000")
+    p.add_argument("image")
+    p.add_argument("--intrinsics", help="fx,fy,cx,cy of this image (default: the server's rule: EXIF / iPhone 7)")
+    p.add_argument("--floor", help="restrict retrieval to one floor")
+    p.add_argument("--json", action="store_true", help="print the whole JSON answer")
+
+    def run(a) -> int:
+        import json
+
+        from .client import localize
+
+        r = localize(a.url, a.image, a.intrinsics, a.floor)
+        if a.json:
+            print(json.dumps(r, indent=2))
+        else:
+            print(f"{r['query']}: {r['status']}" + (f" ({r['reason']})" if r.get("reason") else ""))
+            if r.get("pose"):
+                q, t = r["pose"]["q_wxyz"], r["pose"]["t"]
+                print("pose world->camera q wxyz " + " ".join(f"{v:.6f}" for v in q)
+                      + "  t " + " ".join(f"{v:.4f}" for v in t))
+                print("camera centre " + " ".join(f"{v:.4f}" for v in r["camera_center"])
+                      + f"  floor {r['floor']}  database image {r['database_image']}")
+            print(f"inliers {r['inliers']}  inlier ratio {r['inlier_ratio']:.3f}  DensePV {r['pv_score']:.4f}  "
+                  f"server {r['timings'].get('server_total', 0):.2f} s")
+        return 0 if r["status"] == "localized" else 1
     p.set_defaults(func=run)
 
 

@@ -275,6 +275,30 @@ class BaselineConfig:
 
 
 @dataclass
+class QueryCameraConfig:
+    """Intrinsics of a query that comes without them (``inloc localize`` files, ``inloc serve`` uploads)."""
+
+    use_exif_focal: bool = True   # EXIF FocalLengthIn35mmFilm -> f = f35 / 36 mm * long side (px); False or
+                                  # absent: InLoc's iPhone 7 intrinsics (f = 3136 px at 4032x3024) scaled
+
+
+@dataclass
+class ServeConfig:
+    """``inloc serve``: the HTTP localization service (``inloc.service``)."""
+
+    host: str = "127.0.0.1"
+    port: int = 8000
+    max_waiting: int = 4          # requests queued behind the one being localized; more -> 503 at once
+    max_upload_mb: float = 20.0   # request body limit (413 above)
+    max_pixels: int = 40_000_000  # decoded image size limit (checked on the header, before decoding)
+    keep_results: int = 32        # recent results whose images the page can fetch (LRU)
+    max_connections: int = 64     # uvicorn limit_concurrency: open connections beyond this get 503
+    map_points: int = 30_000      # points drawn on the top-down floor map
+    map_height_band_m: float = 1.0  # ... those within this height of the database cameras (walls, furniture)
+    preview_side: int = 640       # long side of the query / database / rendering images served to the page
+
+
+@dataclass
 class Config:
     name: str = "default"
     image: ImageConfig = field(default_factory=ImageConfig)
@@ -287,6 +311,8 @@ class Config:
     acceptance: AcceptanceConfig = field(default_factory=AcceptanceConfig)
     evaluation: EvalConfig = field(default_factory=EvalConfig)
     baselines: BaselineConfig = field(default_factory=BaselineConfig)  # issue 8
+    query_camera: QueryCameraConfig = field(default_factory=QueryCameraConfig)
+    serve: ServeConfig = field(default_factory=ServeConfig)  # issue 15
     num_threads: int = 2  # threads for the per-candidate stages (PnP, DensePV); results do not depend on it
 
     # ---------------------------------------------------------------------------------- I/O

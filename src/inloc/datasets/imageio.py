@@ -18,12 +18,18 @@ def read_rgb(path: str | Path) -> np.ndarray:
     path = Path(path)
     if not path.is_file():
         raise InLocError("image file not found", path)
-    data = np.fromfile(str(path), dtype=np.uint8)
+    return decode_rgb(np.fromfile(str(path), dtype=np.uint8), path)
+
+
+def decode_rgb(data: bytes | np.ndarray, name: str | Path | None = None) -> np.ndarray:
+    """Encoded image bytes (JPEG, PNG, ... as OpenCV reads them; EXIF orientation applied) -> HxWx3 uint8
+    RGB; raises InLocError naming ``name`` for empty, corrupt or truncated data."""
+    data = np.frombuffer(data, np.uint8) if isinstance(data, (bytes, bytearray, memoryview)) else data
     img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
     if img is None:
-        raise InLocError("cannot decode image (corrupt, truncated or unknown format)", path)
-    if path.suffix.lower() in (".jpg", ".jpeg") and not _jpeg_complete(data):
-        raise InLocError("JPEG is truncated (no end-of-image marker)", path)
+        raise InLocError("cannot decode image (corrupt, truncated or unknown format)", name)
+    if data[:3].tobytes() == b"\xff\xd8\xff" and not _jpeg_complete(data):  # JPEG by its magic bytes
+        raise InLocError("JPEG is truncated (no end-of-image marker)", name)
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 

@@ -89,6 +89,18 @@ class Query:
         return imageio.read_rgb(self.image_path)
 
 
+@dataclass(frozen=True, eq=False)
+class ArrayQuery(Query):
+    """A query whose pixels are already in memory (an HTTP upload): no file behind ``image_path``."""
+
+    rgb: np.ndarray | None = None
+
+    def load_image(self) -> np.ndarray:
+        if self.rgb is None:
+            raise InLocError(f"query {self.name}: no image data")
+        return self.rgb
+
+
 @dataclass(frozen=True)
 class Scan:
     """A coloured point cloud in its floor's frame (DensePV renders it)."""

@@ -1,0 +1,53 @@
+"""A bounded front for a non-thread-safe worker: one thread runs jobs, at most ``max_waiting`` wait.
+
+The Localizer holds caches and open HDF5 handles and is not thread-safe, and one localization already
+uses the machine's cores, so jobs run one at a time on ONE thread. Admission is counted: a job that would
+exceed ``1 + max_waiting`` jobs in the system is refused at once (``QueueFull`` -> HTTP 503), so a burst
+of clients never piles up requests, memory or latency behind the worker.
+"""
+from __future__ import annotations
+
+import threading
+from concurrent.futures import Future, ThreadPoolExecutor
+from typing import Any, Callable
+
+
+class QueueFull(Exception):
+    """The runner already holds its maximum of running + waiting jobs."""
+
+
+class BoundedRunner:
+    def __init__(self, max_waiting: int, name: str = "inloc-worker") -> None:
+        if max_waiting < 0:
+            raise ValueError(f"max_waiting must be >= 0, got {max_waiting}")
+        self.capacity = 1 + int(max_waiting)
+        self._pending = 0
+        self._lock = threading.Lock()
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix=name)
+
+    @property
+    def pending(self) -> int:
+        """Jobs admitted and not finished (running + waiting)."""
+        with self._lock:
+            return self._pending
+
+    def submit(self, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Future:
+        """Queue ``fn(*args, **kwargs)``; raises QueueFull instead of waiting when the runner is full."""
+        with self._lock:
+            if self._pending >= self.capacity:
+                raise QueueFull(f"{self._pending} requests in progress (limit {self.capacity})")
+            self._pending += 1
+        try:
+            fut = self._pool.submit(fn, *args, **kwargs)
+        except BaseException:
+            self._release(None)
+            raise
+        fut.add_done_callback(self._release)
+        return fut
+
+    def _release(self, _fut: Future | None) -> None:
+        with self._lock:
+            self._pending -= 1
+
+    def shutdown(self, wait: bool = True) -> None:
+        self._pool.shutdown(wait=wait, cancel_futures=True)
