@@ -11,7 +11,7 @@ $(VENV)/.installed: pyproject.toml
 	$(PIP) install -q --upgrade pip
 	# CPU wheel first (served from local disk here); a bare `torch` would pull a multi-GB CUDA build.
 	$(PIP) install -q torch==2.13.0
-	$(PIP) install -q -e '.[cnn,distributed,test]'
+	$(PIP) install -q -e '.[cnn,distributed,serve,interchange,test]'
 	touch $@
 
 install: $(VENV)/.installed

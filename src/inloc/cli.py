@@ -119,8 +119,9 @@ def _cmd_build(sub) -> None:
     p = sub.add_parser("build", help="build a localization database from a dataset folder",
                        description="Compute global descriptors, the retrieval index and dense feature grids of "
                        "every database image of SOURCE and store them under --out. SOURCE is an InLoc-layout "
-                       "folder (database/cutouts/..., e.g. a synthetic building) or a 7-Scenes-style RGB-D frames "
-                       "folder (frame-N.color.jpg / .depth.png / .pose.txt, directly or under frames/). "
+                       "folder (database/cutouts/..., e.g. a synthetic building), a 7-Scenes-style RGB-D frames "
+                       "folder (frame-N.color.jpg / .depth.png / .pose.txt, directly or under frames/) or a kapture "
+                       "with depth maps (sensors/records_depth.txt; or a folder of kaptures, one per floor). "
                        "An interrupted build resumes when re-run with the same arguments.")
     p.add_argument("source")
     p.add_argument("--out", required=True, help="database folder to create")
@@ -149,7 +150,7 @@ def _load_queries(a, store):
 
     from .datasets import inloc_layout, rgbd_frames
     from .datasets.model import Query
-    from .datasets.source import detect_kind, load_source
+    from .datasets.source import detect_kind, load_source, make_spec
 
     q = Path(a.queries)
     intr = getattr(a, "intrinsics", None)
@@ -167,6 +168,12 @@ def _load_queries(a, store):
             kind = detect_kind(q)
         except InLocError:
             kind = None
+        if kind == "kapture":
+            from .datasets.query_camera import query_camera
+
+            qs = load_source(make_spec(q), as_queries=True).queries
+            return [Query(x.name, x.image_path, query_camera(x.camera.width, x.camera.height, intr)[0] if intr
+                          else x.camera) for x in qs]
         if kind == "rgbd":
             spec = _spec_from_args(str(q), a)
             if intr:
@@ -272,6 +279,69 @@ def _cmd_query(sub) -> None:
             print(f"inliers {r['inliers']}  inlier ratio {r['inlier_ratio']:.3f}  DensePV {r['pv_score']:.4f}  "
                   f"server {r['timings'].get('server_total', 0):.2f} s")
         return 0 if r["status"] == "localized" else 1
+    p.set_defaults(func=run)
+
+
+def _cmd_export(sub) -> None:
+    p = sub.add_parser("export", help="write database camera poses or localization results as COLMAP / kapture",
+                       description="FORMAT colmap: a text model per floor (OUT/<floor>/cameras.txt, images.txt, "
+                       "empty points3D.txt; pycolmap). FORMAT kapture: a kapture per floor (OUT/<floor>/sensors/"
+                       "sensors.txt, trajectories.txt, records_camera.txt; --depth adds records_depth.txt and .depth "
+                       "maps, which makes it a source for `inloc build`). Poses are world->camera in both, as ours. "
+                       "What: --db (its database images) or --log / --results (localized queries; cameras from "
+                       "the run's .log.jsonl; with --db, results go to their database image's floor). "
+                       "Needs the extra inloc[interchange] (pycolmap, kapture).")
+    p.add_argument("format", choices=["colmap", "kapture"])
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--db", help="database folder made by `inloc build`")
+    p.add_argument("--log", help="the .log.jsonl of `inloc localize`")
+    p.add_argument("--results", help="a results file of `inloc localize` (its .log.jsonl must lie beside it)")
+    p.add_argument("--all", action="store_true", help="results: rejected queries' best poses too")
+    p.add_argument("--depth", action="store_true", help="kapture of --db: with depth maps (from the database XYZ)")
+    p.add_argument("--images", default="link", choices=["link", "copy", "none"],
+                   help="kapture of --db: database images under records_data/ as symlinks, copies or not at all")
+
+    def run(a):
+        from pathlib import Path
+
+        from .interchange import database_records, result_records
+
+        if bool(a.log) == bool(a.results) and not a.db:
+            raise InLocError("export what? give --db, or --log / --results (one of them)")
+        floor_of = {}
+        if a.db:
+            from .datasets.source import load_source
+            from .store import Store
+
+            store = Store(a.db)
+            store.require_complete()
+            ds = load_source(store.read_source())
+            names = [r["name"] for r in store.read_names()]
+            floor_of = {d.name: d.floor for d in ds.database}
+        if a.log or a.results:
+            from .localizer import read_log
+
+            log = Path(a.log) if a.log else Path(a.results).with_suffix(".log.jsonl")
+            if not log.is_file():
+                raise InLocError("no .log.jsonl beside the results file (cameras come from it); pass --log", log)
+            res = read_log(log)
+            if a.results:
+                from .datasets.results import read_results
+
+                keep = read_results(a.results)
+                res = [r for r in res if r.query in keep]
+            recs = result_records(res, floor_of, localized_only=not a.all)
+        else:
+            recs = database_records(ds, names, with_depth=a.depth and a.format == "kapture")
+        if a.format == "colmap":
+            from .interchange.colmap import write_colmap
+
+            dirs = write_colmap(a.out, recs)
+        else:
+            from .interchange.kapture_io import write_kapture
+
+            dirs = write_kapture(a.out, recs, images=a.images if a.db and not (a.log or a.results) else "none")
+        print(f"{len(recs)} posed images -> " + ", ".join(str(d) for d in dirs))
     p.set_defaults(func=run)
 
 

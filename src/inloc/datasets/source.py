@@ -3,7 +3,9 @@ can re-open its images, 3D points and scans later (and on other machines).
 
 Kinds:
   * ``inloc`` - an InLoc-layout folder (the real InLoc data, or a synthetic building);
-  * ``rgbd``  - a 7-Scenes-style RGB-D frames folder with frame selection and calibration.
+  * ``rgbd``  - a 7-Scenes-style RGB-D frames folder with frame selection and calibration;
+  * ``kapture`` - a kapture dataset with depth maps (``inloc.interchange.kapture_io``), or a folder of them
+    (one per floor).
 """
 from __future__ import annotations
 
@@ -16,7 +18,7 @@ from .model import Dataset
 
 @dataclass
 class SourceSpec:
-    kind: str                              # "inloc" | "rgbd"
+    kind: str                              # "inloc" | "rgbd" | "kapture"
     root: str
     frames: str | None = None              # rgbd: "START:STOP:STEP"
     color_intrinsics: str | None = None    # rgbd: K file or "fx,fy,cx,cy" (default: 7-Scenes Kinect colour)
@@ -35,8 +37,11 @@ def detect_kind(root: str | Path) -> str:
         return "inloc"
     if any(root.glob("frame-*.color.*")) or any((root / "frames").glob("frame-*.color.*")):
         return "rgbd"
-    raise InLocError("not a dataset: expected an InLoc layout (database/cutouts/) or RGB-D frames "
-                     "(frame-N.color.*, directly or under frames/)", root)
+    if (root / "sensors" / "sensors.txt").is_file() or (
+            root.is_dir() and any((p / "sensors" / "sensors.txt").is_file() for p in root.iterdir() if p.is_dir())):
+        return "kapture"
+    raise InLocError("not a dataset: expected an InLoc layout (database/cutouts/), RGB-D frames "
+                     "(frame-N.color.*, directly or under frames/) or a kapture (sensors/sensors.txt)", root)
 
 
 def make_spec(root: str | Path, **kw) -> SourceSpec:
@@ -57,6 +62,10 @@ def load_source(spec: SourceSpec, as_queries: bool = False) -> Dataset:
         return rf.read_rgbd_frames(spec.root, rf.parse_frame_range(spec.frames), color_camera=color,
                                    depth_camera=depth, depth_to_color=d2c, registered=spec.registered,
                                    floor=spec.floor, as_queries=as_queries)
+    if spec.kind == "kapture":
+        from ..interchange.kapture_io import read_kapture
+
+        return read_kapture(spec.root, spec.floor, as_queries=as_queries)
     raise InLocError(f"unknown dataset kind {spec.kind!r}")
 
 
