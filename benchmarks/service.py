@@ -41,6 +41,7 @@ def main() -> None:
         t_health = _median_time(lambda: c.get(url + "/health"), 20)
         bad = b"\xff\xd8\xff" + b"\0" * len(qs[0].image_path.read_bytes())
         t_reject = _median_time(lambda: c.post(url + "/localize", files={"image": ("bad.jpg", bad)}), 10)
+        loc.localize(qs[0])  # warm-up (untimed): first-query caches (scan points, shards) for both paths
         rows = []
         for i, q in enumerate(qs):
             def inproc():

@@ -92,6 +92,10 @@ def test_request_size_limit(loc, tiny_building):
     with running_server(create_app(loc, serve=scfg), scfg) as url:
         resp = httpx.post(f"{url}/localize", files={"image": ("q.jpg", q.image_path.read_bytes())}, timeout=WAIT_S)
         assert resp.status_code == 413 and "limit" in resp.json()["detail"]
+        body = b"x" * (200 * 1024)  # chunked (no Content-Length): refused while it streams in, still 413
+        resp = httpx.post(f"{url}/localize", content=(body[i:i + 8192] for i in range(0, len(body), 8192)),
+                          headers={"content-type": "multipart/form-data; boundary=b"}, timeout=WAIT_S)
+        assert resp.status_code == 413
         import cv2
 
         tiny_png = cv2.imencode(".png", np.zeros((16, 16, 3), np.uint8))[1].tobytes()  # 256 pixels > 10

@@ -98,8 +98,8 @@ def result_payload(res, rid: str, floor_of: dict[str, str], camera_source: str) 
 
 
 class BodyLimit:
-    """ASGI middleware: answer 413 when a request body exceeds ``max_bytes`` (by Content-Length at once, or
-    while it streams in), before any of it is parsed."""
+    """ASGI middleware: answer 413 when a request body exceeds ``max_bytes``, before any of it is parsed: by
+    Content-Length at once, or for a chunked body (no length) by reading it, at most ``max_bytes``, first."""
 
     def __init__(self, app, max_bytes: int) -> None:
         self.app, self.max_bytes = app, int(max_bytes)
@@ -116,32 +116,31 @@ class BodyLimit:
                 return await _plain(send, 400, "bad Content-Length")
             if n > self.max_bytes:
                 return await _plain(send, 413, f"request body of {n} bytes exceeds the limit of {self.max_bytes}")
-        seen, started = 0, False
-
-        async def limited_receive():
-            nonlocal seen
+            return await self.app(scope, receive, send)
+        if scope.get("method") in ("GET", "HEAD"):
+            return await self.app(scope, receive, send)
+        chunks, seen = [], 0
+        while True:  # chunked: buffer (bounded by the limit), then replay to the app
             msg = await receive()
-            if msg["type"] == "http.request":
-                seen += len(msg.get("body", b""))
-                if seen > self.max_bytes:
-                    raise _TooLarge()
-            return msg
+            if msg["type"] != "http.request":
+                return
+            seen += len(msg.get("body", b""))
+            if seen > self.max_bytes:
+                return await _plain(send, 413, f"request body exceeds the limit of {self.max_bytes} bytes")
+            chunks.append(msg.get("body", b""))
+            if not msg.get("more_body"):
+                break
+        body = b"".join(chunks)
+        replayed = False
 
-        async def tracking_send(msg):
-            nonlocal started
-            if msg["type"] == "http.response.start":
-                started = True
-            await send(msg)
+        async def replay():
+            nonlocal replayed
+            if replayed:
+                return await receive()  # the disconnect, when it comes
+            replayed = True
+            return {"type": "http.request", "body": body, "more_body": False}
 
-        try:
-            await self.app(scope, limited_receive, tracking_send)
-        except _TooLarge:
-            if not started:
-                await _plain(send, 413, f"request body exceeds the limit of {self.max_bytes} bytes")
-
-
-class _TooLarge(Exception):
-    pass
+        await self.app(scope, replay, send)
 
 
 async def _plain(send, status: int, text: str) -> None:
