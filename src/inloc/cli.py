@@ -140,8 +140,9 @@ def _cmd_build(sub) -> None:
     p = sub.add_parser("build", help="build a localization database from a dataset folder",
                        description="Compute global descriptors, the retrieval index and dense feature grids of "
                        "every database image of SOURCE and store them under --out. SOURCE is an InLoc-layout "
-                       "folder (database/cutouts/..., e.g. a synthetic building) or a 7-Scenes-style RGB-D frames "
-                       "folder (frame-N.color.jpg / .depth.png / .pose.txt, directly or under frames/). "
+                       "folder (database/cutouts/..., e.g. a synthetic building), a 7-Scenes-style RGB-D frames "
+                       "folder (frame-N.color.jpg / .depth.png / .pose.txt, directly or under frames/) or a kapture "
+                       "with depth maps (sensors/records_depth.txt; or a folder of kaptures, one per floor). "
                        "An interrupted build resumes when re-run with the same arguments. Bad inputs (a frame "
                        "with a NaN or unreadable pose, a missing depth or .mat file, an unreadable or truncated "
                        "image) are reported all together, each named, and the build stops (what was computed is "
@@ -177,7 +178,7 @@ def _load_queries(a, store):
 
     from .datasets import inloc_layout, rgbd_frames
     from .datasets.model import Query
-    from .datasets.source import detect_kind, load_source
+    from .datasets.source import detect_kind, load_source, make_spec
 
     q = Path(a.queries)
     intr = getattr(a, "intrinsics", None)
@@ -198,6 +199,12 @@ def _load_queries(a, store):
             kind = detect_kind(q)
         except InLocError:
             kind = None
+        if kind == "kapture":
+            from .datasets.query_camera import query_camera
+
+            qs = load_source(make_spec(q), as_queries=True).queries
+            return [Query(x.name, x.image_path, query_camera(x.camera.width, x.camera.height, intr)[0] if intr
+                          else x.camera) for x in qs]
         if kind == "rgbd":
             spec = _spec_from_args(str(q), a)
             if intr:
@@ -208,12 +215,13 @@ def _load_queries(a, store):
         raise InLocError("query path not found", q)
     if not files:
         raise InLocError("no query images found", q)
+    from .datasets.query_camera import camera_for_file
+
+    cam_cfg = _config_from_args(a).query_camera
     out = []
     for f in files:
         try:  # an unreadable image must not stop the others: its query fails alone, with the reason
-            w, h = inloc_layout.image_size(f)
-            cam = rgbd_frames.parse_intrinsics(intr, w, h) if intr else inloc_layout.iphone7_camera(w, h)
-            out.append(Query(f.name, f, cam))
+            out.append(Query(f.name, f, camera_for_file(f, intr, cam_cfg)))
         except InLocError as e:
             out.append(Query(f.name, f, None, problem=str(e)))
     return out
@@ -262,6 +270,125 @@ def _cmd_localize(sub) -> None:
             if r.status == "failed":
                 print(f"  failed: {r.query}: {r.reason}", file=sys.stderr)
         return 1 if counts["failed"] else 0
+    p.set_defaults(func=run)
+
+
+# ------------------------------------------------------------------------------- service (issue 15)
+def _cmd_serve(sub) -> None:
+    p = sub.add_parser("serve", help="run the HTTP localization service (and its web page) on a database",
+                       description="Load the database once and answer POST /localize (multipart image, optional "
+                       "intrinsics fx,fy,cx,cy and floor) with the pose as JSON; GET /health, GET /map; a web "
+                       "page at /. Needs the extra inloc[serve] (FastAPI, uvicorn). Limits: config section serve.")
+    p.add_argument("db", help="database folder made by `inloc build`")
+    p.add_argument("--host", help="bind address (default: serve.host = 127.0.0.1, this machine only)")
+    p.add_argument("--port", type=int, help="port (default: serve.port = 8000)")
+    p.add_argument("--example", help="an image the web page offers as 'try the example' (read once at start)")
+    _add_config_args(p)
+
+    def run(a):
+        from .localizer import Localizer
+        from .service import create_app, serve
+
+        loc = Localizer(a.db, _config_from_args(a) if (a.set or a.preset != "default") else None)
+        scfg = loc.config.serve
+        host, port = a.host or scfg.host, a.port if a.port is not None else scfg.port
+        print(f"inloc serve: {len(loc.db)} database images, preset {loc.config.name} -> http://{host}:{port}/")
+        serve(create_app(loc, example=a.example), host, port, scfg)
+    p.set_defaults(func=run)
+
+
+def _cmd_query(sub) -> None:
+    p = sub.add_parser("query", help="send one image to a running `inloc serve`; print the answer",
+                       description="POST IMAGE to URL/localize and print status, pose (world->camera q t), "
+                       "camera centre and evidence; --json prints the full answer.")
+    p.add_argument("url", help="service address, e.g. http://127.0.0.1:8000")
+    p.add_argument("image")
+    p.add_argument("--intrinsics", help="fx,fy,cx,cy of this image (default: the server's rule: EXIF / iPhone 7)")
+    p.add_argument("--floor", help="restrict retrieval to one floor")
+    p.add_argument("--json", action="store_true", help="print the whole JSON answer")
+
+    def run(a) -> int:
+        import json
+
+        from .client import localize
+
+        r = localize(a.url, a.image, a.intrinsics, a.floor)
+        if a.json:
+            print(json.dumps(r, indent=2))
+        else:
+            print(f"{r['query']}: {r['status']}" + (f" ({r['reason']})" if r.get("reason") else ""))
+            if r.get("pose"):
+                q, t = r["pose"]["q_wxyz"], r["pose"]["t"]
+                print("pose world->camera q wxyz " + " ".join(f"{v:.6f}" for v in q)
+                      + "  t " + " ".join(f"{v:.4f}" for v in t))
+                print("camera centre " + " ".join(f"{v:.4f}" for v in r["camera_center"])
+                      + f"  floor {r['floor']}  database image {r['database_image']}")
+            print(f"inliers {r['inliers']}  inlier ratio {r['inlier_ratio']:.3f}  DensePV {r['pv_score']:.4f}  "
+                  f"server {r['timings'].get('server_total', 0):.2f} s")
+        return 0 if r["status"] == "localized" else 1
+    p.set_defaults(func=run)
+
+
+def _cmd_export(sub) -> None:
+    p = sub.add_parser("export", help="write database camera poses or localization results as COLMAP / kapture",
+                       description="FORMAT colmap: a text model per floor (OUT/<floor>/cameras.txt, images.txt, "
+                       "empty points3D.txt; pycolmap). FORMAT kapture: a kapture per floor (OUT/<floor>/sensors/"
+                       "sensors.txt, trajectories.txt, records_camera.txt; --depth adds records_depth.txt and .depth "
+                       "maps, which makes it a source for `inloc build`). Poses are world->camera in both, as ours. "
+                       "What: --db (its database images) or --log / --results (localized queries; cameras from "
+                       "the run's .log.jsonl; with --db, results go to their database image's floor). "
+                       "Needs the extra inloc[interchange] (pycolmap, kapture).")
+    p.add_argument("format", choices=["colmap", "kapture"])
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--db", help="database folder made by `inloc build`")
+    p.add_argument("--log", help="the .log.jsonl of `inloc localize`")
+    p.add_argument("--results", help="a results file of `inloc localize` (its .log.jsonl must lie beside it)")
+    p.add_argument("--all", action="store_true", help="results: rejected queries' best poses too")
+    p.add_argument("--depth", action="store_true", help="kapture of --db: with depth maps (from the database XYZ)")
+    p.add_argument("--images", default="link", choices=["link", "copy", "none"],
+                   help="kapture of --db: database images under records_data/ as symlinks, copies or not at all")
+
+    def run(a):
+        from pathlib import Path
+
+        from .interchange import database_records, result_records
+
+        if bool(a.log) == bool(a.results) and not a.db:
+            raise InLocError("export what? give --db, or --log / --results (one of them)")
+        floor_of = {}
+        if a.db:
+            from .datasets.source import load_source
+            from .store import Store
+
+            store = Store(a.db)
+            store.require_complete()
+            ds = load_source(store.read_source())
+            names = [r["name"] for r in store.read_names()]
+            floor_of = {d.name: d.floor for d in ds.database}
+        if a.log or a.results:
+            from .localizer import read_log
+
+            log = Path(a.log) if a.log else Path(a.results).with_suffix(".log.jsonl")
+            if not log.is_file():
+                raise InLocError("no .log.jsonl beside the results file (cameras come from it); pass --log", log)
+            res = read_log(log)
+            if a.results:
+                from .datasets.results import read_results
+
+                keep = read_results(a.results)
+                res = [r for r in res if r.query in keep]
+            recs = result_records(res, floor_of, localized_only=not a.all)
+        else:
+            recs = database_records(ds, names, with_depth=a.depth and a.format == "kapture")
+        if a.format == "colmap":
+            from .interchange.colmap import write_colmap
+
+            dirs = write_colmap(a.out, recs)
+        else:
+            from .interchange.kapture_io import write_kapture
+
+            dirs = write_kapture(a.out, recs, images=a.images if a.db and not (a.log or a.results) else "none")
+        print(f"{len(recs)} posed images -> " + ", ".join(str(d) for d in dirs))
     p.set_defaults(func=run)
 
 

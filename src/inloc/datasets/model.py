@@ -113,6 +113,30 @@ class Query:
         return rgb, cam
 
 
+@dataclass(frozen=True, eq=False)
+class ArrayQuery(Query):
+    """A query whose pixels are already in memory (an HTTP upload): no file behind ``image_path``."""
+
+    rgb: np.ndarray | None = None
+
+    def load_image(self) -> np.ndarray:
+        if self.rgb is None:
+            raise InLocError(f"query {self.name}: no image data")
+        return self.rgb
+
+    def load(self, max_side: int | None = None) -> tuple[np.ndarray, Camera]:
+        """As ``Query.load``, from the pixels in memory (shrunk to ``max_side`` the same way)."""
+        import cv2
+
+        rgb, cam = self.load_image(), self.working_camera(max_side)
+        if (rgb.shape[1], rgb.shape[0]) != (self.camera.width, self.camera.height):
+            raise InLocError(f"query image is {rgb.shape[1]}x{rgb.shape[0]} but its camera is "
+                             f"{self.camera.width}x{self.camera.height} (wrong intrinsics?)", self.name)
+        if (cam.width, cam.height) != (rgb.shape[1], rgb.shape[0]):
+            rgb = cv2.resize(rgb, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
+        return rgb, cam
+
+
 @dataclass(frozen=True)
 class Scan:
     """A coloured point cloud in its floor's frame (DensePV renders it)."""
