@@ -213,8 +213,8 @@ def main() -> None:
     import os
 
     trees = [("new", str(Path(__file__).resolve().parents[1] / "src"))]
-    if a.old_tree:
-        trees.append(("old", str(Path(a.old_tree).resolve() / "src")))
+    if a.old_tree:  # old first: a database it builds is read by the new code too (not always the reverse)
+        trees.insert(0, ("old", str(Path(a.old_tree).resolve() / "src")))
     rows = []
     for ds in datasets:
         for preset in a.presets.split(","):

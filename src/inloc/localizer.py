@@ -210,7 +210,8 @@ def build_database(source: str | Path | SourceSpec | Dataset, config: Config | s
     if spec is not None:
         store.write_json(store.source_path, spec.to_dict())
     store.write_json(store.names_path, [{"name": d.name, "floor": d.floor, "scan": d.scan} for d in db])
-    store.write_json(store.root / "build.json", {"shard_size": shard_size, "n_images": len(db)})
+    store.write_json(store.root / "build.json", {"shard_size": shard_size, "n_images": len(db),
+                                                 "source": spec is not None})  # in-memory: no source.json
 
     cnn = load_cnn(config)
     if cnn is not None:

@@ -138,11 +138,12 @@ class Store:
 
     def missing_files(self) -> list[Path]:
         """Files a complete store must hold that are not there (e.g. a folder deleted half-way)."""
-        need = [self.config_path, self.source_path, self.names_path, self.global_path, self.index_path,
-                self.root / "build.json"]
+        need = [self.config_path, self.names_path, self.global_path, self.index_path, self.root / "build.json"]
         missing = [p for p in need if not p.is_file()]
         if (self.root / "build.json").is_file():
             b = self.read_json(self.root / "build.json")
+            if b.get("source", False) and not self.source_path.is_file():  # built from a re-openable source
+                missing.append(self.source_path)
             n_shards = -(-int(b["n_images"]) // int(b["shard_size"]))
             missing += [self.shard_path(i) for i in range(n_shards) if not self.shard_path(i).is_file()]
         if self.config_path.is_file() and self.read_config().retrieval.method == "densevlad" \
