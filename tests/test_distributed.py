@@ -118,7 +118,7 @@ def test_distributed_localize_survives_a_lost_worker_and_an_interrupt(tiny_build
         assert len(read_log(log2)) == len(queries)  # nothing finished before the interrupt ran twice
 
 
-def test_distributed_build_recomputes_a_lost_shard(tiny_building, tmp_path):
+def test_distributed_build_recomputes_a_lost_shard_and_resumes_after_an_interrupt(tiny_building, tmp_path):
     import dask
 
     from inloc.localizer import build_database
@@ -145,8 +145,28 @@ def test_distributed_build_recomputes_a_lost_shard(tiny_building, tmp_path):
         th.start()
         dist = build_database_distributed(sub, cfg, tmp_path / "dist", client, shard_size=4, progress=False)
         th.join(5)
-    assert killed == [True]  # a worker died with a shard on it, and the build still completed
-    assert dist.is_complete
+        assert killed == [True]  # a worker died with a shard on it, and the build still completed
+
+        import _thread
+
+        def interrupt_when_first_shard_is_written():
+            import time
+
+            for _ in range(6000):
+                if any((tmp_path / "dist2" / "features").glob("shard_*.h5")):
+                    _thread.interrupt_main()
+                    return
+                time.sleep(0.05)
+
+        threading.Thread(target=interrupt_when_first_shard_is_written, daemon=True).start()
+        with pytest.raises(KeyboardInterrupt):
+            build_database_distributed(sub, cfg, tmp_path / "dist2", client, shard_size=4, progress=False)
+        assert not (tmp_path / "dist2" / "COMPLETE").exists()
+        assert not list((tmp_path / "dist2").rglob("*.tmp"))  # only whole files were left
+        dist2 = build_database_distributed(sub, cfg, tmp_path / "dist2", client, shard_size=4, progress=False)
+    assert dist.is_complete and dist2.is_complete
+    with h5py.File(dist2.global_path) as fa, h5py.File(single.global_path) as fb:
+        assert np.allclose(fa["global"][()], fb["global"][()], atol=1e-6)
     with h5py.File(dist.global_path) as fa, h5py.File(single.global_path) as fb:
         assert np.allclose(fa["global"][()], fb["global"][()], atol=1e-6)
     for i in range(6):

@@ -277,3 +277,70 @@ def test_build_lists_every_unreadable_image_and_keeps_the_good_shards(tiny_build
 
     s = Store(tmp_path / "db")
     assert s.shard_path(1).is_file() and not s.shard_path(0).is_file() and not s.is_complete
+
+
+@pytest.mark.parametrize("orientation", range(1, 9))
+def test_exif_orientation_applied_alike_to_size_and_pixels(tmp_path, orientation):
+    from PIL import Image, ImageOps
+
+    from inloc.geometry import Camera
+
+    rgb = np.random.default_rng(orientation).integers(0, 255, (30, 50, 3), dtype=np.uint8)
+    im = Image.fromarray(rgb)
+    exif = im.getexif()
+    exif[0x0112] = orientation
+    path = tmp_path / "o.png"  # lossless, so the pixels can be compared exactly
+    im.save(path, exif=exif.tobytes())
+    want = np.asarray(ImageOps.exif_transpose(Image.open(path)).convert("RGB"))
+    got = read_rgb(path)
+    assert np.array_equal(got, want)
+    assert image_size(path) == (got.shape[1], got.shape[0]) == ((30, 50) if orientation >= 5 else (50, 30))
+    w, h = image_size(path)  # a query whose camera has the upright size loads and passes the size check
+    img, cam = Query("o.png", path, Camera.from_fov(w, h, 60)).load(1600)
+    assert np.array_equal(img, want) and (cam.width, cam.height) == (w, h)
+    jpg = tmp_path / "o.jpg"  # the reduced-scale JPEG decoder path orients the same way
+    im.resize((500, 300)).save(jpg, exif=exif.tobytes(), quality=95)
+    small = read_rgb(jpg, 100)
+    assert (small.shape[1], small.shape[0]) == imageio_fit(image_size(jpg), 100)
+
+
+def imageio_fit(size, max_side):
+    from inloc.datasets.imageio import fit_size
+
+    return fit_size(*size, max_side)
+
+
+def test_store_has_one_handle_per_thread_and_closes_them_all(tiny_building, tmp_path):
+    import threading
+
+    from inloc.config import get_config
+    from inloc.store import Store
+
+    full = read_inloc_layout(tiny_building)
+    cfg = get_config().replace(**{"retrieval.densevlad.vocab_size": 8, "pv.enabled": False})
+    build_database(Dataset("sub", full.database[:8], [], full.scans), cfg, tmp_path / "db", shard_size=4,
+                   progress=False)
+    with Store(tmp_path / "db") as s:
+        main_grids = s.read_grids(5, 4)
+        seen = {}
+        both_alive = threading.Barrier(2)  # so the two threads have distinct ids
+
+        def read():
+            g = s.read_grids(5, 4)
+            seen[threading.get_ident()] = (s._shard_handle(1), g)
+            both_alive.wait(timeout=30)
+
+        threads = [threading.Thread(target=read) for _ in range(2)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        handles = [h for h, _ in seen.values()] + [s._shard_handle(1)]
+        assert len({id(h) for h in handles}) == 3  # one HDF5 handle per thread
+        for _, g in seen.values():
+            assert np.array_equal(g.fine, main_grids.fine)
+        open_now = [h for per in s._handles.values() for h in per.values()]
+    assert open_now and not any(h.id.valid for h in open_now)  # leaving the block closed every one
+    assert s._handles == {}
+    assert np.array_equal(s.read_grids(5, 4).fine, main_grids.fine)  # and it can still be read
+    s.close()

@@ -220,7 +220,8 @@ def _cmd_localize(sub) -> None:
                        epilog=EXIT_CODES)
     p.add_argument("db", help="database folder made by `inloc build`")
     p.add_argument("--queries", required=True)
-    p.add_argument("--out", required=True, help="results file to write")
+    p.add_argument("--out", required=True, help="results file R.txt (overwritten at the end); its log R.log.jsonl "
+                   "is appended to and resumed")
     p.add_argument("--intrinsics", help="query intrinsics: 3x3 K file or fx,fy,cx,cy at the image size "
                    "(default: InLoc's iPhone 7 intrinsics scaled to the image; a layout's query/cameras.txt)")
     p.add_argument("--floor", help="restrict retrieval to one floor/scene")
