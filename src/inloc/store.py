@@ -57,7 +57,7 @@ def file_sha256(path: str | Path, chunk: int = 1 << 22) -> str:
 class Store:
     def __init__(self, root: str | Path) -> None:
         self.root = Path(root)
-        self._handles: dict[int, dict[int, h5py.File]] = {}  # thread id -> shard index -> open file
+        self._handles: dict[threading.Thread, dict[int, h5py.File]] = {}  # thread -> shard index -> open file
         self._lock = threading.Lock()
 
     def __enter__(self) -> "Store":
@@ -205,22 +205,25 @@ class Store:
             return [str(f[k].attrs["name"]) for k in keys], np.stack([f[k]["global_raw"][()] for k in keys])
 
     def _shard_handle(self, i: int) -> h5py.File:
-        """This thread's open handle of shard ``i`` (handles of finished threads are closed here)."""
-        me = threading.get_ident()
-        handles = self._handles.get(me)
-        if handles is None or i not in handles:
-            try:
-                f = h5py.File(self.shard_path(i), "r")
-            except OSError as e:
-                raise InLocError(f"cannot read HDF5 file ({e})", self.shard_path(i)) from None
-            with self._lock:
-                alive = {t.ident for t in threading.enumerate()}
-                for tid in [t for t in self._handles if t not in alive]:  # thread pools come and go per query
-                    for g in self._handles.pop(tid).values():
-                        g.close()
-                handles = self._handles.setdefault(me, {})
-                handles[i] = f
-        return handles[i]
+        """This thread's open handle of shard ``i`` (handles of finished threads are closed here).
+
+        Keyed by the Thread object, not its ident: idents are reused by the next pool's threads, and a
+        handle looked up under a dead thread's ident could be closed by another thread's clean-up."""
+        me = threading.current_thread()
+        with self._lock:
+            f = self._handles.get(me, {}).get(i)
+        if f is not None:
+            return f  # only this (living) thread's entry: nobody closes it meanwhile
+        try:
+            f = h5py.File(self.shard_path(i), "r")
+        except OSError as e:
+            raise InLocError(f"cannot read HDF5 file ({e})", self.shard_path(i)) from None
+        with self._lock:
+            for t in [t for t in self._handles if not t.is_alive()]:  # thread pools come and go per query
+                for g in self._handles.pop(t).values():
+                    g.close()
+            self._handles.setdefault(me, {})[i] = f
+        return f
 
     def _item(self, index: int, shard_size: int) -> h5py.Group:
         key = f"{index % shard_size:06d}"
