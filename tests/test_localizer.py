@@ -263,7 +263,6 @@ def test_pnp_on_homography_inliers(tiny_building, tiny_db, tiny_results):
     kept_pairs = {(tuple(a), tuple(b)) for a, b in zip(np.round(kept.q_xy, 2), np.round(kept.db_xy, 2))}
     got = {(tuple(a), tuple(b)) for a, b in zip(np.round(r.inlier_q_xy, 2), np.round(r.inlier_db_xy, 2))}
     assert got and got <= kept_pairs
-    # an unknown value is a clear failure record
-    bad = loc.config.replace(**{"pnp.input": "everything"})
-    loc.config = bad
-    assert "pnp.input" in (loc.localize(Query(q.name, q.image_path, q.camera)).reason or "")
+    # an unknown value is refused by the config itself, naming the key and the choices
+    with pytest.raises(InLocError, match="pnp.input.*tentatives"):
+        loc.config.replace(**{"pnp.input": "everything"})
