@@ -307,8 +307,12 @@ def test_dense_rootsift_matches_reference(shape, bin_size, step, contrast):
 
 
 # --------------------------------------------------------------------------------- acceptance
-def _ev(pose, n=100, ratio=0.5, pv=1.0, name="db"):
-    return CandidateEvidence(pose, n, ratio, pv, 0.5, name)
+_NAMES = iter(range(10**6))
+
+
+def _ev(pose, n=100, ratio=0.5, pv=1.0, name=None, **kw):
+    """A candidate from its own (unnamed: distinct) database image, no database pose."""
+    return CandidateEvidence(pose, n, ratio, pv, 0.5, name or f"db{next(_NAMES)}", **kw)
 
 
 def test_acceptance_rules():
@@ -359,6 +363,70 @@ def test_acceptance_defaults_reject_scattered_wrong_poses():
     assert decide(strong, cfg).accepted
     close_rival = [_ev(p, pv=2.0), _ev(perturb(p, dt=(0.1, 0, 0)), pv=1.9), _ev(perturb(p, dt=(2, 0, 0)), pv=1.95)]
     assert "disagreeing" in decide(close_rival, cfg).reason
+
+
+def test_near_duplicate_views_are_one_vote():
+    """Agreeing (wrong) poses from near-identical database images are ONE piece of evidence; the same
+    agreement from distinct views is several. "image" keeps the old count (every image votes)."""
+    p = look_at([1, 1, 1], [3, 2, 1])
+    db0 = look_at([4, 3, 1], [0, 0, 1])
+    dups = [perturb(db0, dt=(0.03 * k, 0.01, 0), rotvec_deg=(0, 1.5 * k, 0)) for k in range(3)]  # consecutive frames
+    cfg = AcceptanceConfig(min_agreeing=2, strong_inlier_ratio=float("inf"), distinct_views="pose",
+                           same_view_m=0.5, same_view_deg=30.0)
+    poses = [p, perturb(p, dt=(0.05, 0, 0)), perturb(p, dt=(0, 0.05, 0))]
+    ev = [_ev(q, ratio=0.05, pv=1.8 - 0.1 * k, db_pose=d) for k, (q, d) in enumerate(zip(poses, dups))]
+    d = decide(ev, cfg)
+    assert d.evidence["n_agreeing"] == 3 and d.evidence["n_agreeing_views"] == 1
+    assert not d.accepted and "1 distinct view" in d.reason
+    assert decide(ev, AcceptanceConfig(**{**cfg.__dict__, "distinct_views": "image"})).accepted
+    # distinct views: 2 m apart, or at the same place but looking 90 deg away
+    far = perturb(db0, dt=(2.0, 0, 0))
+    turned = Pose(Rotation.from_euler("y", 90, degrees=True).as_matrix() @ db0.R,
+                  Rotation.from_euler("y", 90, degrees=True).as_matrix() @ db0.t)
+    assert np.allclose(turned.center, db0.center)
+    for other in (far, turned):
+        ev2 = [ev[0], _ev(poses[1], ratio=0.05, pv=1.7, db_pose=other)]
+        d = decide(ev2, cfg)
+        assert d.evidence["n_agreeing_views"] == 2 and d.accepted
+    # single linkage: a chain of near-duplicates 0.4 m apart each is one view
+    chain = [perturb(db0, dt=(0.4 * k, 0, 0)) for k in range(3)]
+    ev3 = [_ev(q, db_pose=c) for q, c in zip(poses, chain)]
+    assert decide(ev3, cfg).evidence["n_agreeing_views"] == 1
+    # another floor is never the same view; "scan": one vote per scan
+    ev4 = [_ev(poses[0], db_pose=dups[0], floor="F1"), _ev(poses[1], db_pose=dups[1], floor="F2")]
+    assert decide(ev4, cfg).evidence["n_agreeing"] == 1
+    by_scan = AcceptanceConfig(**{**cfg.__dict__, "distinct_views": "scan"})
+    ev5 = [_ev(poses[0], scan="s1", db_pose=far), _ev(poses[1], scan="s1", db_pose=db0), _ev(poses[2], scan="s2")]
+    assert decide(ev5, by_scan).evidence["n_agreeing_views"] == 2
+
+
+def test_inlier_spread_on_hand_made_inliers():
+    from inloc.verify.acceptance import inlier_spread
+
+    w, h = 640, 480  # an 8 x 6 grid: 80 px cells
+    pts = np.array([[10, 10], [70, 70], [85, 10], [639, 479], [320, 240], [np.nan, 5]], float)
+    cov, hull = inlier_spread(pts, w, h, (8, 6))
+    # cells (0,0) twice, (1,0), (7,5) (the last pixel), (4,3); the NaN row is ignored
+    assert cov == pytest.approx(4 / 48)
+    # hull (10,10) (85,10) (639,479) (70,70) ((320,240) is inside): shoelace area 22387.5 px^2
+    assert hull == pytest.approx(22387.5 / (w * h))
+    square = np.array([[100, 100], [300, 100], [300, 300], [100, 300], [200, 200]], float)
+    cov, hull = inlier_spread(square, w, h, (8, 6))
+    assert hull == pytest.approx(200 * 200 / (w * h))
+    # every cell: coverage 1
+    xs, ys = np.meshgrid(np.arange(40, 640, 80), np.arange(40, 480, 80))
+    assert inlier_spread(np.stack([xs.ravel(), ys.ravel()], 1), w, h, (8, 6))[0] == 1.0
+    assert inlier_spread(np.zeros((0, 2)), w, h, (8, 6)) == (0.0, 0.0)
+    assert inlier_spread(np.array([[1.0, 1.0], [2.0, 2.0]]), w, h, (8, 6))[1] == 0.0
+
+
+def test_coverage_gates():
+    p = look_at([1, 1, 1], [3, 2, 1])
+    lone = [_ev(p, pv=1.5, ratio=0.05, coverage=0.4), _ev(perturb(p, dt=(3, 0, 0)), pv=1.0)]
+    assert "cover" in decide(lone, AcceptanceConfig(min_agreeing=1, min_coverage=0.5)).reason
+    cfg = AcceptanceConfig(min_agreeing=2, strong_inlier_ratio=float("inf"))
+    assert "lone pose" in decide(lone, cfg).reason
+    assert decide(lone, AcceptanceConfig(min_agreeing=2, strong_inlier_ratio=float("inf"), strong_coverage=0.4)).accepted
 
 
 # ----------------------------------------------------------------------------- point sources

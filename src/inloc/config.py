@@ -231,6 +231,13 @@ class AcceptanceConfig:
     strong_pv_score: float = float("inf")
     strong_inlier_ratio: float = 0.25
     min_pv_margin: float = 1.2
+    # independent evidence (issue 17): agreeing candidates vote once per distinct database VIEW
+    distinct_views: str = "pose"            # "image" (every image votes) | "scan" | "pose" (camera pose below)
+    same_view_m: float = 0.5                # database cameras within this distance...
+    same_view_deg: float = 30.0             # ...and optical-axis angle are one view
+    coverage_grid: tuple[int, int] = (8, 6)  # (cols, rows) query cells for the PnP inliers' coverage
+    min_coverage: float = 0.0               # best pose's inliers must fill this fraction of the cells
+    strong_coverage: float = float("inf")   # a lone winner whose inliers cover this much is accepted
 
 
 @dataclass

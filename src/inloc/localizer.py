@@ -33,7 +33,7 @@ from .retrieval import load_global_describer, make_global_describer
 from .retrieval.index import GlobalIndex
 from .store import Store
 from .threads import thread_map
-from .verify.acceptance import CandidateEvidence, decide
+from .verify.acceptance import CandidateEvidence, decide, inlier_spread
 from .verify.points import CandidatePoints, shuffled
 from .verify.pv import verify_candidates
 
@@ -56,11 +56,26 @@ class CandidateResult:
     inlier_ratio: float = 0.0
     pnp_reason: str | None = None
     pv_score: float = 0.0
+    # acceptance evidence (issue 17), in the log so that ``decide`` can be replayed offline
+    db_pose: Pose | None = None      # the database image's camera pose (are two candidates distinct views?)
+    db_floor: str | None = None
+    db_scan: str | None = None
+    inlier_coverage: float = 0.0     # fraction of the query's acceptance.coverage_grid cells holding a PnP inlier
+    inlier_hull: float = 0.0         # convex hull area of the PnP inliers / query image area
+    pv_mask_fraction: float = 0.0    # fraction of the query the DensePV rendering covers
 
     def to_json(self) -> dict:
         d = asdict(self)
         d["pose"] = _pose_json(self.pose)
+        d["db_pose"] = _pose_json(self.db_pose)
         return d
+
+    def evidence(self) -> CandidateEvidence:
+        """What the acceptance rule sees of this candidate (also from a log: ``decide`` replays)."""
+        return CandidateEvidence(self.pose, self.n_inliers, self.inlier_ratio, self.pv_score, self.retrieval_score,
+                                 self.db_name, self.db_floor, db_pose=self.db_pose, scan=self.db_scan,
+                                 coverage=self.inlier_coverage, hull=self.inlier_hull,
+                                 pv_mask_fraction=self.pv_mask_fraction)
 
 
 @dataclass
@@ -99,6 +114,7 @@ class LocalizationResult:
         for c in d.get("candidates", []):
             c = dict(c)
             c["pose"] = _pose_from_json(c.get("pose"))
+            c["db_pose"] = _pose_from_json(c.get("db_pose"))
             cands.append(CandidateResult(**c))
         arr = lambda v: None if v is None else np.asarray(v, float).reshape(-1, 2)  # noqa: E731
         return cls(d["query"], d["status"], _pose_from_json(d.get("pose")), d.get("db_name"), d.get("reason"),
@@ -429,10 +445,16 @@ class Localizer:
             return estimate_pose(m.q_xy, m.db_xy, self.db[i].load_xyz(), cam, cfg.pnp)
 
         estimates = thread_map(pose_of, list(order), cfg.num_threads)
-        cands = [CandidateResult(self.db[int(idx[k])].name, int(k), float(scores[k]), int(len(matches[int(k)].q_xy)),
-                                 int(n_h[k]), float(cfg.homography.retrieval_weight * scores[k] + n_h[k]), est.pose,
-                                 int(est.n_inliers), float(est.inlier_ratio), est.reason)
-                 for k, est in zip(order, estimates)]
+        cands = []
+        for k, est in zip(order, estimates):
+            d = self.db[int(idx[k])]
+            cov, hull = inlier_spread(est.q_xy[est.inlier_mask] if est.ok else np.zeros((0, 2)), cam.width,
+                                      cam.height, cfg.acceptance.coverage_grid)
+            cands.append(CandidateResult(
+                d.name, int(k), float(scores[k]), int(len(matches[int(k)].q_xy)), int(n_h[k]),
+                float(cfg.homography.retrieval_weight * scores[k] + n_h[k]), est.pose, int(est.n_inliers),
+                float(est.inlier_ratio), est.reason, db_pose=d.pose, db_floor=d.floor, db_scan=d.scan,
+                inlier_coverage=cov, inlier_hull=hull))
         T["pnp"] = time.perf_counter() - t
 
         # DensePV
@@ -442,12 +464,10 @@ class Localizer:
             pvs = verify_candidates(rgb, cam, poses, lambda j: self.points_for(self.db[int(idx[order[j]])], poses[j]),
                                     cfg.pv, cfg.num_threads)
             for c, pv in zip(cands, pvs):
-                c.pv_score = float(pv.score)
+                c.pv_score, c.pv_mask_fraction = float(pv.score), float(pv.mask_fraction)
         T["pv"] = time.perf_counter() - t
 
-        ev = [CandidateEvidence(c.pose, c.n_inliers, c.inlier_ratio, c.pv_score, c.retrieval_score, c.db_name,
-                                self.db[int(idx[k])].floor) for k, c in zip(order, cands)]
-        dec = decide(ev, cfg.acceptance, use_pv=cfg.pv.enabled)
+        dec = decide([c.evidence() for c in cands], cfg.acceptance, use_pv=cfg.pv.enabled)
         T["total"] = time.perf_counter() - t0
         res = LocalizationResult(query.name, "failed", candidates=cands, shortlist=shortlist,
                                  evidence=dict(dec.evidence), timings=T)

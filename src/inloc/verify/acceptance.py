@@ -30,6 +30,32 @@ class CandidateEvidence:
     retrieval_score: float = 0.0
     db_name: str = ""
     floor: str | None = None     # poses of different floors live in different frames: they never agree
+    db_pose: Pose | None = None  # the database image's camera: near-identical views are one vote
+    scan: str | None = None      # the database image's scan (``distinct_views = "scan"``)
+    coverage: float = 0.0        # fraction of query grid cells holding a PnP inlier (``inlier_spread``)
+    hull: float = 0.0            # PnP inliers' convex hull area / query image area
+    pv_mask_fraction: float = 0.0
+
+
+def inlier_spread(q_xy: np.ndarray, width: int, height: int, grid: tuple[int, int]) -> tuple[float, float]:
+    """(coverage, hull) of a pose's PnP inliers in the query: the fraction of a ``grid = (cols, rows)``
+    of equal cells that hold at least one inlier, and the inliers' convex hull area over the image area.
+    A right pose is supported by matches spread over the query's mapped surface; a wrong one from a
+    look-alike structure by a patch of it."""
+    xy = np.asarray(q_xy, np.float64).reshape(-1, 2)
+    xy = xy[np.isfinite(xy).all(axis=1)]
+    if len(xy) == 0 or width <= 0 or height <= 0:
+        return 0.0, 0.0
+    cols, rows = grid
+    cx = np.clip((xy[:, 0] + 0.5) * cols / width, 0, cols - 1).astype(int)  # pixel centres at integers
+    cy = np.clip((xy[:, 1] + 0.5) * rows / height, 0, rows - 1).astype(int)
+    coverage = len(np.unique(cy * cols + cx)) / (cols * rows)
+    hull = 0.0
+    if len(xy) >= 3:
+        import cv2  # convex hull + polygon area: OpenCV's (collinear / duplicate points are fine)
+
+        hull = float(cv2.contourArea(cv2.convexHull(xy.astype(np.float32)))) / (width * height)
+    return float(coverage), hull
 
 
 @dataclass(frozen=True)
@@ -64,6 +90,37 @@ def agreeing(candidates: Sequence[CandidateEvidence], ref: int, cfg: AcceptanceC
     return out
 
 
+def same_view(a: CandidateEvidence, b: CandidateEvidence, cfg: AcceptanceConfig) -> bool:
+    """Are two candidates' database images one view for the vote (``acceptance.distinct_views``)?
+    "image": only the same image; "scan": the same scan; "pose": cameras within ``same_view_m`` and
+    ``same_view_deg`` (optical axes) of each other on one floor: near-duplicate images give near-identical
+    (right or wrong) poses, so their agreement is not independent evidence."""
+    if a.db_name == b.db_name:
+        return True
+    mode = cfg.distinct_views
+    if mode == "scan":
+        return a.scan is not None and a.scan == b.scan
+    if mode == "pose":
+        if a.db_pose is None or b.db_pose is None or a.floor != b.floor:
+            return False
+        dt, _ = pose_error(a.db_pose, b.db_pose)
+        axis = np.clip(float(a.db_pose.R[2] @ b.db_pose.R[2]), -1.0, 1.0)  # optical axes in the world
+        return dt <= cfg.same_view_m and np.degrees(np.arccos(axis)) <= cfg.same_view_deg
+    return False
+
+
+def n_views(candidates: Sequence[CandidateEvidence], members: Sequence[int], cfg: AcceptanceConfig) -> int:
+    """How many distinct views the candidates ``members`` come from: connected components of ``same_view``
+    (single linkage: a chain of near-duplicates is one view)."""
+    from scipy.sparse.csgraph import connected_components
+
+    m = list(members)
+    if len(m) <= 1:
+        return len(m)
+    adj = np.array([[same_view(candidates[i], candidates[j], cfg) for j in m] for i in m])
+    return int(connected_components(adj, directed=False)[0])
+
+
 def decide(candidates: Sequence[CandidateEvidence], cfg: AcceptanceConfig, use_pv: bool = True) -> Decision:
     """Pick the best candidate and decide whether to trust it (see the module docstring).
 
@@ -75,12 +132,15 @@ def decide(candidates: Sequence[CandidateEvidence], cfg: AcceptanceConfig, use_p
         return Decision(False, None, "no candidate produced a pose", {"n_candidates": len(candidates)})
     b = candidates[best]
     support = agreeing(candidates, best, cfg)
+    n_support = n_views(candidates, support, cfg)  # votes: distinct database views, not images
     others = [c.pv_score for i, c in enumerate(candidates) if c.pose is not None and i not in support]
     runner_up = max(others) if others else 0.0
     ev = {
         "best_index": best, "db_name": b.db_name, "n_inliers": int(b.n_inliers),
         "inlier_ratio": float(b.inlier_ratio), "pv_score": float(b.pv_score),
         "retrieval_score": float(b.retrieval_score), "n_agreeing": len(support),
+        "n_agreeing_views": n_support, "coverage": float(b.coverage), "hull": float(b.hull),
+        "pv_mask_fraction": float(b.pv_mask_fraction),
         "agreeing": [candidates[i].db_name for i in support],
         "runner_up_pv_score": float(runner_up),  # best score among poses that disagree with the answer
         "pv_margin": float(b.pv_score / runner_up) if runner_up > 0 else None,  # None: no rival pose
@@ -91,17 +151,21 @@ def decide(candidates: Sequence[CandidateEvidence], cfg: AcceptanceConfig, use_p
     reason = None
     pv_gate = use_pv and any(c.pv_score > 0 for c in candidates)
     strong_pv = pv_gate and b.pv_score >= cfg.strong_pv_score
+    strong = strong_pv or b.inlier_ratio >= cfg.strong_inlier_ratio or b.coverage >= cfg.strong_coverage
     if b.n_inliers < cfg.min_inliers:
         reason = f"{b.n_inliers} PnP inliers < acceptance.min_inliers={cfg.min_inliers}"
     elif b.inlier_ratio < cfg.min_inlier_ratio:
         reason = f"inlier ratio {b.inlier_ratio:.3f} < acceptance.min_inlier_ratio={cfg.min_inlier_ratio}"
+    elif b.coverage < cfg.min_coverage:
+        reason = (f"PnP inliers cover {b.coverage:.3f} of the query's grid cells < "
+                  f"acceptance.min_coverage={cfg.min_coverage}")
     elif use_pv and b.pv_score < cfg.min_pv_score:
         reason = f"DensePV score {b.pv_score:.3f} < acceptance.min_pv_score={cfg.min_pv_score}"
     elif pv_gate and b.pv_score < cfg.min_pv_margin * runner_up:
         reason = (f"DensePV score {b.pv_score:.3f} not above {cfg.min_pv_margin} x the best disagreeing "
                   f"pose's {runner_up:.3f}")
-    elif len(support) < cfg.min_agreeing and not strong_pv and b.inlier_ratio < cfg.strong_inlier_ratio:
-        reason = (f"lone pose: {len(support)} of {ev['n_with_pose']} candidate poses agree "
-                  f"(< acceptance.min_agreeing={cfg.min_agreeing}) and neither its DensePV score "
-                  f"{b.pv_score:.3f} nor its inlier ratio {b.inlier_ratio:.3f} is strong")
+    elif n_support < cfg.min_agreeing and not strong:
+        reason = (f"lone pose: {len(support)} of {ev['n_with_pose']} candidate poses agree, from {n_support} "
+                  f"distinct view(s) (< acceptance.min_agreeing={cfg.min_agreeing}), and none of its DensePV "
+                  f"score {b.pv_score:.3f}, inlier ratio {b.inlier_ratio:.3f}, coverage {b.coverage:.3f} is strong")
     return Decision(reason is None, best, reason, ev)
