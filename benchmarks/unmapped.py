@@ -9,8 +9,9 @@ Cases (database x queries; "unmapped" = no query's place is in the database, so 
   real, report:  kitchen databases from frames 600-999 (``s20`` every 20th = 20 frames, ``s10`` = 40, ``d2`` every
                  2nd = 200, ``w0.75`` = of every 2nd the frames >= 0.75 m from every mapped query = the wide
                  split of benchmarks/real_frames.py) x (mapped) frames 300-449 every 5th (30, real_frames'
-                 queries) and x (unmapped) the 50 SUN3D study-room frames (s20; every 2nd frame, 25, for the
-                 others: the 50 frames span 0.55 m of camera path, neighbours are near-duplicates); the SUN3D database (50 frames) x the
+                 queries; 15 of them, evenly spread, for the CPU budget) and x (unmapped) the SUN3D study-room
+                 frames (every 2nd (25) for s20, every 4th (13) for the others: the 50 frames span 0.55 m
+                 of camera path, neighbours are near-duplicates); the SUN3D database (50 frames) x the
                  30 kitchen queries (unmapped).
   real, tune:    kitchen frames 300-599 every 6th (50) x (mapped) frames 600-999 every 16th (25), x (unmapped)
                  the SUN3D frames. Thresholds are chosen on these (and synthetic tune) only.
@@ -37,7 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # real_frames (its dat
 
 from inloc.config import Config, get_config  # noqa: E402
 from inloc.datasets.model import Dataset  # noqa: E402
-from inloc.datasets.source import SourceSpec, load_source  # noqa: E402
+from inloc.datasets.source import SourceSpec, load_source, make_spec  # noqa: E402
 from inloc.geometry import Pose, pose_error  # noqa: E402
 from inloc.localizer import Localizer, LocalizationResult, build_database, read_log  # noqa: E402
 from inloc.store import Store  # noqa: E402
@@ -57,6 +58,7 @@ class Case:
     queries: str       # key of QUERY_SETS
     mapped: bool
     role: str          # "tune" | "report"
+    limit: int | None = None   # evenly spread subset of the queries (CPU budget of a shared 2-core box)
 
 
 DATABASES = ("kitchen_s20", "kitchen_s10", "kitchen_d2", "kitchen_w0.75", "kitchen_tune", "sun3d",
@@ -65,18 +67,17 @@ CASES = [
     Case("tiny/mapped", "tiny", "tiny", True, "tune"),
     Case("tiny/unmapped F2", "tiny_noF2", "tiny_F2", False, "tune"),
     Case("kitchen300-599/mapped", "kitchen_tune", "kitchen_tune", True, "tune"),
-    Case("kitchen300-599/SUN3D", "kitchen_tune", "sun3d", False, "tune"),
-    Case("kitchen s20/mapped", "kitchen_s20", "kitchen_rf", True, "report"),
-    Case("kitchen s20/SUN3D", "kitchen_s20", "sun3d", False, "report"),
-    Case("SUN3D/kitchen", "sun3d", "kitchen_rf", False, "report"),
+    Case("kitchen300-599/SUN3D", "kitchen_tune", "sun3d2", False, "tune"),
+    Case("kitchen s20/mapped", "kitchen_s20", "kitchen_rf", True, "report", 15),
+    Case("kitchen s20/SUN3D", "kitchen_s20", "sun3d2", False, "report"),
+    Case("SUN3D/kitchen", "sun3d", "kitchen_rf", False, "report", 15),
     Case("demo/mapped", "demo", "demo", True, "report"),
     Case("demo/unmapped F2", "demo_noF2", "demo_F2", False, "report"),
-    Case("kitchen s10/mapped", "kitchen_s10", "kitchen_rf", True, "report"),
-    Case("kitchen s10/SUN3D", "kitchen_s10", "sun3d2", False, "report"),
-    Case("kitchen d2/mapped", "kitchen_d2", "kitchen_rf", True, "report"),
-    Case("kitchen d2/SUN3D", "kitchen_d2", "sun3d2", False, "report"),
-    Case("kitchen w0.75/mapped", "kitchen_w0.75", "kitchen_rf", True, "report"),
-    Case("kitchen w0.75/SUN3D", "kitchen_w0.75", "sun3d2", False, "report"),
+    Case("demo F1/mapped, db without F2", "demo_noF2", "demo_F1", True, "report"),
+    Case("kitchen s10/mapped", "kitchen_s10", "kitchen_rf", True, "report", 15),
+    Case("kitchen s10/SUN3D", "kitchen_s10", "sun3d4", False, "report"),
+    Case("kitchen w0.75/mapped", "kitchen_w0.75", "kitchen_rf", True, "report"),  # imported, see RESULTS
+    Case("kitchen w0.75/SUN3D", "kitchen_w0.75", "sun3d4", False, "report"),
 ]
 
 
@@ -159,8 +160,9 @@ def run(a) -> None:
             print(f"[{time.strftime('%H:%M:%S')}] building {c.db}", flush=True)
             build_database(src, get_config(a.preset), db_dir, progress=False)
         queries = query_set(c.queries, a)
-        if a.max_queries and a.max_queries < len(queries):
-            queries = [queries[i] for i in np.linspace(0, len(queries) - 1, a.max_queries).round().astype(int)]
+        limit = min(x for x in (a.max_queries, c.limit, len(queries)) if x)
+        if limit < len(queries):
+            queries = [queries[i] for i in np.linspace(0, len(queries) - 1, limit).round().astype(int)]
         log = work / "logs" / f"{slug(c.name)}.log.jsonl"
         ref = {q.name: {"q": q.pose.quaternion.tolist(), "t": q.pose.t.tolist()} for q in queries if q.pose is not None}
         (work / "logs" / f"{slug(c.name)}.ref.json").write_text(json.dumps(ref))
@@ -203,38 +205,103 @@ def replay(results, ref, mapped: bool, cfg: Config) -> dict:
     return {"n": len(results), "right": right, "wrong": wrong}
 
 
-def config_from(a) -> Config:
-    cfg = get_config(a.preset)
-    for kv in a.set or []:
-        k, v = kv.split("=", 1)
-        cfg = cfg.replace(**{k: json.loads(v) if v not in ("inf", "-inf") else float(v)})
-    return cfg
-
-
-def table(a) -> None:
+def dump(a) -> None:
+    """One row per logged query: the best candidate's evidence under the replayed rule (for choosing rules)."""
     work = Path(a.work)
     cfg = config_from(a)
-    base = get_config(a.preset).replace(**{"acceptance.distinct_views": "image", "acceptance.min_coverage": 0.0,
-                                           "acceptance.strong_coverage": float("inf")}) if a.compare_old else None
-    print("| case | role | queries | " + ("old rule: right / wrong accepted | " if base else "")
-          + "rule: right accepted | wrong accepted |")
-    print("|---|---|---|" + ("---|" if base else "") + "---|---|")
+    keys = ("n_inliers", "inlier_ratio", "pv_score", "pv_margin", "n_agreeing", "n_agreeing_views", "coverage",
+            "hull", "pv_mask_fraction")
+    print("case\tquery\tright\taccepted\t" + "\t".join(keys))
     for c in CASES:
         got = load_case(work, c)
         if got is None:
             continue
-        s = replay(*got, c.mapped, cfg)
-        old = ""
-        if base is not None:
-            o = replay(*got, c.mapped, base)
-            old = f"{o['right']} / {o['wrong']} | "
-        right = f"{s['right']}" if c.mapped else "-"
-        print(f"| {c.name} | {c.role} | {s['n']} | {old}{right} | {s['wrong']} |")
+        results, ref = got
+        for r in results:
+            if not r.candidates:
+                continue
+            d = decide([x.evidence() for x in r.candidates], cfg.acceptance, use_pv=cfg.pv.enabled)
+            if d.best_index is None:
+                continue
+            ok = False
+            if c.mapped and r.query in ref:
+                dt, dr = pose_error(ref[r.query], r.candidates[d.best_index].pose)
+                ok = dt <= CORRECT[0] and dr <= CORRECT[1]
+            vals = [d.evidence.get(k) for k in keys]
+            print(f"{c.name}\t{r.query}\t{int(ok)}\t{int(d.accepted)}\t"
+                  + "\t".join("nan" if v is None else f"{v:.4g}" for v in vals))
+
+
+def import_log(a) -> None:
+    """Import a log written before issue 17 (e.g. benchmarks/real_frames.py's) as case ``--case``: each
+    candidate's database view (pose, floor, scan) is looked up by name in the case's database, and the
+    best candidate's inlier coverage / hull computed from the logged inliers (``inlier_q_xy``). Other
+    candidates' coverage stays 0: the rule only reads the best one's, so the replay is exact when
+    the replayed best is the logged one (checked)."""
+    from inloc.verify.acceptance import inlier_spread
+
+    work = Path(a.work)
+    c = next(c for c in CASES if c.name == a.case)
+    src, ds = database_source(c.db, a)
+    db = (ds if ds is not None else load_source(src if isinstance(src, SourceSpec) else make_spec(src))).db_by_name()
+    cfg = get_config(a.preset)
+    queries = query_set(c.queries, a)
+    out = []
+    for r in read_log(a.log):
+        for cand in r.candidates:
+            d = db[cand.db_name]
+            cand.db_pose, cand.db_floor, cand.db_scan = d.pose, d.floor, d.scan
+            if cand.db_name == r.db_name and r.inlier_q_xy is not None and r.camera is not None:
+                cand.inlier_coverage, cand.inlier_hull = inlier_spread(r.inlier_q_xy, r.camera.width, r.camera.height,
+                                                                       cfg.acceptance.coverage_grid)
+        out.append(r)
+    names = {r.query for r in out}
+    ref = {q.name: {"q": q.pose.quaternion.tolist(), "t": q.pose.t.tolist()} for q in queries if q.name in names}
+    (work / "logs").mkdir(parents=True, exist_ok=True)
+    (work / "logs" / f"{slug(c.name)}.ref.json").write_text(json.dumps(ref))
+    with open(work / "logs" / f"{slug(c.name)}.log.jsonl", "w") as f:
+        for r in out:
+            f.write(json.dumps(r.to_json()) + "\n")
+    print(f"imported {len(out)} queries of {a.log} as {c.name}")
+
+
+def config_from(a) -> Config:
+    cfg = get_config(a.preset)
+    for kv in a.set or []:
+        k, v = kv.split("=", 1)
+        try:
+            val = float(v) if v in ("inf", "-inf") else json.loads(v)
+        except json.JSONDecodeError:
+            val = v  # a plain string, e.g. distinct_views=image
+        cfg = cfg.replace(**{k: val})
+    return cfg
+
+
+def table(a) -> None:
+    """Replayed decisions per case: the rule before issue 17 (``OLD_RULE``) and the configured one."""
+    work = Path(a.work)
+    cfg, old = config_from(a), get_config(a.preset).replace(**OLD_RULE)
+    print("| case | role | queries | before: right kept / wrong accepted | now: right kept / wrong accepted |\n"
+          "|---|---|---|---|---|")
+    for c in CASES:
+        got = load_case(work, c)
+        if got is None:
+            continue
+        o, s = replay(*got, c.mapped, old), replay(*got, c.mapped, cfg)
+        cell = lambda x: (f"{x['right']} / {x['wrong']}" if c.mapped else f"- / **{x['wrong']}**")  # noqa: E731
+        print(f"| {c.name}{'' if c.mapped else ' (unmapped)'} | {c.role} | {s['n']} | {cell(o)} | {cell(s)} |")
+    for role in ("tune", "report"):
+        t_old, t = totals(work, old, role), totals(work, cfg, role)
+        print(f"| **all {role}** | | {t['mapped']} mapped + {t['unmapped']} unmapped | "
+              f"{t_old['right']} / {t_old['wrong_mapped'] + t_old['wrong_unmapped']} | "
+              f"{t['right']} / {t['wrong_mapped'] + t['wrong_unmapped']} |")
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("command", choices=("run", "table", "sweep"))
+    p.add_argument("command", choices=("run", "table", "sweep", "dump", "import"))
+    p.add_argument("--log", help="import: a LocalizationResult JSON-lines log written before issue 17")
+    p.add_argument("--case", help="import: the case it is a run of")
     p.add_argument("--work", default="/tmp/inloc_unmapped")
     p.add_argument("--kitchen", default=KITCHEN)
     p.add_argument("--sun3d", default=SUN3D)
@@ -244,12 +311,81 @@ def main() -> None:
     p.add_argument("--set", action="append", help="replay with acceptance.KEY=VALUE (JSON value)")
     p.add_argument("--compare-old", action="store_true", help="table: also the rule before issue 17")
     p.add_argument("--plot", default=None)
+    p.add_argument("--role", default="report", choices=("tune", "report"), help="sweep: which cases")
     a = p.parse_args()
-    {"run": run, "table": table, "sweep": lambda a: sweep(a)}[a.command](a)
+    {"run": run, "table": table, "sweep": lambda a: sweep(a), "dump": dump,
+     "import": import_log}[a.command](a)
+
+
+# knobs swept one at a time around a rule (the others at that rule's values): (label, rule overrides, key, values)
+OLD_RULE = {"acceptance.distinct_views": "image", "acceptance.min_coverage": 0.0,
+            "acceptance.strong_coverage": float("inf")}   # = the defaults before issue 17
+RATIOS = [0, 0.02, 0.04, 0.05, 0.06, 0.07, 0.08, 0.09, 0.1, 0.12, 0.15, 0.2, 0.25, 0.3, 0.4]
+COVERAGES = [0, 0.02, 0.04, 0.06, 0.08, 0.09, 0.1, 0.11, 0.12, 0.13, 0.15, 0.2, 0.25, 0.3, 0.4]
+SWEEPS = [
+    ("before issue 17, min_inlier_ratio", OLD_RULE, "acceptance.min_inlier_ratio", RATIOS),
+    ("before issue 17, min_coverage", OLD_RULE, "acceptance.min_coverage", COVERAGES),
+    ("now, strong_coverage", {}, "acceptance.strong_coverage", COVERAGES + [float("inf")]),
+    ("now, min_coverage", {}, "acceptance.min_coverage", COVERAGES),
+    ("now, strong_inlier_ratio", {}, "acceptance.strong_inlier_ratio", RATIOS + [float("inf")]),
+]
+
+
+def totals(work: Path, cfg: Config, role: str) -> dict:
+    """Summed replay over the cases of one role: mapped right kept / mapped queries, wrong accepted."""
+    t = {"right": 0, "mapped": 0, "wrong_mapped": 0, "wrong_unmapped": 0, "unmapped": 0}
+    for c in CASES:
+        got = load_case(work, c) if c.role == role else None
+        if got is None:
+            continue
+        s = replay(*got, c.mapped, cfg)
+        if c.mapped:
+            t["right"] += s["right"]
+            t["mapped"] += s["n"]
+            t["wrong_mapped"] += s["wrong"]
+        else:
+            t["wrong_unmapped"] += s["wrong"]
+            t["unmapped"] += s["n"]
+    return t
 
 
 def sweep(a) -> None:
-    raise SystemExit("sweep: not yet")
+    """Accepted-wrong vs kept-right as one threshold moves (the others fixed), on the ``--role`` cases."""
+    work = Path(a.work)
+    base = config_from(a)
+    curves = []
+    for label, over, key, values in SWEEPS:
+        pts = []
+        for v in values:
+            cfg = base.replace(**{**over, key: v})
+            t = totals(work, cfg, a.role)
+            pts.append((v, t))
+            print(f"{label} = {v:g}: kept right {t['right']}/{t['mapped']}, accepted wrong "
+                  f"{t['wrong_unmapped']}/{t['unmapped']} unmapped + {t['wrong_mapped']} mapped", flush=True)
+        curves.append((label, pts))
+    chosen = totals(work, base, a.role)
+    if a.plot:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, ax = plt.subplots(figsize=(6.4, 4.6))
+        for label, pts in curves:
+            x = [t["wrong_unmapped"] + t["wrong_mapped"] for _, t in pts]
+            y = [100 * t["right"] / max(t["mapped"], 1) for _, t in pts]
+            ax.plot(x, y, "o-", ms=3, label=label)
+        ax.plot([chosen["wrong_unmapped"] + chosen["wrong_mapped"]], [100 * chosen["right"] / max(chosen["mapped"], 1)],
+                "k*", ms=12, label="chosen defaults")
+        ax.set_xlabel(f"accepted wrong answers (of {chosen['unmapped']} unmapped + {chosen['mapped']} mapped queries)")
+        ax.set_ylabel("mapped queries kept right (%)")
+        ax.set_title(f"acceptance trade-off, {a.role} cases (benchmarks/unmapped.py)")
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        Path(a.plot).parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(a.plot, dpi=110)
+        print(f"plot: {a.plot}")
 
 
 if __name__ == "__main__":

@@ -48,6 +48,29 @@ def test_result_json_round_trip(tiny_results):
         assert np.allclose(back.pose.matrix(), r.pose.matrix(), atol=1e-9)
 
 
+def test_acceptance_replays_from_the_log(tiny_building, tiny_results):
+    """Every candidate's acceptance evidence is in the JSON log: ``decide`` on the logged candidates gives
+    the logged decision (so thresholds can be swept offline), and the database views are the real ones."""
+    from inloc.verify.acceptance import decide
+
+    db = read_inloc_layout(tiny_building).db_by_name()
+    cfg = get_config().acceptance
+    for r in tiny_results:
+        back = LocalizationResult.from_json(json.loads(json.dumps(r.to_json())))
+        if not back.candidates:
+            continue
+        d = decide([c.evidence() for c in back.candidates], cfg)
+        assert ("localized" if d.accepted else "rejected") == r.status and d.reason == r.reason
+        assert back.candidates[d.best_index].db_name == r.db_name
+        for c in back.candidates:
+            assert np.allclose(c.db_pose.matrix(), db[c.db_name].pose.matrix(), atol=1e-6)
+            assert c.db_floor == db[c.db_name].floor and c.db_scan == db[c.db_name].scan
+            assert 0.0 <= c.inlier_coverage <= 1.0 and 0.0 <= c.inlier_hull <= 1.0
+            assert (c.inlier_coverage > 0) == (c.pose is not None and c.n_inliers > 0)
+    best = [r.candidates[[c.db_name for c in r.candidates].index(r.db_name)] for r in tiny_results if r.db_name]
+    assert any(c.inlier_coverage > 0.1 and c.pv_mask_fraction > 0.1 for c in best)
+
+
 def test_corrupt_query_fails_alone(tiny_building, tiny_db, tmp_path):
     ds = read_inloc_layout(tiny_building)
     good = ds.queries[0]

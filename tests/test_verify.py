@@ -388,10 +388,10 @@ def test_near_duplicate_views_are_one_vote():
         ev2 = [ev[0], _ev(poses[1], ratio=0.05, pv=1.7, db_pose=other)]
         d = decide(ev2, cfg)
         assert d.evidence["n_agreeing_views"] == 2 and d.accepted
-    # single linkage: a chain of near-duplicates 0.4 m apart each is one view
+    # views 0.4 m apart are one view, 0.8 m apart two: a chain of frames does not merge into one view
     chain = [perturb(db0, dt=(0.4 * k, 0, 0)) for k in range(3)]
     ev3 = [_ev(q, db_pose=c) for q, c in zip(poses, chain)]
-    assert decide(ev3, cfg).evidence["n_agreeing_views"] == 1
+    assert decide(ev3, cfg).evidence["n_agreeing_views"] == 2
     # another floor is never the same view; "scan": one vote per scan
     ev4 = [_ev(poses[0], db_pose=dups[0], floor="F1"), _ev(poses[1], db_pose=dups[1], floor="F2")]
     assert decide(ev4, cfg).evidence["n_agreeing"] == 1
@@ -424,7 +424,7 @@ def test_coverage_gates():
     p = look_at([1, 1, 1], [3, 2, 1])
     lone = [_ev(p, pv=1.5, ratio=0.05, coverage=0.4), _ev(perturb(p, dt=(3, 0, 0)), pv=1.0)]
     assert "cover" in decide(lone, AcceptanceConfig(min_agreeing=1, min_coverage=0.5)).reason
-    cfg = AcceptanceConfig(min_agreeing=2, strong_inlier_ratio=float("inf"))
+    cfg = AcceptanceConfig(min_agreeing=2, strong_inlier_ratio=float("inf"), strong_coverage=float("inf"))
     assert "lone pose" in decide(lone, cfg).reason
     assert decide(lone, AcceptanceConfig(min_agreeing=2, strong_inlier_ratio=float("inf"), strong_coverage=0.4)).accepted
 

@@ -235,9 +235,9 @@ class AcceptanceConfig:
     distinct_views: str = "pose"            # "image" (every image votes) | "scan" | "pose" (camera pose below)
     same_view_m: float = 0.5                # database cameras within this distance...
     same_view_deg: float = 30.0             # ...and optical-axis angle are one view
-    coverage_grid: tuple[int, int] = (8, 6)  # (cols, rows) query cells for the PnP inliers' coverage
+    coverage_grid: tuple[int, int] = (16, 12)  # (cols, rows) query cells for the PnP inliers' coverage
     min_coverage: float = 0.0               # best pose's inliers must fill this fraction of the cells
-    strong_coverage: float = float("inf")   # a lone winner whose inliers cover this much is accepted
+    strong_coverage: float = 0.11           # a lone winner whose inliers cover this much is accepted
 
 
 @dataclass

@@ -2,13 +2,19 @@
 
 No single threshold on one number is safe across scenes (PnP inlier ratios of wrong poses in
 self-similar buildings are as high as those of right ones), so the rule combines:
-  * gates on the best candidate: enough PnP inliers, a minimum inlier ratio, a minimum DensePV score;
-  * support: how many of the top candidates (distinct database images) reached the same pose (within
-    ``agree_position_m`` and ``agree_rotation_deg``); independent views voting for one pose is strong
-    evidence, a lone winner among scattered poses is weak;
-  * a lone winner is still accepted when its own evidence is strong (``strong_pv_score`` or
-    ``strong_inlier_ratio``).
-Defaults and their measured trade-off: see ``AcceptanceConfig``.
+  * gates on the best candidate: enough PnP inliers, a minimum inlier ratio, a minimum DensePV score,
+    and a minimum COVERAGE: the fraction of a grid of query cells holding one of its PnP inliers
+    (``inlier_spread``). A pose held by matches on a patch of the query is what a look-alike patch of
+    another room gives; a right pose explains matches over the whole overlap;
+  * the PV margin: its DensePV score must beat the best score of a pose that disagrees with it;
+  * support from INDEPENDENT evidence: the top candidates that reach the same pose (within
+    ``agree_position_m`` / ``agree_rotation_deg``) vote once per distinct database VIEW (``same_view``:
+    database cameras within ``same_view_m`` and ``same_view_deg`` are one view, so neighbouring frames of
+    one recording, which give near-identical right or wrong poses, are one vote, not five);
+  * a pose without support from a second view is still accepted when its own evidence is strong
+    (``strong_coverage``, ``strong_inlier_ratio`` or ``strong_pv_score``).
+Every input is in the query's log (``CandidateResult.evidence``), so ``decide`` can be replayed offline
+(benchmarks/unmapped.py). Defaults and their measured trade-off: see ``AcceptanceConfig``.
 """
 from __future__ import annotations
 
@@ -110,15 +116,15 @@ def same_view(a: CandidateEvidence, b: CandidateEvidence, cfg: AcceptanceConfig)
 
 
 def n_views(candidates: Sequence[CandidateEvidence], members: Sequence[int], cfg: AcceptanceConfig) -> int:
-    """How many distinct views the candidates ``members`` come from: connected components of ``same_view``
-    (single linkage: a chain of near-duplicates is one view)."""
-    from scipy.sparse.csgraph import connected_components
-
-    m = list(members)
-    if len(m) <= 1:
-        return len(m)
-    adj = np.array([[same_view(candidates[i], candidates[j], cfg) for j in m] for i in m])
-    return int(connected_components(adj, directed=False)[0])
+    """How many distinct views the candidates ``members`` come from: greedily (in the given order, best
+    first) each candidate whose database view is not ``same_view`` as an already counted one adds a vote,
+    i.e. the size of a maximal set of pairwise distinct views. (Not connected components: a recording's
+    frames chain into one component over metres, and views metres apart ARE independent.)"""
+    counted: list[int] = []
+    for i in members:
+        if not any(same_view(candidates[i], candidates[j], cfg) for j in counted):
+            counted.append(i)
+    return len(counted)
 
 
 def decide(candidates: Sequence[CandidateEvidence], cfg: AcceptanceConfig, use_pv: bool = True) -> Decision:
@@ -131,7 +137,7 @@ def decide(candidates: Sequence[CandidateEvidence], cfg: AcceptanceConfig, use_p
     if best is None:
         return Decision(False, None, "no candidate produced a pose", {"n_candidates": len(candidates)})
     b = candidates[best]
-    support = agreeing(candidates, best, cfg)
+    support = sorted(agreeing(candidates, best, cfg), key=lambda i: i != best)  # the answer's view first
     n_support = n_views(candidates, support, cfg)  # votes: distinct database views, not images
     others = [c.pv_score for i, c in enumerate(candidates) if c.pose is not None and i not in support]
     runner_up = max(others) if others else 0.0
