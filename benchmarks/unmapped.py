@@ -73,7 +73,7 @@ CASES = [
     Case("SUN3D/kitchen", "sun3d", "kitchen_rf", False, "report", 15),
     Case("demo/mapped", "demo", "demo", True, "report"),
     Case("demo/unmapped F2", "demo_noF2", "demo_F2", False, "report"),
-    Case("demo F1/mapped, db without F2", "demo_noF2", "demo_F1", True, "report"),
+    Case("demo F1/mapped (db without F2)", "demo_noF2", "demo_F1", True, "report"),
     Case("kitchen s10/mapped", "kitchen_s10", "kitchen_rf", True, "report", 15),
     Case("kitchen s10/SUN3D", "kitchen_s10", "sun3d4", False, "report"),
     Case("kitchen w0.75/mapped", "kitchen_w0.75", "kitchen_rf", True, "report"),  # imported, see RESULTS
@@ -278,9 +278,11 @@ def config_from(a) -> Config:
 
 
 def table(a) -> None:
-    """Replayed decisions per case: the rule before issue 17 (``OLD_RULE``) and the configured one."""
+    """Replayed decisions per case: the configured rule (``--set``) and the same with the evidence
+    counting of before issue 17 (``OLD_RULE``: every agreeing image votes, no coverage)."""
     work = Path(a.work)
-    cfg, old = config_from(a), get_config(a.preset).replace(**OLD_RULE)
+    cfg = config_from(a)
+    old = cfg.replace(**OLD_RULE)
     print("| case | role | queries | before: right kept / wrong accepted | now: right kept / wrong accepted |\n"
           "|---|---|---|---|---|")
     for c in CASES:
@@ -322,7 +324,10 @@ OLD_RULE = {"acceptance.distinct_views": "image", "acceptance.min_coverage": 0.0
             "acceptance.strong_coverage": float("inf")}   # = the defaults before issue 17
 RATIOS = [0, 0.02, 0.04, 0.05, 0.06, 0.07, 0.08, 0.09, 0.1, 0.12, 0.15, 0.2, 0.25, 0.3, 0.4]
 COVERAGES = [0, 0.02, 0.04, 0.06, 0.08, 0.09, 0.1, 0.11, 0.12, 0.13, 0.15, 0.2, 0.25, 0.3, 0.4]
+MARGINS = [1.0, 1.02, 1.05, 1.1, 1.15, 1.2, 1.3, 1.4, 1.6, 2.0]
 SWEEPS = [
+    ("before issue 17, min_pv_margin", OLD_RULE, "acceptance.min_pv_margin", MARGINS),
+    ("now, min_pv_margin", {}, "acceptance.min_pv_margin", MARGINS),
     ("before issue 17, min_inlier_ratio", OLD_RULE, "acceptance.min_inlier_ratio", RATIOS),
     ("before issue 17, min_coverage", OLD_RULE, "acceptance.min_coverage", COVERAGES),
     ("now, strong_coverage", {}, "acceptance.strong_coverage", COVERAGES + [float("inf")]),

@@ -398,6 +398,8 @@ def test_near_duplicate_views_are_one_vote():
     by_scan = AcceptanceConfig(**{**cfg.__dict__, "distinct_views": "scan"})
     ev5 = [_ev(poses[0], scan="s1", db_pose=far), _ev(poses[1], scan="s1", db_pose=db0), _ev(poses[2], scan="s2")]
     assert decide(ev5, by_scan).evidence["n_agreeing_views"] == 2
+    with pytest.raises(InLocError, match="distinct_views"):
+        decide(ev5, AcceptanceConfig(distinct_views="scans"))
 
 
 def test_inlier_spread_on_hand_made_inliers():

@@ -199,23 +199,30 @@ class AcceptanceConfig:
     """When is the best pose trusted? Queries failing this are reported 'rejected' with evidence.
 
     Rule (``inloc.verify.acceptance.decide``): the best candidate (highest DensePV score) needs
-    ``min_inliers`` PnP inliers, ``min_inlier_ratio``, ``min_pv_score``; its PV score must exceed
-    ``min_pv_margin`` x the best score of a candidate whose pose DISAGREES with it; and at least
-    ``min_agreeing`` candidates (itself included; distinct database images) must reach the same pose
-    (``agree_position_m`` / ``agree_rotation_deg``) unless its own PV score or inlier ratio is "strong".
-    Defaults measured (benchmarks/densepv.py, benchmarks/RESULTS.md "DensePV"), correct = 0.5 m & 10 deg:
-    redkitchen near split (35 queries) and wide-baseline split (database >= 0.75 m from every query, 20
-    queries): every correct answer kept (35/35, 20/20); with the query's correct candidates removed
-    (its place unmapped) every remaining answer rejected (6/6, 16/16). Synthetic demo building (24
-    queries, 12 right / 12 wrong answers): 9/12 right kept, 11/12 wrong and 22/24 unmapped rejected.
-    No single inlier-ratio cut did both (>= 0.08 rejected 4/12 wrong demo answers; >= 0.25 kept 1/20
-    right ones at wide baseline); agreement alone left 7/16 kitchen unmapped answers accepted (wrong
-    poses of neighbouring database images agree with each other); the PV margin removes them.
-    Chosen defaults: min_pv_margin 1.2 + strong_inlier_ratio 0.25 (a lone winner is accepted when its
-    inlier ratio is high), which kept 11/12 right / rejected 10/12 wrong on the demo (19/20 kept at wide
-    baseline); the stricter min_pv_margin 1.1 without strong ratio (9/12 kept, 11/12 rejected) rejected
-    3 of the 6 right answers of the tiny building, whose scans are few (lone winners are common). Absolute PV scores are not comparable across data
-    (sensor, texture, point density), so no absolute PV threshold is used by default.
+    ``min_inliers`` PnP inliers, ``min_inlier_ratio``, ``min_pv_score`` and ``min_coverage`` (fraction of
+    the ``coverage_grid`` query cells holding one of its inliers); its PV score must exceed
+    ``min_pv_margin`` x the best score of a candidate whose pose DISAGREES with it; and agreeing candidates
+    (same pose within ``agree_position_m`` / ``agree_rotation_deg``) from at least ``min_agreeing``
+    DISTINCT database views must support it (``distinct_views``: "pose" = database cameras within
+    ``same_view_m`` and ``same_view_deg`` are one view; "scan"; "image" = every image votes, the rule before
+    issue 17) unless its own evidence is strong (``strong_coverage``, ``strong_inlier_ratio``,
+    ``strong_pv_score``).
+    Why distinct views (issue 17): near-duplicate database images (neighbouring frames of a recording, the
+    cutouts of one scan) give near-identical poses, right or wrong; 2-4 such "agreeing" neighbours let wrong
+    poses of an unmapped room through. Counted per view, a RIGHT kitchen answer's ten candidates are one
+    view too (benchmarks/RESULTS.md "Unmapped places"), so a lone view must carry its own evidence, and the
+    evidence that separates right from unmapped answers there is the inliers' spread over the query:
+    coverage of 16 x 12 cells 0.03-0.09 for SUN3D frames against kitchen databases, >= 0.12 for right kitchen
+    answers (the inlier ratio overlaps: 0.078 vs 0.077).
+    Held out (issue 16): ``strong_coverage`` = 0.11 was chosen on the tune cases of benchmarks/unmapped.py
+    only (tiny building; kitchen 300-599 database, queries 600-999, SUN3D): every value in 0.10-0.15 kept
+    29/31 right and accepted 0 of 28 unmapped there; 0.11 is the low end (keep recall). The older values
+    (``min_pv_margin`` 1.2, ``strong_inlier_ratio`` 0.25, ``min_inliers`` 15) were tuned in-sample on the demo
+    and the redkitchen near/wide splits (benchmarks/densepv.py); the tune cases confirm them (margin >= 1.1
+    with distinct views, >= 1.2 with per-image votes: 0 wrong; strong ratio 0.09-0.4: the same decisions).
+    Absolute PV scores are not comparable across data (sensor, texture, point density), so no absolute PV
+    threshold is used by default. Look-alike rooms with identical furniture and prints (the synthetic
+    building's floors) defeat any rule on match evidence: restrict retrieval to the floor when it is known.
     """
 
     enabled: bool = True

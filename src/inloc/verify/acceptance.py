@@ -24,6 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..config import AcceptanceConfig
+from ..errors import InLocError
 from ..geometry import Pose, pose_error
 
 
@@ -112,6 +113,8 @@ def same_view(a: CandidateEvidence, b: CandidateEvidence, cfg: AcceptanceConfig)
         dt, _ = pose_error(a.db_pose, b.db_pose)
         axis = np.clip(float(a.db_pose.R[2] @ b.db_pose.R[2]), -1.0, 1.0)  # optical axes in the world
         return dt <= cfg.same_view_m and np.degrees(np.arccos(axis)) <= cfg.same_view_deg
+    if mode != "image":
+        raise InLocError(f"acceptance.distinct_views must be 'image', 'scan' or 'pose', got {mode!r}")
     return False
 
 
