@@ -336,11 +336,17 @@ SWEEPS = [
 ]
 
 
-def totals(work: Path, cfg: Config, role: str) -> dict:
-    """Summed replay over the cases of one role: mapped right kept / mapped queries, wrong accepted."""
+def synthetic(c: Case) -> bool:
+    return c.db.startswith(("tiny", "demo"))
+
+
+def totals(work: Path, cfg: Config, role: str, kind: str = "all") -> dict:
+    """Summed replay over the cases of one role (``kind``: "all" | "real" | "synthetic"): mapped right
+    kept / mapped queries, wrong accepted."""
     t = {"right": 0, "mapped": 0, "wrong_mapped": 0, "wrong_unmapped": 0, "unmapped": 0}
     for c in CASES:
-        got = load_case(work, c) if c.role == role else None
+        keep = c.role == role and (kind == "all" or synthetic(c) == (kind == "synthetic"))
+        got = load_case(work, c) if keep else None
         if got is None:
             continue
         s = replay(*got, c.mapped, cfg)
@@ -358,38 +364,44 @@ def sweep(a) -> None:
     """Accepted-wrong vs kept-right as one threshold moves (the others fixed), on the ``--role`` cases."""
     work = Path(a.work)
     base = config_from(a)
+    kinds = ("real", "synthetic")
     curves = []
     for label, over, key, values in SWEEPS:
         pts = []
         for v in values:
             cfg = base.replace(**{**over, key: v})
-            t = totals(work, cfg, a.role)
+            t = {k: totals(work, cfg, a.role, k) for k in kinds}
             pts.append((v, t))
-            print(f"{label} = {v:g}: kept right {t['right']}/{t['mapped']}, accepted wrong "
-                  f"{t['wrong_unmapped']}/{t['unmapped']} unmapped + {t['wrong_mapped']} mapped", flush=True)
+            print(f"{label} = {v:g}: " + "; ".join(
+                f"{k}: kept right {x['right']}/{x['mapped']}, accepted wrong {x['wrong_unmapped']}/{x['unmapped']} "
+                f"unmapped + {x['wrong_mapped']} mapped" for k, x in t.items()), flush=True)
         curves.append((label, pts))
-    chosen = totals(work, base, a.role)
+    chosen = {k: totals(work, base, a.role, k) for k in kinds}
     if a.plot:
         import matplotlib
 
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        fig, ax = plt.subplots(figsize=(6.4, 4.6))
-        for label, pts in curves:
-            x = [t["wrong_unmapped"] + t["wrong_mapped"] for _, t in pts]
-            y = [100 * t["right"] / max(t["mapped"], 1) for _, t in pts]
-            ax.plot(x, y, "o-", ms=3, label=label)
-        ax.plot([chosen["wrong_unmapped"] + chosen["wrong_mapped"]], [100 * chosen["right"] / max(chosen["mapped"], 1)],
-                "k*", ms=12, label="chosen defaults")
-        ax.set_xlabel(f"accepted wrong answers (of {chosen['unmapped']} unmapped + {chosen['mapped']} mapped queries)")
-        ax.set_ylabel("mapped queries kept right (%)")
-        ax.set_title(f"acceptance trade-off, {a.role} cases (benchmarks/unmapped.py)")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
+        fig, axes = plt.subplots(1, 2, figsize=(12, 4.8))
+        for ax, kind in zip(axes, kinds):
+            for j, (label, pts) in enumerate(curves):
+                x = [t[kind]["wrong_unmapped"] + t[kind]["wrong_mapped"] for _, t in pts]
+                y = [100 * t[kind]["right"] / max(t[kind]["mapped"], 1) for _, t in pts]
+                ax.plot(np.array(x) + 0.06 * (j - 2), y, "o-" if label.startswith("now") else "s--", ms=3,
+                        label=label, alpha=0.8)
+            c = chosen[kind]
+            ax.plot([c["wrong_unmapped"] + c["wrong_mapped"]], [100 * c["right"] / max(c["mapped"], 1)], "k*",
+                    ms=14, label="chosen defaults")
+            ax.set_xlabel(f"accepted wrong answers (of {c['unmapped']} unmapped + {c['mapped']} mapped queries)")
+            ax.set_ylabel("mapped queries kept right (%)")
+            ax.set_title(f"{kind} {a.role} cases")
+            ax.grid(alpha=0.3)
+        axes[0].legend(fontsize=7, loc="lower right")
+        fig.suptitle("acceptance trade-off, one threshold moved at a time (benchmarks/unmapped.py sweep)")
         fig.tight_layout()
         Path(a.plot).parent.mkdir(parents=True, exist_ok=True)
-        fig.savefig(a.plot, dpi=110)
+        fig.savefig(a.plot, dpi=100)
         print(f"plot: {a.plot}")
 
 
