@@ -1,23 +1,26 @@
 """Unmapped places: does the acceptance rule say "not localized" when the query's place is not in the map?
 (issue 17; thresholds held out, issue 16 item 5)
 
-    python benchmarks/unmapped.py run    --work /tmp/unmapped [--cases NAME,...] [--kitchen DIR] [--sun3d DIR]
+    python benchmarks/unmapped.py run    --work /tmp/unmapped [--cases NAME;NAME] [--kitchen DIR] [--sun3d DIR]
     python benchmarks/unmapped.py table  --work /tmp/unmapped [--set acceptance.KEY=VALUE ...] [--preset P]
-    python benchmarks/unmapped.py sweep  --work /tmp/unmapped --plot benchmarks/figures/unmapped_roc.png
+    python benchmarks/unmapped.py sweep  --work /tmp/unmapped [--role report] [--plot benchmarks/figures/unmapped_roc.png]
+    python benchmarks/unmapped.py dump   --work /tmp/unmapped          # the best candidate's evidence, per query
+    python benchmarks/unmapped.py import --work /tmp/unmapped --case NAME --log OLD.log.jsonl
 
-Cases (database x queries; "unmapped" = no query's place is in the database, so EVERY accepted answer is wrong):
-  real, report:  kitchen databases from frames 600-999 (``s20`` every 20th = 20 frames, ``s10`` = 40, ``d2`` every
-                 2nd = 200, ``w0.75`` = of every 2nd the frames >= 0.75 m from every mapped query = the wide
-                 split of benchmarks/real_frames.py) x (mapped) frames 300-449 every 5th (30, real_frames'
-                 queries; 15 of them, evenly spread, for the CPU budget) and x (unmapped) the SUN3D study-room
-                 frames (every 2nd (25) for s20, every 4th (13) for the others: the 50 frames span 0.55 m
-                 of camera path, neighbours are near-duplicates); the SUN3D database (50 frames) x the
-                 30 kitchen queries (unmapped).
+Cases (``CASES``; database x queries; "unmapped" = no query's place is in the database, so EVERY accepted
+answer is wrong):
+  real, report:  kitchen databases from frames 600-999 (``s20`` every 20th = 20 frames, ``s10`` = 40, ``w0.75``
+                 = of every 2nd frame those >= 0.75 m from every mapped query = the wide split of
+                 benchmarks/real_frames.py, 127) x (mapped) real_frames' queries 300-449 every 5th (15 of the
+                 30, evenly spread, for the CPU budget; all 30 for w0.75) and x (unmapped) the SUN3D
+                 study-room frames (every 2nd (25) for s20, every 4th (13) for the others: the 50 frames span
+                 0.55 m of camera path, neighbours are near-duplicates); the SUN3D database (50 frames) x 15 of
+                 the kitchen queries (unmapped).
   real, tune:    kitchen frames 300-599 every 6th (50) x (mapped) frames 600-999 every 16th (25), x (unmapped)
-                 the SUN3D frames. Thresholds are chosen on these (and synthetic tune) only.
+                 every 2nd SUN3D frame. Thresholds are chosen on these (and the synthetic tune cases) only.
   synthetic:     ``tiny`` (tune) and ``demo`` (report) buildings (seed 0): all queries against the whole
                  database (mapped), and the queries of floor F2 against a database WITHOUT F2's images and
-                 scans (unmapped; F1 and the confuser F3 stay).
+                 scans (unmapped; F1 and the confuser F3 stay); demo: also F1's queries against that database.
 Databases, JSON-lines logs (every candidate's evidence: ``LocalizationResult.to_json``) and each case's
 reference poses are cached in ``--work`` (a rerun resumes). ``table`` / ``sweep`` REPLAY the acceptance decision
 from the logs (``CandidateResult.evidence`` -> ``inloc.verify.acceptance.decide``): any threshold costs nothing.
@@ -151,7 +154,7 @@ def database_source(key: str, a):
 def run(a) -> None:
     work = Path(a.work)
     (work / "logs").mkdir(parents=True, exist_ok=True)
-    names = a.cases.split(",") if a.cases else [c.name for c in CASES]
+    names = a.cases.split(";") if a.cases else [c.name for c in CASES]
     for c in [c for c in CASES if c.name in names]:
         t = time.perf_counter()
         src, ds = database_source(c.db, a)
@@ -307,11 +310,10 @@ def main() -> None:
     p.add_argument("--work", default="/tmp/inloc_unmapped")
     p.add_argument("--kitchen", default=KITCHEN)
     p.add_argument("--sun3d", default=SUN3D)
-    p.add_argument("--cases", default=None, help="comma list of case names (default: all, in order)")
+    p.add_argument("--cases", default=None, help="';'-separated case names (default: all, in order)")
     p.add_argument("--preset", default="default")
     p.add_argument("--max-queries", type=int, default=None)
     p.add_argument("--set", action="append", help="replay with acceptance.KEY=VALUE (JSON value)")
-    p.add_argument("--compare-old", action="store_true", help="table: also the rule before issue 17")
     p.add_argument("--plot", default=None)
     p.add_argument("--role", default="report", choices=("tune", "report"), help="sweep: which cases")
     a = p.parse_args()
