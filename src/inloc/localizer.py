@@ -40,7 +40,7 @@ from .retrieval.index import GlobalIndex
 from .store import Store
 from .runlog import TASK_FAILED
 from .threads import pin_library_threads, thread_map
-from .verify.acceptance import CandidateEvidence, decide
+from .verify.acceptance import CandidateEvidence, decide, inlier_spread
 from .verify.points import CandidatePoints, check_scans, shuffled
 from .verify.pv import PVResult, verify_candidates
 
@@ -63,11 +63,26 @@ class CandidateResult:
     inlier_ratio: float = 0.0
     pnp_reason: str | None = None
     pv_score: float = 0.0
+    # acceptance evidence (issue 17), in the log so that ``decide`` can be replayed offline
+    db_pose: Pose | None = None      # the database image's camera pose (are two candidates distinct views?)
+    db_floor: str | None = None
+    db_scan: str | None = None
+    inlier_coverage: float = 0.0     # fraction of the query's acceptance.coverage_grid cells holding a PnP inlier
+    inlier_hull: float = 0.0         # convex hull area of the PnP inliers / query image area
+    pv_mask_fraction: float = 0.0    # fraction of the query the DensePV rendering covers
 
     def to_json(self) -> dict:
         d = asdict(self)
         d["pose"] = _pose_json(self.pose)
+        d["db_pose"] = _pose_json(self.db_pose)
         return d
+
+    def evidence(self) -> CandidateEvidence:
+        """What the acceptance rule sees of this candidate (also from a log: ``decide`` replays)."""
+        return CandidateEvidence(self.pose, self.n_inliers, self.inlier_ratio, self.pv_score, self.retrieval_score,
+                                 self.db_name, self.db_floor, db_pose=self.db_pose, scan=self.db_scan,
+                                 coverage=self.inlier_coverage, hull=self.inlier_hull,
+                                 pv_mask_fraction=self.pv_mask_fraction)
 
 
 @dataclass
@@ -106,6 +121,7 @@ class LocalizationResult:
         for c in d.get("candidates", []):
             c = dict(c)
             c["pose"] = _pose_from_json(c.get("pose"))
+            c["db_pose"] = _pose_from_json(c.get("db_pose"))
             cands.append(CandidateResult(**c))
         arr = lambda v: None if v is None else np.asarray(v, float).reshape(-1, 2)  # noqa: E731
         return cls(d["query"], d["status"], _pose_from_json(d.get("pose")), d.get("db_name"), d.get("reason"),
@@ -545,7 +561,7 @@ class Localizer:
             with timer("pv"):
                 self._densepv(st, order)
             cands = self._candidates(st, order)
-            dec = self._decide(st, order, cands)
+            dec = self._decide(cands)
             if n == stages[-1] or (dec.accepted and dec.evidence.get("n_agreeing", 0)
                                    >= cfg.homography.early_min_agreeing):
                 break
@@ -697,23 +713,26 @@ class Localizer:
             st.pv[k] = st.pv[rep]
 
     def _candidates(self, st: "_QueryState", order: np.ndarray) -> list[CandidateResult]:
+        """The ranked candidates with every stage's evidence (what the log keeps and ``decide`` sees)."""
         cfg = self.config
         out = []
         for k in (int(k) for k in order):
-            est = st.poses[k]
+            est, d = st.poses[k], self.db[int(st.idx[k])]
+            cov, hull = inlier_spread(est.q_xy[est.inlier_mask] if est.ok else np.zeros((0, 2)), st.camera.width,
+                                      st.camera.height, cfg.acceptance.coverage_grid)
+            pv = st.pv.get(k)
             out.append(CandidateResult(
-                db_name=self.db[int(st.idx[k])].name, retrieval_rank=k, retrieval_score=float(st.scores[k]),
+                db_name=d.name, retrieval_rank=k, retrieval_score=float(st.scores[k]),
                 n_tentatives=int(len(st.fine[k].q_xy)), n_homography_inliers=int(st.n_h[k]),
                 rerank_score=float(cfg.homography.retrieval_weight * st.scores[k] + st.n_h[k]),
                 pose=est.pose, n_inliers=int(est.n_inliers), inlier_ratio=float(est.inlier_ratio),
-                pnp_reason=est.reason, pv_score=float(st.pv[k].score) if k in st.pv else 0.0))
+                pnp_reason=est.reason, pv_score=float(pv.score) if pv is not None else 0.0,
+                db_pose=d.pose, db_floor=d.floor, db_scan=d.scan, inlier_coverage=cov, inlier_hull=hull,
+                pv_mask_fraction=float(pv.mask_fraction) if pv is not None else 0.0))
         return out
 
-    def _decide(self, st: "_QueryState", order: np.ndarray, cands: list[CandidateResult]):
-        ev = [CandidateEvidence(pose=c.pose, n_inliers=c.n_inliers, inlier_ratio=c.inlier_ratio,
-                                pv_score=c.pv_score, retrieval_score=c.retrieval_score, db_name=c.db_name,
-                                floor=self.db[int(st.idx[int(k)])].floor) for k, c in zip(order, cands)]
-        return decide(ev, self.config.acceptance, use_pv=self.config.pv.enabled)
+    def _decide(self, cands: list[CandidateResult]):
+        return decide([c.evidence() for c in cands], self.config.acceptance, use_pv=self.config.pv.enabled)
 
     def localize_batch(self, queries: Sequence[Query], results_path: str | Path | None = None,
                        log_path: str | Path | None = None, progress: bool = True,

@@ -1,0 +1,411 @@
+"""Unmapped places: does the acceptance rule say "not localized" when the query's place is not in the map?
+(issue 17; thresholds held out, issue 16 item 5)
+
+    python benchmarks/unmapped.py run    --work /tmp/unmapped [--cases NAME;NAME] [--kitchen DIR] [--sun3d DIR]
+    python benchmarks/unmapped.py table  --work /tmp/unmapped [--set acceptance.KEY=VALUE ...] [--preset P]
+    python benchmarks/unmapped.py sweep  --work /tmp/unmapped [--role report] [--plot benchmarks/figures/unmapped_roc.png]
+    python benchmarks/unmapped.py dump   --work /tmp/unmapped          # the best candidate's evidence, per query
+    python benchmarks/unmapped.py import --work /tmp/unmapped --case NAME --log OLD.log.jsonl
+
+Cases (``CASES``; database x queries; "unmapped" = no query's place is in the database, so EVERY accepted
+answer is wrong):
+  real, report:  kitchen databases from frames 600-999 (``s20`` every 20th = 20 frames, ``s10`` = 40, ``w0.75``
+                 = of every 2nd frame those >= 0.75 m from every mapped query = the wide split of
+                 benchmarks/real_frames.py, 127) x (mapped) real_frames' queries 300-449 every 5th (15 of the
+                 30, evenly spread, for the CPU budget; all 30 for w0.75) and x (unmapped) the SUN3D
+                 study-room frames (every 2nd (25) for s20, every 4th (13) for the others: the 50 frames span
+                 0.55 m of camera path, neighbours are near-duplicates); the SUN3D database (50 frames) x 15 of
+                 the kitchen queries (unmapped).
+  real, tune:    kitchen frames 300-599 every 6th (50) x (mapped) frames 600-999 every 16th (25), x (unmapped)
+                 every 2nd SUN3D frame. Thresholds are chosen on these (and the synthetic tune cases) only.
+  synthetic:     ``tiny`` (tune) and ``demo`` (report) buildings (seed 0): all queries against the whole
+                 database (mapped), and the queries of floor F2 against a database WITHOUT F2's images and
+                 scans (unmapped; F1 and the confuser F3 stay); demo: also F1's queries against that database.
+Databases, JSON-lines logs (every candidate's evidence: ``LocalizationResult.to_json``) and each case's
+reference poses are cached in ``--work`` (a rerun resumes). ``table`` / ``sweep`` REPLAY the acceptance decision
+from the logs (``CandidateResult.evidence`` -> ``inloc.verify.acceptance.decide``): any threshold costs nothing.
+Correct = within 0.5 m / 10 deg of the reference (mapped queries); unmapped answers are wrong by construction.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # real_frames (its database splits)
+
+from inloc.config import Config, get_config  # noqa: E402
+from inloc.datasets.model import Dataset  # noqa: E402
+from inloc.datasets.source import SourceSpec, load_source, make_spec  # noqa: E402
+from inloc.geometry import Pose, pose_error  # noqa: E402
+from inloc.localizer import Localizer, LocalizationResult, build_database, read_log  # noqa: E402
+from inloc.store import Store  # noqa: E402
+from inloc.verify.acceptance import decide  # noqa: E402
+
+KITCHEN = "/work/shared/data/7scenes-redkitchen"
+SUN3D = "/work/shared/data/sun3d-studyroom-a"
+RF_QUERIES = "300:450:5"          # benchmarks/real_frames.py's queries (mapped, report)
+TUNE_DB, TUNE_QUERIES = "300:600:6", "600:1000:16"
+CORRECT = (0.5, 10.0)
+
+
+@dataclass(frozen=True)
+class Case:
+    name: str
+    db: str            # key of DATABASES
+    queries: str       # key of QUERY_SETS
+    mapped: bool
+    role: str          # "tune" | "report"
+    limit: int | None = None   # evenly spread subset of the queries (CPU budget of a shared 2-core box)
+
+
+DATABASES = ("kitchen_s20", "kitchen_s10", "kitchen_d2", "kitchen_w0.75", "kitchen_tune", "sun3d",
+             "tiny", "tiny_noF2", "demo", "demo_noF2")
+CASES = [
+    Case("tiny/mapped", "tiny", "tiny", True, "tune"),
+    Case("tiny/unmapped F2", "tiny_noF2", "tiny_F2", False, "tune"),
+    Case("kitchen300-599/mapped", "kitchen_tune", "kitchen_tune", True, "tune"),
+    Case("kitchen300-599/SUN3D", "kitchen_tune", "sun3d2", False, "tune"),
+    Case("kitchen s20/mapped", "kitchen_s20", "kitchen_rf", True, "report", 15),
+    Case("kitchen s20/SUN3D", "kitchen_s20", "sun3d2", False, "report"),
+    Case("SUN3D/kitchen", "sun3d", "kitchen_rf", False, "report", 15),
+    Case("demo/mapped", "demo", "demo", True, "report"),
+    Case("demo/unmapped F2", "demo_noF2", "demo_F2", False, "report"),
+    Case("demo F1/mapped (db without F2)", "demo_noF2", "demo_F1", True, "report"),
+    Case("kitchen s10/mapped", "kitchen_s10", "kitchen_rf", True, "report", 15),
+    Case("kitchen s10/SUN3D", "kitchen_s10", "sun3d4", False, "report"),
+    Case("kitchen w0.75/mapped", "kitchen_w0.75", "kitchen_rf", True, "report"),  # imported, see RESULTS
+    Case("kitchen w0.75/SUN3D", "kitchen_w0.75", "sun3d4", False, "report"),
+]
+
+
+def slug(s: str) -> str:
+    return s.replace("/", "__").replace(" ", "_")
+
+
+# ------------------------------------------------------------------------------------ data
+def sun3d_spec(root: str) -> SourceSpec:
+    k = str(Path(root).resolve() / "camera-intrinsics.txt")  # one K for colour and registered depth
+    return SourceSpec(kind="rgbd", root=str(Path(root).resolve()), color_intrinsics=k, depth_intrinsics=k,
+                      registered=True)
+
+
+def synthetic_building(work: Path, preset: str) -> Path:
+    from inloc.datasets.synthetic import generate
+
+    out = work / f"building_{preset}"
+    if not (out / "synthetic" / "building.json").is_file():
+        generate(preset, seed=0, out=out, progress=False)
+    return out
+
+
+def without_floor(ds: Dataset, floor: str) -> Dataset:
+    keep = [d for d in ds.database if d.floor != floor]
+    return Dataset(f"{ds.name}-no{floor}", keep, [], {k: s for k, s in ds.scans.items() if s.floor != floor},
+                   tuple(f for f in ds.query_floors if f != floor))
+
+
+def query_set(key: str, a) -> list:
+    import real_frames
+
+    if key == "kitchen_rf":
+        return real_frames.read_frames(a.kitchen, RF_QUERIES, as_queries=True).queries
+    if key == "kitchen_tune":
+        return real_frames.read_frames(a.kitchen, TUNE_QUERIES, as_queries=True).queries
+    if key.startswith("sun3d"):  # "sun3d2": every 2nd frame (consecutive frames are near-duplicates)
+        qs = load_source(sun3d_spec(a.sun3d), as_queries=True).queries
+        return qs[:: int(key[5:] or 1)]
+    from inloc.datasets.inloc_layout import read_inloc_layout
+
+    preset, _, floor = key.partition("_")
+    qs = read_inloc_layout(synthetic_building(Path(a.work), preset)).queries
+    return [q for q in qs if not floor or q.floor == floor]
+
+
+def database_source(key: str, a):
+    """(source for build_database, in-memory Dataset to give the Localizer or None)."""
+    import real_frames
+
+    if key == "sun3d":
+        return sun3d_spec(a.sun3d), None
+    if key == "kitchen_tune":
+        return SourceSpec(kind="rgbd", root=str(Path(a.kitchen).resolve()), frames=TUNE_DB), None
+    if key.startswith("kitchen_"):
+        split = {"s20": "sparse20", "s10": "sparse10", "d2": "dense"}.get(key[8:], "wide" + key[9:])
+        qc = np.array([q.pose.center for q in query_set("kitchen_rf", a)])
+        src, _ = real_frames.split_source(split, a.kitchen, "600:1000", qc, 2)
+        return src, (src if isinstance(src, Dataset) else None)
+    from inloc.datasets.inloc_layout import read_inloc_layout
+
+    preset, _, rest = key.partition("_")
+    root = synthetic_building(Path(a.work), preset)
+    if not rest:
+        return root, None
+    ds = without_floor(read_inloc_layout(root), rest[2:])
+    return ds, ds
+
+
+# ------------------------------------------------------------------------------------- run
+def run(a) -> None:
+    work = Path(a.work)
+    (work / "logs").mkdir(parents=True, exist_ok=True)
+    names = a.cases.split(";") if a.cases else [c.name for c in CASES]
+    for c in [c for c in CASES if c.name in names]:
+        t = time.perf_counter()
+        src, ds = database_source(c.db, a)
+        db_dir = work / "db" / c.db
+        if not Store(db_dir).is_complete:
+            print(f"[{time.strftime('%H:%M:%S')}] building {c.db}", flush=True)
+            build_database(src, get_config(a.preset), db_dir, progress=False)
+        queries = query_set(c.queries, a)
+        limit = min(x for x in (a.max_queries, c.limit, len(queries)) if x)
+        if limit < len(queries):
+            queries = [queries[i] for i in np.linspace(0, len(queries) - 1, limit).round().astype(int)]
+        log = work / "logs" / f"{slug(c.name)}.log.jsonl"
+        ref = {q.name: {"q": q.pose.quaternion.tolist(), "t": q.pose.t.tolist()} for q in queries if q.pose is not None}
+        (work / "logs" / f"{slug(c.name)}.ref.json").write_text(json.dumps(ref))
+        print(f"[{time.strftime('%H:%M:%S')}] {c.name}: {len(queries)} queries", flush=True)
+        loc = Localizer(db_dir, get_config(a.preset), dataset=ds)
+        done = sum(1 for _ in open(log)) if log.is_file() else 0
+        for i in range(0, len(queries), 5):  # batches of 5: progress in the output, resumable log
+            loc.localize_batch(queries[: i + 5], None, log_path=log, progress=False)
+            print(f"   {min(i + 5, len(queries))}/{len(queries)} ({time.perf_counter() - t:.0f} s)", flush=True)
+        res = read_log(log)
+        print(f"[{time.strftime('%H:%M:%S')}] {c.name}: done, {sum(r.localized for r in res)} localized "
+              f"(was {done} in the log), {time.perf_counter() - t:.0f} s", flush=True)
+
+
+# ---------------------------------------------------------------------------------- replay
+def load_case(work: Path, c: Case) -> tuple[list[LocalizationResult], dict[str, Pose]] | None:
+    log = work / "logs" / f"{slug(c.name)}.log.jsonl"
+    if not log.is_file():
+        return None
+    ref = json.loads((work / "logs" / f"{slug(c.name)}.ref.json").read_text())
+    return read_log(log), {k: Pose.from_qt(v["q"], v["t"]) for k, v in ref.items()}
+
+
+def replay(results, ref, mapped: bool, cfg: Config) -> dict:
+    """Re-decide every logged query with ``cfg.acceptance``: accepted right / accepted wrong / n."""
+    right = wrong = 0
+    for r in results:
+        if not r.candidates:
+            continue
+        d = decide([c.evidence() for c in r.candidates], cfg.acceptance, use_pv=cfg.pv.enabled)
+        if not d.accepted:
+            continue
+        pose = r.candidates[d.best_index].pose
+        ok = False
+        if mapped and r.query in ref:
+            dt, dr = pose_error(ref[r.query], pose)
+            ok = dt <= CORRECT[0] and dr <= CORRECT[1]
+        right += ok
+        wrong += not ok
+    return {"n": len(results), "right": right, "wrong": wrong}
+
+
+def dump(a) -> None:
+    """One row per logged query: the best candidate's evidence under the replayed rule (for choosing rules)."""
+    work = Path(a.work)
+    cfg = config_from(a)
+    keys = ("n_inliers", "inlier_ratio", "pv_score", "pv_margin", "n_agreeing", "n_agreeing_views", "coverage",
+            "hull", "pv_mask_fraction")
+    print("case\tquery\tright\taccepted\t" + "\t".join(keys))
+    for c in CASES:
+        got = load_case(work, c)
+        if got is None:
+            continue
+        results, ref = got
+        for r in results:
+            if not r.candidates:
+                continue
+            d = decide([x.evidence() for x in r.candidates], cfg.acceptance, use_pv=cfg.pv.enabled)
+            if d.best_index is None:
+                continue
+            ok = False
+            if c.mapped and r.query in ref:
+                dt, dr = pose_error(ref[r.query], r.candidates[d.best_index].pose)
+                ok = dt <= CORRECT[0] and dr <= CORRECT[1]
+            vals = [d.evidence.get(k) for k in keys]
+            print(f"{c.name}\t{r.query}\t{int(ok)}\t{int(d.accepted)}\t"
+                  + "\t".join("nan" if v is None else f"{v:.4g}" for v in vals))
+
+
+def import_log(a) -> None:
+    """Import a log written before issue 17 (e.g. benchmarks/real_frames.py's) as case ``--case``: each
+    candidate's database view (pose, floor, scan) is looked up by name in the case's database, and the
+    best candidate's inlier coverage / hull computed from the logged inliers (``inlier_q_xy``). Other
+    candidates' coverage stays 0: the rule only reads the best one's, so the replay is exact when
+    the replayed best is the logged one (checked)."""
+    from inloc.verify.acceptance import inlier_spread
+
+    work = Path(a.work)
+    c = next(c for c in CASES if c.name == a.case)
+    src, ds = database_source(c.db, a)
+    db = (ds if ds is not None else load_source(src if isinstance(src, SourceSpec) else make_spec(src))).db_by_name()
+    cfg = get_config(a.preset)
+    queries = query_set(c.queries, a)
+    out = []
+    for r in read_log(a.log):
+        for cand in r.candidates:
+            d = db[cand.db_name]
+            cand.db_pose, cand.db_floor, cand.db_scan = d.pose, d.floor, d.scan
+            if cand.db_name == r.db_name and r.inlier_q_xy is not None and r.camera is not None:
+                cand.inlier_coverage, cand.inlier_hull = inlier_spread(r.inlier_q_xy, r.camera.width, r.camera.height,
+                                                                       cfg.acceptance.coverage_grid)
+        out.append(r)
+    names = {r.query for r in out}
+    ref = {q.name: {"q": q.pose.quaternion.tolist(), "t": q.pose.t.tolist()} for q in queries if q.name in names}
+    (work / "logs").mkdir(parents=True, exist_ok=True)
+    (work / "logs" / f"{slug(c.name)}.ref.json").write_text(json.dumps(ref))
+    with open(work / "logs" / f"{slug(c.name)}.log.jsonl", "w") as f:
+        for r in out:
+            f.write(json.dumps(r.to_json()) + "\n")
+    print(f"imported {len(out)} queries of {a.log} as {c.name}")
+
+
+def config_from(a) -> Config:
+    cfg = get_config(a.preset)
+    for kv in a.set or []:
+        k, v = kv.split("=", 1)
+        try:
+            val = float(v) if v in ("inf", "-inf") else json.loads(v)
+        except json.JSONDecodeError:
+            val = v  # a plain string, e.g. distinct_views=image
+        cfg = cfg.replace(**{k: val})
+    return cfg
+
+
+def table(a) -> None:
+    """Replayed decisions per case: the configured rule (``--set``) and the same with the evidence
+    counting of before issue 17 (``OLD_RULE``: every agreeing image votes, no coverage)."""
+    work = Path(a.work)
+    cfg = config_from(a)
+    old = cfg.replace(**OLD_RULE)
+    print("| case | role | queries | before: right kept / wrong accepted | now: right kept / wrong accepted |\n"
+          "|---|---|---|---|---|")
+    for c in CASES:
+        got = load_case(work, c)
+        if got is None:
+            continue
+        o, s = replay(*got, c.mapped, old), replay(*got, c.mapped, cfg)
+        cell = lambda x: (f"{x['right']} / {x['wrong']}" if c.mapped else f"- / **{x['wrong']}**")  # noqa: E731
+        print(f"| {c.name}{'' if c.mapped else ' (unmapped)'} | {c.role} | {s['n']} | {cell(o)} | {cell(s)} |")
+    for role in ("tune", "report"):
+        t_old, t = totals(work, old, role), totals(work, cfg, role)
+        print(f"| **all {role}** | | {t['mapped']} mapped + {t['unmapped']} unmapped | "
+              f"{t_old['right']} / {t_old['wrong_mapped'] + t_old['wrong_unmapped']} | "
+              f"{t['right']} / {t['wrong_mapped'] + t['wrong_unmapped']} |")
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("command", choices=("run", "table", "sweep", "dump", "import"))
+    p.add_argument("--log", help="import: a LocalizationResult JSON-lines log written before issue 17")
+    p.add_argument("--case", help="import: the case it is a run of")
+    p.add_argument("--work", default="/tmp/inloc_unmapped")
+    p.add_argument("--kitchen", default=KITCHEN)
+    p.add_argument("--sun3d", default=SUN3D)
+    p.add_argument("--cases", default=None, help="';'-separated case names (default: all, in order)")
+    p.add_argument("--preset", default="default")
+    p.add_argument("--max-queries", type=int, default=None)
+    p.add_argument("--set", action="append", help="replay with acceptance.KEY=VALUE (JSON value)")
+    p.add_argument("--plot", default=None)
+    p.add_argument("--role", default="report", choices=("tune", "report"), help="sweep: which cases")
+    a = p.parse_args()
+    {"run": run, "table": table, "sweep": lambda a: sweep(a), "dump": dump,
+     "import": import_log}[a.command](a)
+
+
+# knobs swept one at a time around a rule (the others at that rule's values): (label, rule overrides, key, values)
+OLD_RULE = {"acceptance.distinct_views": "image", "acceptance.min_coverage": 0.0,
+            "acceptance.strong_coverage": float("inf")}   # = the defaults before issue 17
+RATIOS = [0, 0.02, 0.04, 0.05, 0.06, 0.07, 0.08, 0.09, 0.1, 0.12, 0.15, 0.2, 0.25, 0.3, 0.4]
+COVERAGES = [0, 0.02, 0.04, 0.06, 0.08, 0.09, 0.1, 0.11, 0.12, 0.13, 0.15, 0.2, 0.25, 0.3, 0.4]
+MARGINS = [1.0, 1.02, 1.05, 1.1, 1.15, 1.2, 1.3, 1.4, 1.6, 2.0]
+SWEEPS = [
+    ("before issue 17, min_pv_margin", OLD_RULE, "acceptance.min_pv_margin", MARGINS),
+    ("now, min_pv_margin", {}, "acceptance.min_pv_margin", MARGINS),
+    ("before issue 17, min_inlier_ratio", OLD_RULE, "acceptance.min_inlier_ratio", RATIOS),
+    ("before issue 17, min_coverage", OLD_RULE, "acceptance.min_coverage", COVERAGES),
+    ("now, strong_coverage", {}, "acceptance.strong_coverage", COVERAGES + [float("inf")]),
+    ("now, min_coverage", {}, "acceptance.min_coverage", COVERAGES),
+    ("now, strong_inlier_ratio", {}, "acceptance.strong_inlier_ratio", RATIOS + [float("inf")]),
+]
+
+
+def synthetic(c: Case) -> bool:
+    return c.db.startswith(("tiny", "demo"))
+
+
+def totals(work: Path, cfg: Config, role: str, kind: str = "all") -> dict:
+    """Summed replay over the cases of one role (``kind``: "all" | "real" | "synthetic"): mapped right
+    kept / mapped queries, wrong accepted."""
+    t = {"right": 0, "mapped": 0, "wrong_mapped": 0, "wrong_unmapped": 0, "unmapped": 0}
+    for c in CASES:
+        keep = c.role == role and (kind == "all" or synthetic(c) == (kind == "synthetic"))
+        got = load_case(work, c) if keep else None
+        if got is None:
+            continue
+        s = replay(*got, c.mapped, cfg)
+        if c.mapped:
+            t["right"] += s["right"]
+            t["mapped"] += s["n"]
+            t["wrong_mapped"] += s["wrong"]
+        else:
+            t["wrong_unmapped"] += s["wrong"]
+            t["unmapped"] += s["n"]
+    return t
+
+
+def sweep(a) -> None:
+    """Accepted-wrong vs kept-right as one threshold moves (the others fixed), on the ``--role`` cases."""
+    work = Path(a.work)
+    base = config_from(a)
+    kinds = ("real", "synthetic")
+    curves = []
+    for label, over, key, values in SWEEPS:
+        pts = []
+        for v in values:
+            cfg = base.replace(**{**over, key: v})
+            t = {k: totals(work, cfg, a.role, k) for k in kinds}
+            pts.append((v, t))
+            print(f"{label} = {v:g}: " + "; ".join(
+                f"{k}: kept right {x['right']}/{x['mapped']}, accepted wrong {x['wrong_unmapped']}/{x['unmapped']} "
+                f"unmapped + {x['wrong_mapped']} mapped" for k, x in t.items()), flush=True)
+        curves.append((label, pts))
+    chosen = {k: totals(work, base, a.role, k) for k in kinds}
+    if a.plot:
+        import matplotlib
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt
+
+        fig, axes = plt.subplots(1, 2, figsize=(12, 4.8))
+        for ax, kind in zip(axes, kinds):
+            for j, (label, pts) in enumerate(curves):
+                x = [t[kind]["wrong_unmapped"] + t[kind]["wrong_mapped"] for _, t in pts]
+                y = [100 * t[kind]["right"] / max(t[kind]["mapped"], 1) for _, t in pts]
+                ax.plot(np.array(x) + 0.06 * (j - 2), y, "o-" if label.startswith("now") else "s--", ms=3,
+                        label=label, alpha=0.8)
+            c = chosen[kind]
+            ax.plot([c["wrong_unmapped"] + c["wrong_mapped"]], [100 * c["right"] / max(c["mapped"], 1)], "k*",
+                    ms=14, label="chosen defaults")
+            ax.set_xlabel(f"accepted wrong answers (of {c['unmapped']} unmapped + {c['mapped']} mapped queries)")
+            ax.set_ylabel("mapped queries kept right (%)")
+            ax.set_title(f"{kind} {a.role} cases")
+            ax.grid(alpha=0.3)
+        axes[0].legend(fontsize=7, loc="lower right")
+        fig.suptitle("acceptance trade-off, one threshold moved at a time (benchmarks/unmapped.py sweep)")
+        fig.tight_layout()
+        Path(a.plot).parent.mkdir(parents=True, exist_ok=True)
+        fig.savefig(a.plot, dpi=100)
+        print(f"plot: {a.plot}")
+
+
+if __name__ == "__main__":
+    main()
