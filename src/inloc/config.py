@@ -165,6 +165,8 @@ class HomographyConfig:
                                       # >= early_min_agreeing agreeing candidates; else verify the rest of
                                       # the shortlist as usual (0 = the whole shortlist at once, paper)
     early_min_agreeing: PosInt = 3       # agreeing candidates an early answer needs (acceptance's n_agreeing)
+    early_top: PosInt = 5                # candidates the first stage poses and verifies (<= rerank_top); the
+                                         # full stage adds the rest of its top rerank_top
 
 
 @dataclass
@@ -438,7 +440,7 @@ def _fast() -> Config:
     # the 16/16 + 8/8 grids: ~3x cheaper per pair than the default 24x16 / 6x4 (RESULTS.md "DensePE")
     c.dense.coarse_bin, c.dense.fine_bin, c.dense.fine_stride = 16, 8, 8
     c.retrieval.densevlad.step = 6  # 0.17 vs 0.38 s per 640x480 image; same redkitchen R@5/R@10 (RESULTS.md)
-    c.homography.rerank_first = 10  # of the 30 shortlisted: the head first, the rest when not convincing
+    c.homography.rerank_first = 0   # 30 shortlisted: staging measured slower on the demo (0.79 vs 0.73 s)
     return c
 
 

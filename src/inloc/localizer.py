@@ -553,7 +553,8 @@ class Localizer:
         stages = [n_first, len(idx)] if 0 < n_first < len(idx) else [len(idx)]
         for n in stages:
             self._verify_shortlist(st, n, timer)
-            order = self._ranked(st)
+            # a first stage poses only its best early_top candidates (reused if the full stage follows)
+            order = self._ranked(st, cfg.homography.early_top if n < stages[-1] else None)
             with timer("matching"):
                 self._fine_matches(st, order)
             with timer("pnp"):
@@ -648,10 +649,11 @@ class Localizer:
                     break
                 st.n_h[wave] = thread_map(inliers, wave, thr)
 
-    def _ranked(self, st: "_QueryState") -> np.ndarray:
-        """Shortlist positions of the top ``rerank_top`` verified images, best first."""
+    def _ranked(self, st: "_QueryState", top: int | None = None) -> np.ndarray:
+        """Shortlist positions of the top ``top`` (default ``rerank_top``) verified images, best first."""
         ver = np.flatnonzero(st.n_h >= 0)
-        return ver[np.asarray(rerank(st.scores[ver], st.n_h[ver], self.config.homography), int)]
+        order = ver[np.asarray(rerank(st.scores[ver], st.n_h[ver], self.config.homography), int)]
+        return order if top is None else order[:top]
 
     def _fine_matches(self, st: "_QueryState", order: np.ndarray) -> None:
         todo = [int(k) for k in order if int(k) not in st.fine]
