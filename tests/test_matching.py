@@ -241,7 +241,7 @@ def test_no_valid_cells_gives_no_matches(pair):
 
 # ------------------------------------------------------------------------------ verification, re-ranking
 def test_homography_verification_separates_true_pair_from_confuser(pair):
-    cfg = get_config()
+    cfg = get_config().replace(**{"homography.max_tentatives": 0})   # RANSAC on every tentative (paper)
     g0, g1 = _grids(pair[0]), _grids(pair[1])
     confuser = _grids(cv2.resize(skimage.data.coffee(), (640, 480)))
     m_true = match_coarse_to_fine(g0, g1, cfg.matching)

@@ -62,12 +62,13 @@ def query_camera(width: int, height: int, intrinsics: str | Path | None = None, 
 def camera_for_file(path: str | Path, intrinsics: str | Path | None = None,
                     cfg: QueryCameraConfig | None = None) -> Camera:
     """``query_camera`` of an image file (header read only)."""
+    from . import imageio
+
     p = Path(path)
-    if not p.is_file():
-        raise InLocError("image file not found", p)
+    w, h = imageio.image_size(p)  # the size ``read_rgb`` decodes (one rule; clear errors for bad files)
     with open(p, "rb") as f:
         head = f.read()
-    w, h, f35 = image_header(head, p)
+    f35 = image_header(head, p)[2]
     try:
         return query_camera(w, h, intrinsics, f35, cfg)[0]
     except InLocError as e:
