@@ -1,6 +1,7 @@
 """DensePV: renderer, DenseRootSIFT reference, PV score, acceptance rule."""
 from __future__ import annotations
 
+import cv2
 import numpy as np
 import pytest
 from scipy.ndimage import map_coordinates
@@ -306,6 +307,31 @@ def test_dense_rootsift_matches_reference(shape, bin_size, step, contrast):
         assert min(ref_norm.values()) < thr < max(ref_norm.values())
 
 
+def test_orientation_planes_bit_identical_to_plain_scatter():
+    """The vectorised orientation planes equal, bit for bit, the plain float32 recipe (remainder, floor,
+    scatter of the two bilinear shares) that earlier versions computed: descriptors, and so every stored
+    database, do not change with the faster code. Gradients pointing exactly along bins (and a flat image)
+    are included."""
+    from inloc.features.dense_sift import N_ORI, orientation_planes
+    rng = np.random.default_rng(5)
+    yy, xx = np.mgrid[:61, :83].astype(np.float32)
+    imgs = [rng.random((61, 83), dtype=np.float32), np.round(rng.random((61, 83)) * 3).astype(np.float32) / 3,
+            (xx + yy) / 100, np.full((61, 83), 0.5, np.float32)]
+    for img in imgs:
+        for sigma in (None, 8 / 6):
+            ours = orientation_planes(img, sigma)
+            g = img if sigma is None else cv2.GaussianBlur(img, (0, 0), sigma, borderType=cv2.BORDER_REPLICATE)
+            gy, gx = np.gradient(g)
+            t = (np.arctan2(gy, gx) % (2 * np.pi)) * (N_ORI / (2 * np.pi))
+            f = np.floor(t)
+            w1, b0 = (t - f).ravel(), f.astype(np.intp).ravel() % N_ORI
+            ref = np.zeros((N_ORI, g.size), np.float32)
+            mag, pix = np.hypot(gx, gy).ravel(), np.arange(g.size)
+            ref[b0, pix] = mag * (1 - w1)
+            ref[(b0 + 1) % N_ORI, pix] = mag * w1
+            assert np.array_equal(ours.view(np.uint32), ref.reshape(ours.shape).view(np.uint32))
+
+
 # --------------------------------------------------------------------------------- acceptance
 _NAMES = iter(range(10**6))
 
@@ -464,3 +490,29 @@ def test_candidate_points_nearby_scans_of_the_same_floor():
     assert len(CandidatePoints(scans, db, PVConfig(point_source="scan"))(db[0], db[0].pose)[0]) == 100
     with pytest.raises(InLocError, match="point_source"):
         CandidatePoints(scans, db, PVConfig(point_source="bogus"))(db[0], db[0].pose)
+
+
+def test_frustum_culling_renders_the_same_image(room):
+    """Culled points (``pv.cull_grid``) give the same rendering as every point, from poses looking every way
+    (walls, floor, corners, outside the room), with and without the ``max_points`` subsample, and drop most
+    points; NaN points are never rendered."""
+    xyz, rgb, cam, _, _ = room
+    xyz = xyz.copy()
+    xyz[::997] = np.nan                                            # a few broken points
+    rng = np.random.default_rng(3)
+    db = [DatabaseImage("a0", None, cam, look_at([2, 2, 1], [3, 2, 1]), "F1", "a", None)]
+    scans = {"a": Scan("a", "F1", ArrayPoints(xyz, rgb))}
+    for max_points in (10**7, len(xyz) // 3):
+        full = CandidatePoints(scans, db, PVConfig(point_source="scan", max_points=max_points, cull_grid=0))
+        cull = CandidatePoints(scans, db, PVConfig(point_source="scan", max_points=max_points, cull_grid=12))
+        kept = []
+        for k in range(12):
+            c = rng.uniform([-1, -1, -0.5], ROOM + [1, 1, 0.5]) if k % 4 == 3 else rng.uniform(0.2, ROOM - 0.2)
+            pose = look_at(c, c + rng.normal(size=3))
+            a, b = full(db[0], pose), cull(db[0], pose, cam)
+            ra, rb = render_points(*a, pose, cam), render_points(*b, pose, cam)
+            assert np.array_equal(ra.mask, rb.mask) and np.array_equal(ra.rgb, rb.rgb)
+            assert np.allclose(ra.depth[ra.mask], rb.depth[ra.mask], rtol=1e-5)
+            assert len(b[0]) <= len(a[0]) and np.isfinite(b[0]).all()
+            kept.append(len(b[0]) / len(a[0]))
+        assert np.median(kept) < 0.6                               # a 60 deg camera sees part of the room

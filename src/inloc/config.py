@@ -199,6 +199,8 @@ class PVConfig:
     max_scans: PosInt = 8                   # "nearby": at most this many scans (closest first)
     max_points: PosInt = 3_000_000            # random subsample above this (bounds rendering time)
     cache_scans: NonNegInt = 16                # scan point clouds kept in memory by the localizer
+    cull_grid: NonNegInt = 16                  # > 0: frustum culling on a G^3 grid per scan (the same rendering,
+                                            # less work: verify/points.py); 0 = every point to the renderer
     splat: PosInt = 1                       # point splat size in pixels (1 = paper)
     fill_holes: bool = False                # inpaint blank pixels before DenseSIFT (paper footnote)
     sift_bin: PosInt = 8

@@ -43,6 +43,7 @@ from .threads import pin_library_threads, thread_map
 from .verify.acceptance import CandidateEvidence, decide, inlier_spread
 from .verify.points import CandidatePoints, check_scans, shuffled
 from .verify.pv import PVResult, verify_candidates
+from .verify.render import render_camera
 
 STATUSES = ("localized", "rejected", "failed")
 
@@ -464,9 +465,11 @@ class Localizer:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def points_for(self, db_image: DatabaseImage, pose: Pose | None) -> tuple[np.ndarray, np.ndarray]:
-        """The coloured points DensePV renders for a candidate (config ``pv.point_source``)."""
-        return self._points(db_image, pose)
+    def points_for(self, db_image: DatabaseImage, pose: Pose | None,
+                   camera: Camera | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The coloured points DensePV renders for a candidate (config ``pv.point_source``); with the render
+        ``camera``, only those that can appear in its image (``pv.cull_grid``)."""
+        return self._points(db_image, pose, camera)
 
     def search(self, global_descriptor: np.ndarray, floor: str | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Top-k database indices and retrieval scores for a query's global descriptor (``floor``, or the
@@ -707,8 +710,9 @@ class Localizer:
             else:
                 share[k] = rep
         poses = [st.poses[k].pose for k in render]
+        cam = render_camera(st.camera, cfg.pv)
         pvs = verify_candidates(st.rgb, st.camera, poses,
-                                lambda j: self.points_for(self.db[int(st.idx[render[j]])], poses[j]),
+                                lambda j: self.points_for(self.db[int(st.idx[render[j]])], poses[j], cam),
                                 cfg.pv, cfg.num_threads)
         st.pv.update(zip(render, pvs))
         for k, rep in share.items():

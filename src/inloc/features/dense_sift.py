@@ -68,19 +68,25 @@ def orientation_planes(gray: np.ndarray, smooth_sigma: float | None = None) -> n
         g = cv2.GaussianBlur(g, (0, 0), float(smooth_sigma), borderType=cv2.BORDER_REPLICATE)
     gy, gx = np.gradient(g)
     mag = np.hypot(gx, gy)
-    t = np.arctan2(gy, gx) * np.float32(N_ORI / (2 * np.pi))   # orientation in bins, (-N/2, N/2]
-    t[t < 0] += N_ORI
-    # the bilinear share of bin o is max(0, 1 - circular distance(t, o)): one in-place pass per plane
-    # (measured ~2x faster than scattering the two shares by fancy indexing)
+    # orientation in bins [0, N_ORI]: the float32 operations of ``(arctan2 % 2 pi) * N_ORI / 2 pi`` (numpy's
+    # remainder adds 2 pi to negatives and makes -0 +0), without its slow fmod: results are bit-identical
+    at = np.arctan2(gy, gx)
+    t = np.where(at < 0, at + np.float32(2 * np.pi), at)
+    t += np.float32(0)
+    t *= np.float32(N_ORI / (2 * np.pi))
+    f = np.floor(t)
+    w1 = t - f                       # share of the upper bin (exact: t and floor(t) are close)
+    b0 = f.astype(np.int8)
+    b0[b0 == N_ORI] = 0              # t rounded up to N_ORI: bin 0
+    lower, upper = mag * (1 - w1), mag * w1
+    # each pixel's two bilinear shares into planes b0 and b0 + 1: products with the one-hot masks are
+    # exact (x * 1, x * 0, x + 0) and ~4x faster than fancy-index scattering
     planes = np.empty((N_ORI,) + g.shape, np.float32)
-    tmp = np.empty_like(t)
+    tmp = np.empty_like(lower)
     for o in range(N_ORI):
-        np.subtract(t, o, out=tmp)
-        np.abs(tmp, out=tmp)
-        np.minimum(tmp, N_ORI - tmp, out=tmp)
-        np.subtract(1, tmp, out=tmp)
-        np.maximum(tmp, 0, out=tmp)
-        np.multiply(tmp, mag, out=planes[o])
+        np.multiply(lower, b0 == o, out=planes[o])
+        np.multiply(upper, b0 == (o - 1) % N_ORI, out=tmp)
+        planes[o] += tmp
     return planes
 
 

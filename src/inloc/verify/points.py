@@ -10,6 +10,13 @@ Each scan is shuffled once (fixed seed; ``shuffled``), so a subsample is a prefi
 per-candidate random choice over tens of millions of points (that alone cost more than the rendering).
 ``build_database`` stores the shuffled points of every scan (capped at ``pv.max_points``) in the database;
 ``ScanCache`` memory-maps those and falls back to loading (and shuffling) from the dataset.
+
+Frustum culling (``pv.cull_grid`` = G > 0): each scan's points are binned once on a G x G x G grid over their
+bounding box (``bin_points``); per candidate only the points of cells whose box meets the render camera's
+frustum (widened by ``CULL_MARGIN_PX``) are handed to the renderer, in their stored order. A culled point
+projects outside the image or behind the camera, where the renderer drops it anyway: the rendering is the same,
+bit for bit. A query camera sees a small part of a panorama (7 % of its points in the demo building), so this
+removes most of DensePV's per-point work.
 """
 from __future__ import annotations
 
@@ -17,16 +24,19 @@ import threading
 import warnings
 from collections import OrderedDict
 from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
 from ..config import PVConfig
 from ..datasets.model import Dataset, DatabaseImage, Scan
 from ..errors import InLocError
-from ..geometry import Pose
+from ..geometry import Camera, Pose
 
 Points = tuple[np.ndarray, np.ndarray]  # (N,3) float32 world xyz, (N,3) uint8 rgb
 EMPTY: Points = (np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8))
+CULL_MARGIN_PX = 2.0  # the culling frustum is this much wider than the image (float32 projection vs float64 test)
+NEAR_M = 1e-3         # the renderer drops points nearer than this (``render.NEAR``)
 
 
 def check_scans(dataset: Dataset, cfg: PVConfig) -> list[str]:
@@ -81,13 +91,18 @@ def select_scans(db_image: DatabaseImage, pose: Pose | None, centres: Mapping[st
     return scans
 
 
+def subsample_sizes(sizes: Sequence[int], max_points: int) -> np.ndarray:
+    """How many points of each part the fused cloud keeps: all, or a proportional share of ``max_points``."""
+    sizes = np.asarray(sizes, np.int64)
+    total = int(sizes.sum())
+    return sizes if total <= max_points else np.floor(sizes * (max_points / total)).astype(np.int64)
+
+
 def fuse(parts: Sequence[Points], max_points: int) -> Points:
     """Concatenate shuffled point sets, keeping at most ``max_points`` (a proportional prefix of each)."""
     if not parts:
         return EMPTY
-    sizes = np.array([len(p[0]) for p in parts])
-    total = int(sizes.sum())
-    take = sizes if total <= max_points else np.floor(sizes * (max_points / total)).astype(int)
+    take = subsample_sizes([len(p[0]) for p in parts], max_points)
     xyz = np.concatenate([p[0][:k] for p, k in zip(parts, take)])
     rgb = np.concatenate([p[1][:k] for p, k in zip(parts, take)])
     return xyz, rgb
@@ -99,6 +114,89 @@ def shuffled(xyz: np.ndarray, rgb: np.ndarray, cap: int | None = None, seed: int
     return np.ascontiguousarray(xyz[perm], np.float32), np.ascontiguousarray(rgb[perm], np.uint8)
 
 
+@dataclass(frozen=True)
+class Cells:
+    """A scan's points grouped by the cell of a grid over their bounding box, for frustum culling (see the
+    module docstring). Non-finite points sit in the extra cell ``n_cells``, which is never visible."""
+
+    order: np.ndarray     # (N,) int32 stored positions of the points, grouped by cell (ascending within one)
+    start: np.ndarray     # (n_cells + 2,) where each cell's group starts in ``order`` (N at the end)
+    lo: np.ndarray        # (3,) float64 grid origin (the points' minimum)
+    size: np.ndarray      # (3,) float64 cell size per axis
+    occupied: np.ndarray  # (M,) the non-empty cells
+    grid: int
+
+    @property
+    def n_cells(self) -> int:
+        return self.grid ** 3
+
+
+def bin_points(xyz: np.ndarray, grid: int) -> Cells:
+    """The cells of a ``grid``^3 binning of ``xyz``'s bounding box."""
+    if not 1 <= grid <= 40:  # uint16 cell ids
+        raise InLocError(f"pv.cull_grid must be in 1..40 (or 0 = off), got {grid}")
+    xt = np.ascontiguousarray(np.asarray(xyz, np.float32).T)  # (3, N): per-axis passes over contiguous rows
+    ok = np.isfinite(xt[0]) & np.isfinite(xt[1]) & np.isfinite(xt[2])
+    every = bool(ok.all())
+    lo, size = np.zeros(3), np.ones(3)
+    cell = np.zeros(len(ok), np.uint16)
+    for a in range(3):
+        v = xt[a] if every else xt[a][ok]
+        if v.size:
+            lo[a] = float(v.min())
+            size[a] = max((float(v.max()) - lo[a]) / grid, 1e-6)
+        i = xt[a] - np.float32(lo[a])
+        i *= np.float32(1 / size[a])
+        np.floor(i, out=i)
+        np.clip(i, 0, grid - 1, out=i)
+        cell *= grid
+        cell += np.nan_to_num(i, nan=0.0).astype(np.uint16)
+    cell[~ok] = grid ** 3
+    counts = np.bincount(cell, minlength=grid ** 3 + 1)
+    return Cells(np.argsort(cell, kind="stable").astype(np.int32), np.concatenate([[0], np.cumsum(counts)]),
+                 lo, size, np.flatnonzero(counts[:-1]), grid)
+
+
+def culled(points: Points, cells: Cells, visible: np.ndarray, k: int) -> Points:
+    """The points of the ``visible`` cells among the first ``k`` of ``points`` (their stored order), in
+    that order: exactly what the renderer would keep of the prefix, ties between equal depths included."""
+    a, b = cells.start[visible], cells.start[visible + 1]
+    lens = b - a
+    # positions a_i .. b_i - 1 of every visible cell's group, concatenated
+    pos = np.arange(int(lens.sum())) + np.repeat(a - np.concatenate([[0], np.cumsum(lens)[:-1]]), lens)
+    sel = cells.order[pos]
+    if k < len(cells.order):
+        sel = sel[sel < k]
+    sel.sort()
+    return np.asarray(points[0]).take(sel, axis=0), np.asarray(points[1]).take(sel, axis=0)
+
+
+def visible_cells(cells: Cells, pose: Pose, camera: Camera, margin_px: float = CULL_MARGIN_PX) -> np.ndarray:
+    """The cells whose box is not entirely outside one plane of the camera's frustum.
+
+    The frustum: z >= NEAR and u, v within the image widened by ``margin_px``; in camera coordinates the side
+    planes pass through the centre (u >= u0 <=> fx x + (cx - u0) z >= 0), mapped to world planes by the pose.
+    A box is outside a plane when its corner farthest along the plane's normal is. Returns the visible
+    cells' ids (ascending)."""
+    K = camera.K
+    fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+    u0, u1 = -0.5 - margin_px, camera.width - 0.5 + margin_px
+    v0, v1 = -0.5 - margin_px, camera.height - 0.5 + margin_px
+    n_cam = np.array([[fx, 0, cx - u0], [-fx, 0, u1 - cx], [0, fy, cy - v0], [0, -fy, v1 - cy], [0, 0, 1.0]])
+    d_cam = np.array([0, 0, 0, 0, -NEAR_M])
+    R, t = np.asarray(pose.R, np.float64), np.asarray(pose.t, np.float64)
+    n_w = n_cam @ R                       # (R^T n)^T: the planes' world normals, rows
+    d_w = n_cam @ t + d_cam
+    g = cells.grid
+    occ = cells.occupied
+    ijk = np.stack([occ // (g * g), (occ // g) % g, occ % g], axis=1)
+    # a little wider than the cell: the points were binned in float32
+    half = cells.size * (0.5 + 1e-3) + 1e-6 * (1 + np.abs(cells.lo) + cells.size * g)
+    centre = cells.lo + (ijk + 0.5) * cells.size
+    reach = centre @ n_w.T + np.abs(n_w) @ half + d_w      # (M, 5) largest value over each box
+    return occ[(reach >= 0).all(axis=1)]
+
+
 class ScanCache:
     """Thread-safe LRU of loaded scan point clouds, each shuffled once (see the module docstring)."""
 
@@ -107,11 +205,26 @@ class ScanCache:
         self.scans, self.capacity, self.seed, self.stored = scans, max(1, capacity), seed, stored
         self.allow_missing = allow_missing  # a scan without points yields none (pv.missing_scans = "skip")
         self._cache: OrderedDict[str, Points] = OrderedDict()
+        self._cells: OrderedDict[tuple[str, int], Cells] = OrderedDict()  # own LRU: 4 bytes a point, kept
+                                                                         # longer than the (memory-mapped) points
         self._lock = threading.Lock()
 
     def get(self, name: str) -> Points:
         with self._lock:  # DensePV asks from several threads; one load per scan
             return self._get(name)
+
+    def cells(self, name: str, grid: int) -> Cells:
+        """The scan's points binned for culling (computed once per cached scan)."""
+        with self._lock:
+            pts = self._get(name)
+            key = (name, grid)
+            if key in self._cells:
+                self._cells.move_to_end(key)
+            else:
+                self._cells[key] = bin_points(pts[0], grid)
+                while len(self._cells) > 2 * self.capacity:
+                    self._cells.popitem(last=False)
+            return self._cells[key]
 
     def _get(self, name: str) -> Points:
         if name in self._cache:
@@ -139,6 +252,17 @@ class CandidatePoints:
         self.centres = scan_centres(db)
         self.cache = ScanCache(scans, cfg.cache_scans, stored=stored, allow_missing=cfg.missing_scans == "skip")
 
-    def __call__(self, db_image: DatabaseImage, pose: Pose | None) -> Points:
+    def __call__(self, db_image: DatabaseImage, pose: Pose | None, camera: Camera | None = None) -> Points:
+        """With ``camera`` (the render camera) and ``pv.cull_grid`` > 0: only the points that can project
+        into its image from ``pose`` (the same rendering, see the module docstring)."""
         names = select_scans(db_image, pose, self.centres, self.cfg)
-        return fuse([self.cache.get(s) for s in names], self.cfg.max_points)
+        if camera is None or pose is None or self.cfg.cull_grid <= 0:
+            return fuse([self.cache.get(s) for s in names], self.cfg.max_points)
+        if not names:
+            return EMPTY
+        pts = [self.cache.get(s) for s in names]
+        cells = [self.cache.cells(s, self.cfg.cull_grid) for s in names]
+        take = subsample_sizes([len(p[0]) for p in pts], self.cfg.max_points)  # the same subsample as fuse
+        margin = CULL_MARGIN_PX + self.cfg.splat  # a splat reaches splat // 2 pixels beyond its point
+        parts = [culled(p, c, visible_cells(c, pose, camera, margin), int(k)) for p, c, k in zip(pts, cells, take)]
+        return np.concatenate([p[0] for p in parts]), np.concatenate([p[1] for p in parts])
