@@ -443,6 +443,9 @@ def _fast() -> Config:
     c.dense.coarse_bin, c.dense.fine_bin, c.dense.fine_stride = 16, 8, 8
     c.retrieval.densevlad.step = 6  # 0.17 vs 0.38 s per 640x480 image; same redkitchen R@5/R@10 (RESULTS.md)
     c.homography.rerank_first = 0   # 30 shortlisted: staging measured slower on the demo (0.79 vs 0.73 s)
+    # DensePV at 320x240: 2.5x fewer pixels to describe per candidate; demo (72 cutouts, 20 queries): 10 vs 9
+    # within 0.25 m, 12 localized either way, 2 vs 3 wrong, CPU 0.66 vs 0.91 s (RESULTS.md "Query cost")
+    c.pv.render_target_pixels = 320 * 240
     return c
 
 
