@@ -6,21 +6,24 @@
     python benchmarks/unmapped.py sweep  --work /tmp/unmapped [--role report] [--plot benchmarks/figures/unmapped_roc.png]
     python benchmarks/unmapped.py dump   --work /tmp/unmapped          # the best candidate's evidence, per query
     python benchmarks/unmapped.py import --work /tmp/unmapped --case NAME --log OLD.log.jsonl
+    python benchmarks/unmapped.py lookalike --work /tmp/unmapped   # synthetic: what the accepted answers matched
 
 Cases (``CASES``; database x queries; "unmapped" = no query's place is in the database, so EVERY accepted
 answer is wrong):
   real, report:  kitchen databases from frames 600-999 (``s20`` every 20th = 20 frames, ``s10`` = 40, ``w0.75``
                  = of every 2nd frame those >= 0.75 m from every mapped query = the wide split of
-                 benchmarks/real_frames.py, 127) x (mapped) real_frames' queries 300-449 every 5th (15 of the
-                 30, evenly spread, for the CPU budget; all 30 for w0.75) and x (unmapped) the SUN3D
-                 study-room frames (every 2nd (25) for s20, every 4th (13) for the others: the 50 frames span
-                 0.55 m of camera path, neighbours are near-duplicates); the SUN3D database (50 frames) x 15 of
-                 the kitchen queries (unmapped).
+                 benchmarks/real_frames.py, 127) x (mapped) real_frames' 30 queries 300-449 every 5th and
+                 x (unmapped) all 50 SUN3D study-room frames (they span 0.55 m of camera path: neighbours are
+                 near-duplicates); the SUN3D database (50 frames) x the 30 kitchen queries (unmapped).
   real, tune:    kitchen frames 300-599 every 6th (50) x (mapped) frames 600-999 every 16th (25), x (unmapped)
                  every 2nd SUN3D frame. Thresholds are chosen on these (and the synthetic tune cases) only.
   synthetic:     ``tiny`` (tune) and ``demo`` (report) buildings (seed 0): all queries against the whole
                  database (mapped), and the queries of floor F2 against a database WITHOUT F2's images and
                  scans (unmapped; F1 and the confuser F3 stay); demo: also F1's queries against that database.
+                 ``demo`` shares one decor across floors (identical prints, doors, carpets: an F2 view of a
+                 print that also hangs on F1 IS a view of F1's print, see ``lookalike``); ``demoU`` (report) is
+                 the same building with its own decor per query floor (``SynthConfig.decor``): the
+                 well-posed unmapped case.
 Databases, JSON-lines logs (every candidate's evidence: ``LocalizationResult.to_json``) and each case's
 reference poses are cached in ``--work`` (a rerun resumes). ``table`` / ``sweep`` REPLAY the acceptance decision
 from the logs (``CandidateResult.evidence`` -> ``inloc.verify.acceptance.decide``): any threshold costs nothing.
@@ -62,25 +65,28 @@ class Case:
     mapped: bool
     role: str          # "tune" | "report"
     limit: int | None = None   # evenly spread subset of the queries (CPU budget of a shared 2-core box)
+    lookalike: bool = False    # unmapped, but the database shows the same objects (``lookalike``): kept apart in totals
 
 
 DATABASES = ("kitchen_s20", "kitchen_s10", "kitchen_d2", "kitchen_w0.75", "kitchen_tune", "sun3d",
-             "tiny", "tiny_noF2", "demo", "demo_noF2")
+             "tiny", "tiny_noF2", "demo", "demo_noF2", "demoU_noF2")
 CASES = [
     Case("tiny/mapped", "tiny", "tiny", True, "tune"),
     Case("tiny/unmapped F2", "tiny_noF2", "tiny_F2", False, "tune"),
     Case("kitchen300-599/mapped", "kitchen_tune", "kitchen_tune", True, "tune"),
     Case("kitchen300-599/SUN3D", "kitchen_tune", "sun3d2", False, "tune"),
-    Case("kitchen s20/mapped", "kitchen_s20", "kitchen_rf", True, "report", 15),
-    Case("kitchen s20/SUN3D", "kitchen_s20", "sun3d2", False, "report"),
-    Case("SUN3D/kitchen", "sun3d", "kitchen_rf", False, "report", 15),
+    Case("kitchen s20/mapped", "kitchen_s20", "kitchen_rf", True, "report"),
+    Case("kitchen s20/SUN3D", "kitchen_s20", "sun3d", False, "report"),
+    Case("SUN3D/kitchen", "sun3d", "kitchen_rf", False, "report"),
     Case("demo/mapped", "demo", "demo", True, "report"),
-    Case("demo/unmapped F2", "demo_noF2", "demo_F2", False, "report"),
+    Case("demo/unmapped F2", "demo_noF2", "demo_F2", False, "report", lookalike=True),
     Case("demo F1/mapped (db without F2)", "demo_noF2", "demo_F1", True, "report"),
-    Case("kitchen s10/mapped", "kitchen_s10", "kitchen_rf", True, "report", 15),
-    Case("kitchen s10/SUN3D", "kitchen_s10", "sun3d4", False, "report"),
+    Case("demoU/unmapped F2", "demoU_noF2", "demoU_F2", False, "report"),
+    Case("demoU F1/mapped (db without F2)", "demoU_noF2", "demoU_F1", True, "report"),
+    Case("kitchen s10/mapped", "kitchen_s10", "kitchen_rf", True, "report"),
+    Case("kitchen s10/SUN3D", "kitchen_s10", "sun3d", False, "report"),
     Case("kitchen w0.75/mapped", "kitchen_w0.75", "kitchen_rf", True, "report"),  # imported, see RESULTS
-    Case("kitchen w0.75/SUN3D", "kitchen_w0.75", "sun3d4", False, "report"),
+    Case("kitchen w0.75/SUN3D", "kitchen_w0.75", "sun3d", False, "report"),
 ]
 
 
@@ -95,12 +101,19 @@ def sun3d_spec(root: str) -> SourceSpec:
                       registered=True)
 
 
-def synthetic_building(work: Path, preset: str) -> Path:
-    from inloc.datasets.synthetic import generate
+# synthetic buildings (seed 0): key -> (preset, SynthConfig overrides). "demoU": the demo building with its own
+# decor per query floor (``SynthConfig.decor``): F2 shares no texture or photograph with F1 / F3
+BUILDINGS = {"tiny": ("tiny", {}), "demo": ("demo", {}), "demoU": ("demo", {"decor": "per_query_floor"})}
 
-    out = work / f"building_{preset}"
+
+def synthetic_building(work: Path, key: str) -> Path:
+    from inloc.datasets.synthetic import generate
+    from inloc.datasets.synthetic.config import get_preset
+
+    out = work / f"building_{key}"
     if not (out / "synthetic" / "building.json").is_file():
-        generate(preset, seed=0, out=out, progress=False)
+        preset, over = BUILDINGS[key]
+        generate(get_preset(preset).replace(**over), seed=0, out=out, progress=False)
     return out
 
 
@@ -235,6 +248,47 @@ def dump(a) -> None:
                   + "\t".join("nan" if v is None else f"{v:.4g}" for v in vals))
 
 
+def lookalike(a) -> None:
+    """Why a synthetic unmapped answer was accepted: the best candidate's PnP inliers, ray cast in the
+    query's (known) scene at its reference pose, land on which textures, and does the database show those
+    textures too? A texture that the database floors also carry (``shared``) is an identical object (the
+    same print, door, books, carpet pattern): matches on it are the matches a right answer would have."""
+    from inloc.datasets.synthetic.generate import load_building
+    from inloc.datasets.synthetic.render import cast
+
+    work = Path(a.work)
+    cfg = config_from(a)
+    for c in CASES:
+        got = load_case(work, c) if synthetic(c) and not c.mapped else None
+        if got is None:
+            continue
+        results, ref = got
+        key, _, rest = c.db.partition("_")
+        b = load_building(synthetic_building(work, key))
+        floor = rest[2:]
+        db_mats = set()  # texture indices visible on the database's floors
+        for f in b.floors:
+            if f.name != floor:
+                db_mats |= {int(m) for it in f.structure + f.furniture for m in np.unique(it.mat) if m >= 0}
+        scene = b.query_scene(floor)
+        n_acc = n_shared = 0
+        for r in results:
+            d = decide([x.evidence() for x in r.candidates], cfg.acceptance, use_pv=cfg.pv.enabled)
+            if not d.accepted or r.inlier_q_xy is None or r.db_name != r.candidates[d.best_index].db_name:
+                continue
+            pose = ref[r.query]
+            dirs = r.camera.bearings(r.inlier_q_xy) @ pose.R  # camera -> world directions
+            h = cast(scene, pose.center, dirs)
+            mat = scene.face_mat[h.box[h.box >= 0], h.face[h.box >= 0]]
+            shared = np.isin(mat, list(db_mats))
+            names, counts = np.unique([b.materials[m].name for m in mat], return_counts=True)
+            top = ", ".join(f"{n} {k / len(mat):.0%}" for n, k in sorted(zip(names, counts), key=lambda x: -x[1])[:3])
+            n_acc += 1
+            n_shared += shared.mean() >= 0.9
+            print(f"{c.name}\t{r.query}\t{len(mat)} inliers\t{shared.mean():.0%} on textures the database shows\t{top}")
+        print(f"{c.name}: {n_acc} accepted, {n_shared} of them with >= 90 % of the inliers on shared textures")
+
+
 def import_log(a) -> None:
     """Import a log written before issue 17 (e.g. benchmarks/real_frames.py's) as case ``--case``: each
     candidate's database view (pose, floor, scan) is looked up by name in the case's database, and the
@@ -294,17 +348,19 @@ def table(a) -> None:
             continue
         o, s = replay(*got, c.mapped, old), replay(*got, c.mapped, cfg)
         cell = lambda x: (f"{x['right']} / {x['wrong']}" if c.mapped else f"- / **{x['wrong']}**")  # noqa: E731
-        print(f"| {c.name}{'' if c.mapped else ' (unmapped)'} | {c.role} | {s['n']} | {cell(o)} | {cell(s)} |")
+        what = "" if c.mapped else " (unmapped, look-alike decor)" if c.lookalike else " (unmapped)"
+        print(f"| {c.name}{what} | {c.role} | {s['n']} | {cell(o)} | {cell(s)} |")
     for role in ("tune", "report"):
         t_old, t = totals(work, old, role), totals(work, cfg, role)
-        print(f"| **all {role}** | | {t['mapped']} mapped + {t['unmapped']} unmapped | "
+        print(f"| **all {role}**{' (without the look-alike case)' if role == 'report' else ''} | | "
+              f"{t['mapped']} mapped + {t['unmapped']} unmapped | "
               f"{t_old['right']} / {t_old['wrong_mapped'] + t_old['wrong_unmapped']} | "
               f"{t['right']} / {t['wrong_mapped'] + t['wrong_unmapped']} |")
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("command", choices=("run", "table", "sweep", "dump", "import"))
+    p.add_argument("command", choices=("run", "table", "sweep", "dump", "import", "lookalike"))
     p.add_argument("--log", help="import: a LocalizationResult JSON-lines log written before issue 17")
     p.add_argument("--case", help="import: the case it is a run of")
     p.add_argument("--work", default="/tmp/inloc_unmapped")
@@ -318,7 +374,7 @@ def main() -> None:
     p.add_argument("--role", default="report", choices=("tune", "report"), help="sweep: which cases")
     a = p.parse_args()
     {"run": run, "table": table, "sweep": lambda a: sweep(a), "dump": dump,
-     "import": import_log}[a.command](a)
+     "import": import_log, "lookalike": lookalike}[a.command](a)
 
 
 # knobs swept one at a time around a rule (the others at that rule's values): (label, rule overrides, key, values)
@@ -342,12 +398,16 @@ def synthetic(c: Case) -> bool:
     return c.db.startswith(("tiny", "demo"))
 
 
+def kind_of(c: Case) -> str:
+    return "look-alike" if c.lookalike else "synthetic" if synthetic(c) else "real"
+
+
 def totals(work: Path, cfg: Config, role: str, kind: str = "all") -> dict:
-    """Summed replay over the cases of one role (``kind``: "all" | "real" | "synthetic"): mapped right
-    kept / mapped queries, wrong accepted."""
+    """Summed replay over the cases of one role (``kind``: "all" (all but the look-alike case) | "real" |
+    "synthetic" | "look-alike"): mapped right kept / mapped queries, wrong accepted."""
     t = {"right": 0, "mapped": 0, "wrong_mapped": 0, "wrong_unmapped": 0, "unmapped": 0}
     for c in CASES:
-        keep = c.role == role and (kind == "all" or synthetic(c) == (kind == "synthetic"))
+        keep = c.role == role and (kind_of(c) == kind or (kind == "all" and not c.lookalike))
         got = load_case(work, c) if keep else None
         if got is None:
             continue
@@ -366,7 +426,7 @@ def sweep(a) -> None:
     """Accepted-wrong vs kept-right as one threshold moves (the others fixed), on the ``--role`` cases."""
     work = Path(a.work)
     base = config_from(a)
-    kinds = ("real", "synthetic")
+    kinds = ("real", "synthetic", "look-alike")
     curves = []
     for label, over, key, values in SWEEPS:
         pts = []
@@ -385,19 +445,24 @@ def sweep(a) -> None:
         matplotlib.use("Agg")
         import matplotlib.pyplot as plt
 
-        fig, axes = plt.subplots(1, 2, figsize=(12, 4.8))
+        def point(t: dict, kind: str) -> tuple[int, float, int, int]:
+            """(accepted wrong, % mapped kept right, unmapped n, mapped n); the look-alike case has no mapped
+            queries of its own: its panel pairs it with the synthetic mapped ones."""
+            m = t["synthetic" if kind == "look-alike" else kind]
+            return (t[kind]["wrong_unmapped"] + m["wrong_mapped"], 100 * m["right"] / max(m["mapped"], 1),
+                    t[kind]["unmapped"], m["mapped"])
+
+        fig, axes = plt.subplots(1, 3, figsize=(18, 4.8))
         for ax, kind in zip(axes, kinds):
             for j, (label, pts) in enumerate(curves):
-                x = [t[kind]["wrong_unmapped"] + t[kind]["wrong_mapped"] for _, t in pts]
-                y = [100 * t[kind]["right"] / max(t[kind]["mapped"], 1) for _, t in pts]
-                ax.plot(np.array(x) + 0.06 * (j - 2), y, "o-" if label.startswith("now") else "s--", ms=3,
+                xy = np.array([point(t, kind)[:2] for _, t in pts])
+                ax.plot(xy[:, 0] + 0.06 * (j - 2), xy[:, 1], "o-" if label.startswith("now") else "s--", ms=3,
                         label=label, alpha=0.8)
-            c = chosen[kind]
-            ax.plot([c["wrong_unmapped"] + c["wrong_mapped"]], [100 * c["right"] / max(c["mapped"], 1)], "k*",
-                    ms=14, label="chosen defaults")
-            ax.set_xlabel(f"accepted wrong answers (of {c['unmapped']} unmapped + {c['mapped']} mapped queries)")
+            x, y, n_u, n_m = point(chosen, kind)
+            ax.plot([x], [y], "k*", ms=14, label="chosen defaults")
+            ax.set_xlabel(f"accepted wrong answers (of {n_u} unmapped + {n_m} mapped queries)")
             ax.set_ylabel("mapped queries kept right (%)")
-            ax.set_title(f"{kind} {a.role} cases")
+            ax.set_title(f"{kind} {a.role} cases" + (" (mapped: the synthetic ones)" if kind == "look-alike" else ""))
             ax.grid(alpha=0.3)
         axes[0].legend(fontsize=7, loc="lower right")
         fig.suptitle("acceptance trade-off, one threshold moved at a time (benchmarks/unmapped.py sweep)")

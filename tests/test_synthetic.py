@@ -173,3 +173,29 @@ def test_errors_and_cli(tmp_path, tiny_building):
         load_building(tmp_path)
     assert cli_main(["synth", "--preset", "tiny", "--out", str(tiny_building)]) == 2
     assert not list(tmp_path.iterdir())  # nothing half-written
+
+
+def _floor_textures(b, name):
+    f = b.floor(name)
+    return {int(m) for it in f.structure + f.furniture + b.query_furniture.get(name, []) for m in np.unique(it.mat)
+            if m >= 0}
+
+
+def test_per_query_floor_decor_shares_no_texture():
+    """decor="shared": every floor shows the same doors / prints / carpets (look-alike rooms);
+    "per_query_floor": the second query floor shares no texture or photograph with the others (a floor left
+    out of the database is then genuinely unmapped), the confuser keeps floor 0's library."""
+    cfg = PRESETS["tiny"]
+    shared = build_building(cfg, 0)
+    own = build_building(cfg.replace(decor="per_query_floor"), 0)
+    t = {n: _floor_textures(shared, n) for n in ("F1", "F2", "F3")}
+    assert t["F2"] & (t["F1"] | t["F3"])  # identical textures across floors
+    u = {n: _floor_textures(own, n) for n in ("F1", "F2", "F3")}
+    assert u["F2"] and not u["F2"] & (u["F1"] | u["F3"])
+    assert u["F3"] <= set(range(len(shared.materials)))  # confuser: floor 0's library
+    photos = lambda b, ts: {b.materials[i].name for i in ts if b.materials[i].name.startswith("photo_")}  # noqa: E731
+    assert not photos(own, u["F2"]) & photos(own, u["F1"] | u["F3"])
+    # the same layout (walls) either way: only the decor differs
+    assert np.allclose(shared.floor("F2").rooms, own.floor("F2").rooms)
+    with pytest.raises(InLocError, match="decor"):
+        build_building(cfg.replace(decor="mixed"), 0)

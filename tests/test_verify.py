@@ -402,6 +402,30 @@ def test_near_duplicate_views_are_one_vote():
         decide(ev5, AcceptanceConfig(distinct_views="scans"))
 
 
+def test_cutouts_of_one_scan_are_one_view():
+    """"scan_or_pose" (default): the cutouts of one panorama are one capture whatever their directions
+    (30 or 90 deg apart); other scans count as views by the pose rule, so an RGB-D recording (one frame =
+    one scan) still merges near-duplicate frames and keeps frames metres apart distinct."""
+    p = look_at([1, 1, 1], [3, 2, 1])
+    db0 = look_at([4, 3, 1], [0, 0, 1])
+    yawed = [Pose(Rotation.from_euler("y", a, degrees=True).as_matrix() @ db0.R,
+                  Rotation.from_euler("y", a, degrees=True).as_matrix() @ db0.t) for a in (0, 30.5, 90)]
+    poses = [p, perturb(p, dt=(0.05, 0, 0)), perturb(p, dt=(0, 0.05, 0))]
+    ev = [_ev(q, ratio=0.05, pv=1.8 - 0.1 * k, db_pose=d, scan="F1/000") for k, (q, d) in enumerate(zip(poses, yawed))]
+    cfg = AcceptanceConfig(min_agreeing=2, strong_inlier_ratio=float("inf"), strong_coverage=float("inf"))
+    assert cfg.distinct_views == "scan_or_pose"
+    d = decide(ev, cfg)
+    assert d.evidence["n_agreeing"] == 3 and d.evidence["n_agreeing_views"] == 1 and not d.accepted
+    by_pose = AcceptanceConfig(**{**cfg.__dict__, "distinct_views": "pose"})  # the rule before: 30.5 / 90 deg apart
+    assert decide(ev, by_pose).evidence["n_agreeing_views"] == 3 and decide(ev, by_pose).accepted
+    # another scan 2 m away is a second view; a near-duplicate frame of another scan is not
+    far, dup = perturb(db0, dt=(2.0, 0, 0)), perturb(db0, dt=(0.05, 0, 0))
+    ev2 = [ev[0], _ev(poses[1], ratio=0.05, pv=1.7, db_pose=far, scan="F1/001")]
+    assert decide(ev2, cfg).evidence["n_agreeing_views"] == 2 and decide(ev2, cfg).accepted
+    ev3 = [ev[0], _ev(poses[1], ratio=0.05, pv=1.7, db_pose=dup, scan="frame-000002")]
+    assert decide(ev3, cfg).evidence["n_agreeing_views"] == 1 and not decide(ev3, cfg).accepted
+
+
 def test_inlier_spread_on_hand_made_inliers():
     from inloc.verify.acceptance import inlier_spread
 

@@ -267,12 +267,13 @@ class AcceptanceConfig:
     strong_inlier_ratio: NonNegFloat = 0.25
     min_pv_margin: NonNegFloat = 1.2
     # independent evidence (issue 17): agreeing candidates vote once per distinct database VIEW
-    distinct_views: Literal["image", "scan", "pose"] = "pose"  # who votes: every image | scan | camera pose below
+    distinct_views: Literal["image", "scan", "pose", "scan_or_pose"] = "scan_or_pose"  # who votes: every image | scan |
+                                                  # camera pose below | same scan or close pose = one view
     same_view_m: NonNegFloat = 0.5                # database cameras within this distance...
     same_view_deg: NonNegFloat = 30.0             # ...and optical-axis angle are one view
     coverage_grid: tuple[PosInt, PosInt] = (16, 12)  # (cols, rows) query cells for the PnP inliers' coverage
     min_coverage: Fraction = 0.0               # best pose's inliers must fill this fraction of the cells
-    strong_coverage: Fraction = 0.11           # a lone winner whose inliers cover this much is accepted
+    strong_coverage: NonNegFloat = 0.11        # a lone winner whose inliers cover this much is accepted (> 1 = off)
 
 
 @dataclass

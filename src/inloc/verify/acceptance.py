@@ -101,20 +101,25 @@ def same_view(a: CandidateEvidence, b: CandidateEvidence, cfg: AcceptanceConfig)
     """Are two candidates' database images one view for the vote (``acceptance.distinct_views``)?
     "image": only the same image; "scan": the same scan; "pose": cameras within ``same_view_m`` and
     ``same_view_deg`` (optical axes) of each other on one floor: near-duplicate images give near-identical
-    (right or wrong) poses, so their agreement is not independent evidence."""
+    (right or wrong) poses, so their agreement is not independent evidence; "scan_or_pose": either (the
+    cutouts of one panorama are one capture whatever their directions: 30 deg apart they overlap by half
+    and carry one scan's points; an RGB-D frame is its own scan, so there it is "pose")."""
     if a.db_name == b.db_name:
         return True
     mode = cfg.distinct_views
+    same_scan = a.scan is not None and a.scan == b.scan
     if mode == "scan":
-        return a.scan is not None and a.scan == b.scan
-    if mode == "pose":
+        return same_scan
+    if mode == "scan_or_pose" and same_scan:
+        return True
+    if mode in ("pose", "scan_or_pose"):
         if a.db_pose is None or b.db_pose is None or a.floor != b.floor:
             return False
         dt, _ = pose_error(a.db_pose, b.db_pose)
         axis = np.clip(float(a.db_pose.R[2] @ b.db_pose.R[2]), -1.0, 1.0)  # optical axes in the world
         return dt <= cfg.same_view_m and np.degrees(np.arccos(axis)) <= cfg.same_view_deg
     if mode != "image":
-        raise InLocError(f"acceptance.distinct_views must be 'image', 'scan' or 'pose', got {mode!r}")
+        raise InLocError(f"acceptance.distinct_views must be 'image', 'scan', 'pose' or 'scan_or_pose', got {mode!r}")
     return False
 
 

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
+from typing import Literal
 
 from ...errors import InLocError
 
@@ -42,6 +43,11 @@ class SynthConfig:
     name: str = "demo"
     n_query_floors: int = 2
     n_confuser_floors: int = 1                   # same layout as query floor 0, other furniture, no queries
+    # "shared": one material library for the building (every floor's doors, chairs, carpets, tiles, books
+    # and prints are identical textures: look-alike rooms) | "per_query_floor": each query floor its own
+    # textures and its own photographs (confuser floors keep floor 0's): no query floor shows another
+    # floor's decor, so a floor left out of the database is genuinely unmapped (benchmarks/unmapped.py)
+    decor: Literal["shared", "per_query_floor"] = "shared"
     rooms_per_side: int = 2                      # rooms on each side of the corridor
     scans_per_room: int = 1
     room_width_m: tuple[float, float] = (4.0, 6.0)

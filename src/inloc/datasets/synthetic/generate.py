@@ -27,7 +27,7 @@ from ..panorama import cutout_camera, cutout_rotation, panorama_to_cutouts
 from .config import SynthConfig, get_preset
 from .geometry import FloorPlan, Item, make_floor, make_layout, make_materials, person_box, query_time_furniture
 from .render import OCCLUDER, Scene, pano_dirs, cast, render_pano, render_view_full
-from .textures import Material, linear_to_srgb8
+from .textures import PHOTOS, Material, linear_to_srgb8
 
 
 @dataclass
@@ -67,6 +67,18 @@ def build_building(preset: str | SynthConfig, seed: int) -> Building:
     """The whole building (geometry, materials, lights, scan spots, query-time furniture) from a seed."""
     cfg = get_preset(preset)
     mats, idx = make_materials(_rng(seed, 0))
+    floor_idx = [idx] * (cfg.n_query_floors + cfg.n_confuser_floors)  # each floor's library (name -> index)
+    if cfg.decor == "per_query_floor":  # query floor k > 0: its own textures and photographs (disjoint subsets)
+        for k in range(1, cfg.n_query_floors):
+            own, own_idx = make_materials(_rng(seed, 6, k), PHOTOS[k::cfg.n_query_floors])
+            floor_idx[k] = {n: i + len(mats) for n, i in own_idx.items()}
+            mats = mats + own
+        if cfg.n_query_floors > 1:  # floor 0 (and its confusers) keep the first library, less the others' photos
+            floor_idx[0] = {n: i for n, i in idx.items()
+                            if not n.startswith("photo_") or n[6:] in PHOTOS[0::cfg.n_query_floors]}
+            floor_idx[cfg.n_query_floors:] = [floor_idx[0]] * cfg.n_confuser_floors
+    elif cfg.decor != "shared":
+        raise InLocError(f"synthetic decor must be 'shared' or 'per_query_floor', got {cfg.decor!r}")
     aspects = {m.name: m.tex.shape[0] / m.tex.shape[1] for m in mats}
     floors = []
     base_layout = None
@@ -77,8 +89,8 @@ def build_building(preset: str | SynthConfig, seed: int) -> Building:
         lay = make_layout(cfg, lay_rng) if (is_q or base_layout is None) else base_layout
         base_layout = base_layout or lay
         off = np.r_[_rng(seed, 2, k).uniform(-cfg.floor_offset_m, cfg.floor_offset_m, 2), 0.0]
-        floors.append(make_floor(name, lay, cfg, idx, _rng(seed, 3, k), is_q, off, aspects))
-    qf = {f.name: query_time_furniture(f, cfg.changes, idx, _rng(seed, 4, k))
+        floors.append(make_floor(name, lay, cfg, floor_idx[k], _rng(seed, 3, k), is_q, off, aspects))
+    qf = {f.name: query_time_furniture(f, cfg.changes, floor_idx[k], _rng(seed, 4, k))
           for k, f in enumerate(floors) if f.has_queries}
     return Building(cfg, int(seed), mats, idx, floors, qf)
 

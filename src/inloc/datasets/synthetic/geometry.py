@@ -88,8 +88,10 @@ class FloorPlan:
 
 
 # --------------------------------------------------------------------------------------- materials
-def make_materials(rng: np.random.Generator) -> tuple[list[Material], dict[str, int]]:
-    """The building's material library (shared by all floors: identical doors, chairs, tiles)."""
+def make_materials(rng: np.random.Generator, photos: tuple[str, ...] = PHOTOS) -> tuple[list[Material], dict[str, int]]:
+    """A material library: with ``SynthConfig.decor = "shared"`` the building's one library, shared by all
+    floors (identical doors, chairs, tiles, prints); with "per_query_floor" one per query floor (own
+    textures from its own generator, its own subset of the ``photos``)."""
     mats: list[Material] = []
     idx: dict[str, int] = {}
 
@@ -116,7 +118,7 @@ def make_materials(rng: np.random.Generator) -> tuple[list[Material], dict[str, 
     add("concrete", plain(rng, (0.7, 0.7, 0.68), amp=0.12), (1.5, 1.5))
     for k in range(4):
         add(f"books{k}", books(rng), None)
-    for name in PHOTOS:
+    for name in photos:
         add(f"photo_{name}", load_photo(name), None)
     for k in range(4):
         add(f"print{k}", procedural_poster(rng), None)
