@@ -6,7 +6,8 @@
     python benchmarks/unmapped.py sweep  --work /tmp/unmapped [--role report] [--plot benchmarks/figures/unmapped_roc.png]
     python benchmarks/unmapped.py dump   --work /tmp/unmapped          # the best candidate's evidence, per query
     python benchmarks/unmapped.py import --work /tmp/unmapped --case NAME --log OLD.log.jsonl
-    python benchmarks/unmapped.py lookalike --work /tmp/unmapped   # synthetic: what the accepted answers matched
+    python benchmarks/unmapped.py lookalike --work /tmp/unmapped [--plot F.jpg]  # synthetic: what accepted answers matched
+    python benchmarks/unmapped.py evidence  --work /tmp/unmapped   # other evidence on the accepted answers
 
 Cases (``CASES``; database x queries; "unmapped" = no query's place is in the database, so EVERY accepted
 answer is wrong):
@@ -256,8 +257,11 @@ def lookalike(a) -> None:
     from inloc.datasets.synthetic.generate import load_building
     from inloc.datasets.synthetic.render import cast
 
+    from inloc.datasets.inloc_layout import read_inloc_layout
+
     work = Path(a.work)
     cfg = config_from(a)
+    tiles = []
     for c in CASES:
         got = load_case(work, c) if synthetic(c) and not c.mapped else None
         if got is None:
@@ -271,6 +275,8 @@ def lookalike(a) -> None:
             if f.name != floor:
                 db_mats |= {int(m) for it in f.structure + f.furniture for m in np.unique(it.mat) if m >= 0}
         scene = b.query_scene(floor)
+        queries = {q.name: q for q in query_set(c.queries, a)}
+        db_images = read_inloc_layout(synthetic_building(work, key)).db_by_name()
         n_acc = n_shared = 0
         for r in results:
             d = decide([x.evidence() for x in r.candidates], cfg.acceptance, use_pv=cfg.pv.enabled)
@@ -286,7 +292,96 @@ def lookalike(a) -> None:
             n_acc += 1
             n_shared += shared.mean() >= 0.9
             print(f"{c.name}\t{r.query}\t{len(mat)} inliers\t{shared.mean():.0%} on textures the database shows\t{top}")
+            tiles.append([(queries[r.query].load_image(), f"{floor} query {r.query}"),
+                          (db_images[r.db_name].load_image(), f"accepted: {r.db_name.split('/')[-1]}")])
         print(f"{c.name}: {n_acc} accepted, {n_shared} of them with >= 90 % of the inliers on shared textures")
+    if a.plot and tiles:  # query | accepted database image, two pairs a row
+        import cv2
+
+        def tile(rgb, text):
+            im = cv2.resize(np.ascontiguousarray(rgb[..., ::-1]), (240, 180), interpolation=cv2.INTER_AREA)
+            cv2.rectangle(im, (0, 0), (239, 16), (255, 255, 255), -1)
+            cv2.putText(im, text, (3, 12), 0, 0.4, (0, 0, 160), 1, cv2.LINE_AA)
+            return im
+
+        pairs = [np.hstack([tile(*p[0]), np.full((180, 4, 3), 255, np.uint8), tile(*p[1])]) for p in tiles]
+        pairs += [np.full_like(pairs[0], 255)] * (len(pairs) % 2)
+        rows = [np.vstack([np.hstack([pairs[i], np.full((180, 12, 3), 255, np.uint8), pairs[i + 1]]),
+                           np.full((6, 2 * pairs[0].shape[1] + 12, 3), 255, np.uint8)]) for i in range(0, len(pairs), 2)]
+        cv2.imwrite(a.plot, np.vstack(rows), [cv2.IMWRITE_JPEG_QUALITY, 85])
+        print(f"figure: {a.plot}")
+
+
+def evidence(a) -> None:
+    """Candidate evidence for separating look-alike answers, measured on the ACCEPTED answers of every case
+    (the best candidate re-rendered from its logged pose, DensePV as in ``inloc.verify.pv``):
+    ``explained`` = fraction of the query's DensePV descriptor cells that are rendered and whose descriptor
+    distance is below ``EXPLAINED_DIST`` (DensePV agreement over the whole query, not the median inside the
+    mask); ``extent`` = fraction of the ``coverage_grid`` cells with >= 10 % of their descriptor centres
+    rendered; ``out/in`` = median distance outside the cells holding PnP inliers over the median inside them
+    (does the rest of the query agree as well as the matched object?); ``margin`` = the answer's PnP inliers
+    over the most inliers of a candidate whose pose disagrees (a second verification: the runner-up view).
+    Prints the range of each over right and over wrong accepted answers, per case."""
+    from inloc.features.dense_sift import to_gray
+    from inloc.verify.acceptance import agreeing
+    from inloc.verify.pv import _prepare, _resize_to, normalize_masked, pv_descriptors
+    from inloc.verify.render import render_camera, render_points
+
+    work = Path(a.work)
+    cfg = config_from(a)
+    gx, gy = cfg.acceptance.coverage_grid
+    print("case\tanswers\texplained\textent\tout/in\tmargin")
+    for c in CASES:
+        got = load_case(work, c) if not a.cases or c.name in a.cases.split(";") else None
+        if got is None:
+            continue
+        results, ref = got
+        src, ds = database_source(c.db, a)
+        loc = Localizer(work / "db" / c.db, cfg, dataset=ds)
+        queries = {q.name: q for q in query_set(c.queries, a)}
+        db = {d.name: d for d in loc.db}
+        rows: dict[str, list] = {"right": [], "wrong": []}
+        for r in results:
+            ev = [x.evidence() for x in r.candidates]
+            d = decide(ev, cfg.acceptance, use_pv=cfg.pv.enabled)
+            cand = r.candidates[d.best_index] if d.accepted else None
+            if cand is None or r.inlier_q_xy is None or cand.db_name != r.db_name or r.query not in queries:
+                continue
+            ok = c.mapped and r.query in ref and \
+                all(e <= b for e, b in zip(pose_error(ref[r.query], cand.pose), CORRECT))
+            rgb, cam = queries[r.query].load(cfg.image.max_side)
+            rc = render_camera(cam, cfg.pv)
+            gray = to_gray(_resize_to(rgb, rc.width, rc.height))
+            ren = _prepare(render_points(*loc.points_for(db[cand.db_name], cand.pose), cand.pose, rc, cfg.pv.splat),
+                           cfg.pv)
+            dr = pv_descriptors(normalize_masked(to_gray(ren.rgb), ren.mask), cfg.pv)
+            dq = pv_descriptors(normalize_masked(gray, ren.mask), cfg.pv)
+            inside = ren.mask[np.rint(dr.ys).astype(int)[:, None], np.rint(dr.xs).astype(int)[None, :]]
+            err = np.linalg.norm(dq.desc - dr.desc, axis=-1)
+            cy = (np.arange(len(dr.ys)) * gy // len(dr.ys))[:, None]  # coverage-grid cell of each descriptor
+            cx = (np.arange(len(dr.xs)) * gx // len(dr.xs))[None, :]
+            cell = np.broadcast_to(cy * gx + cx, inside.shape)
+            rendered = np.bincount(cell[inside], minlength=gx * gy) / np.bincount(cell.ravel(), minlength=gx * gy)
+            q = r.inlier_q_xy
+            inl = np.zeros(gx * gy, bool)
+            inl[np.clip(((q[:, 1] + .5) * gy / r.camera.height).astype(int), 0, gy - 1) * gx
+                + np.clip(((q[:, 0] + .5) * gx / r.camera.width).astype(int), 0, gx - 1)] = True
+            e_in, e_out = err[inside & inl[cell]], err[inside & ~inl[cell]]
+            sup = set(agreeing(ev, d.best_index, cfg.acceptance))
+            rival = max([e.n_inliers for i, e in enumerate(ev) if e.pose is not None and i not in sup], default=0)
+            rows["right" if ok else "wrong"].append((
+                float(np.mean(inside & (err < EXPLAINED_DIST))), float(np.mean(rendered >= 0.1)),
+                float(np.median(e_out) / np.median(e_in)) if len(e_in) and len(e_out) else float("nan"),
+                cand.n_inliers / max(rival, 1)))
+        loc.close()
+        for k, v in rows.items():
+            if v:
+                v = np.array(v)
+                print(f"{c.name}\t{len(v)} {k}\t" + "\t".join(
+                    f"{np.nanmin(v[:, j]):.2f}-{np.nanmax(v[:, j]):.2f}" for j in range(4)), flush=True)
+
+
+EXPLAINED_DIST = 0.5  # ``evidence``: a DensePV descriptor distance below this "explains" the query cell
 
 
 def import_log(a) -> None:
@@ -360,7 +455,7 @@ def table(a) -> None:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("command", choices=("run", "table", "sweep", "dump", "import", "lookalike"))
+    p.add_argument("command", choices=("run", "table", "sweep", "dump", "import", "lookalike", "evidence"))
     p.add_argument("--log", help="import: a LocalizationResult JSON-lines log written before issue 17")
     p.add_argument("--case", help="import: the case it is a run of")
     p.add_argument("--work", default="/tmp/inloc_unmapped")
@@ -374,7 +469,7 @@ def main() -> None:
     p.add_argument("--role", default="report", choices=("tune", "report"), help="sweep: which cases")
     a = p.parse_args()
     {"run": run, "table": table, "sweep": lambda a: sweep(a), "dump": dump,
-     "import": import_log, "lookalike": lookalike}[a.command](a)
+     "import": import_log, "lookalike": lookalike, "evidence": evidence}[a.command](a)
 
 
 # knobs swept one at a time around a rule (the others at that rule's values): (label, rule overrides, key, values)

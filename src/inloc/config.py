@@ -231,10 +231,11 @@ class AcceptanceConfig:
     the ``coverage_grid`` query cells holding one of its inliers); its PV score must exceed
     ``min_pv_margin`` x the best score of a candidate whose pose DISAGREES with it; and agreeing candidates
     (same pose within ``agree_position_m`` / ``agree_rotation_deg``) from at least ``min_agreeing``
-    DISTINCT database views must support it (``distinct_views``: "pose" = database cameras within
-    ``same_view_m`` and ``same_view_deg`` are one view; "scan"; "image" = every image votes, the rule before
-    issue 17) unless its own evidence is strong (``strong_coverage``, ``strong_inlier_ratio``,
-    ``strong_pv_score``).
+    DISTINCT database views must support it (``distinct_views``: "scan_or_pose" = images of one scan (the
+    cutouts of a panorama) or database cameras within ``same_view_m`` and ``same_view_deg`` are one view;
+    "pose" = the camera test alone (the default before: two cutouts of one panorama 30 deg apart were two
+    views); "scan"; "image" = every image votes, the rule before issue 17) unless its own evidence is strong
+    (``strong_coverage``, ``strong_inlier_ratio``, ``strong_pv_score``).
     Why distinct views (issue 17): near-duplicate database images (neighbouring frames of a recording, the
     cutouts of one scan) give near-identical poses, right or wrong; 2-4 such "agreeing" neighbours let wrong
     poses of an unmapped room through. Counted per view, a RIGHT kitchen answer's ten candidates are one
@@ -249,8 +250,13 @@ class AcceptanceConfig:
     and the redkitchen near/wide splits (benchmarks/densepv.py); the tune cases confirm them (margin >= 1.1
     with distinct views, >= 1.2 with per-image votes: 0 wrong; strong ratio 0.09-0.4: the same decisions).
     Absolute PV scores are not comparable across data (sensor, texture, point density), so no absolute PV
-    threshold is used by default. Look-alike rooms with identical furniture and prints (the synthetic
-    building's floors) defeat any rule on match evidence: restrict retrieval to the floor when it is known.
+    threshold is used by default. Look-alike rooms with identical prints, doors and carpets (the synthetic
+    building's floors with ``decor="shared"``) defeat any rule on match evidence: the wrong answers accepted
+    there have >= 92 % of their PnP inliers on a texture the database shows too (benchmarks/unmapped.py
+    ``lookalike``), and no measured evidence (DensePV agreement over the whole query, rendered extent, error
+    inside vs outside the inlier area, inlier margin over the runner-up pose) separates them from right
+    real-frame answers (benchmarks/RESULTS.md "Unmapped places"): restrict retrieval to the floor when it is
+    known.
     """
 
     enabled: bool = True

@@ -9,8 +9,9 @@ self-similar buildings are as high as those of right ones), so the rule combines
   * the PV margin: its DensePV score must beat the best score of a pose that disagrees with it;
   * support from INDEPENDENT evidence: the top candidates that reach the same pose (within
     ``agree_position_m`` / ``agree_rotation_deg``) vote once per distinct database VIEW (``same_view``:
-    database cameras within ``same_view_m`` and ``same_view_deg`` are one view, so neighbouring frames of
-    one recording, which give near-identical right or wrong poses, are one vote, not five);
+    images of one scan, i.e. the cutouts of a panorama, and database cameras within ``same_view_m`` and
+    ``same_view_deg`` are one view, so neighbouring frames of one recording, which give near-identical right
+    or wrong poses, are one vote, not five);
   * a pose without support from a second view is still accepted when its own evidence is strong
     (``strong_coverage``, ``strong_inlier_ratio`` or ``strong_pv_score``).
 Every input is in the query's log (``CandidateResult.evidence``), so ``decide`` can be replayed offline
