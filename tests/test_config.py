@@ -56,6 +56,19 @@ def test_valid_values_are_converted_to_the_field_type():
     assert cfg.baselines.match_ratio is None
 
 
+def test_off_values_of_acceptance_thresholds_load(tmp_path):
+    """"off" is inf for the strong_* fallbacks (the rule before issue 17): such a config, e.g. the one a
+    database stored at build time, must load and replay (it once failed the Fraction range check)."""
+    cfg = get_config().replace(**{"acceptance.strong_coverage": float("inf"), "acceptance.distinct_views": "image"})
+    cfg.save(tmp_path / "c.json")
+    assert "Infinity" in (tmp_path / "c.json").read_text()
+    assert Config.load(tmp_path / "c.json").acceptance.strong_coverage == float("inf")
+    with pytest.raises(InLocError, match="acceptance.strong_coverage: must be >= 0"):
+        get_config().replace(**{"acceptance.strong_coverage": -0.1})
+    with pytest.raises(InLocError, match="did you mean 'scan_or_pose'"):
+        get_config().replace(**{"acceptance.distinct_views": "scan_or_pos"})
+
+
 def test_set_strings_parsed_to_the_field_type():
     cfg = get_config().replace_text({
         "retrieval.top_k": "7", "pv.render_scale": "0.25", "homography.enabled": "false",
