@@ -657,8 +657,10 @@ class Localizer:
 
     def _fine_matches(self, st: "_QueryState", order: np.ndarray) -> None:
         todo = [int(k) for k in order if int(k) not in st.fine]
-        ms = thread_map(lambda k: match_coarse_to_fine(st.grids, self.store.read_grids(int(st.idx[k]), self.shard_size),
-                                                       self.config.matching), todo, self.config.num_threads)
+        # fine level read as stored (float16 by default): the matcher converts only the cells it compares
+        ms = thread_map(lambda k: match_coarse_to_fine(
+            st.grids, self.store.read_grids(int(st.idx[k]), self.shard_size, fine_float16=True),
+            self.config.matching), todo, self.config.num_threads)
         st.fine.update(zip(todo, ms))
 
     def _poses(self, st: "_QueryState", order: np.ndarray) -> None:

@@ -232,9 +232,11 @@ class Store:
             raise InLocError(f"database image {index} is not in its feature shard (damaged store?)", f.filename)
         return f[key]
 
-    def read_grids(self, index: int, shard_size: int, coarse_only: bool = False) -> DenseGrids:
-        """Dense grids of the database image at ``index`` (index order = names.json)."""
-        return read_grids(self._item(index, shard_size)["grids"], coarse_only)
+    def read_grids(self, index: int, shard_size: int, coarse_only: bool = False,
+                   fine_float16: bool = False) -> DenseGrids:
+        """Dense grids of the database image at ``index`` (index order = names.json); ``fine_float16``:
+        see ``inloc.features.grids.read_grids``."""
+        return read_grids(self._item(index, shard_size)["grids"], coarse_only, fine_float16)
 
     def fine_cells(self, index: int, shard_size: int) -> int:
         """Number of fine grid cells of image ``index`` (from the dataset's shape: nothing is read)."""

@@ -192,22 +192,32 @@ def write_grids(group, grids: DenseGrids) -> None:
     group.attrs["image_size"] = np.asarray(grids.image_size, np.int64)
 
 
-def read_grids(group, coarse_only: bool = False) -> DenseGrids:
+def read_grids(group, coarse_only: bool = False, fine_float16: bool = False) -> DenseGrids:
     """Inverse of :func:`write_grids`. ``coarse_only`` skips reading the (large) fine level: the
-    result has an empty fine grid (re-ranking many candidates needs only the coarse one)."""
-    missing = [n for n in _ARRAYS if n not in group]
-    if missing or "coarse_shape" not in group.attrs:
-        raise InLocError(f"dense grids incomplete (missing {missing or ['attributes']})",
-                         f"{group.file.filename}:{group.name}")
+    result has an empty fine grid (re-ranking many candidates needs only the coarse one).
+    ``fine_float16``: a float16-stored fine level stays float16 (for ``match_coarse_to_fine``, which
+    converts only the cells its windows compare: converting a whole 640x480 fine grid costs more than
+    reading it).
+
+    Each HDF5 lookup costs tens of microseconds and a query reads hundreds of grids: every dataset and
+    attribute is looked up once (a missing one surfaces as KeyError, reported below)."""
     names = _ARRAYS[:3] if coarse_only else _ARRAYS
-    a = {n: group[n][()] for n in names}
-    for n in ("coarse", "fine"):  # float16 storage (``for_storage``): matching works in float32
-        if n in a and a[n].dtype == np.float16:
+    try:
+        ds = {n: group[n] for n in _ARRAYS}
+        attrs = group.attrs
+        shapes = {k: tuple(attrs[k]) for k in ("coarse_shape", "fine_shape", "image_size")}
+    except KeyError:
+        missing = [n for n in _ARRAYS if n not in group]
+        raise InLocError(f"dense grids incomplete (missing {missing or ['attributes']})",
+                         f"{group.file.filename}:{group.name}") from None
+    a = {n: ds[n][()] for n in names}
+    for n in ("coarse",) if fine_float16 else ("coarse", "fine"):  # float16 storage (``for_storage``):
+        if n in a and a[n].dtype == np.float16:                     # matching works in float32
             a[n] = _to_float32(a[n])
     if coarse_only:
-        d = group["fine"].shape[1]
-        a.update(fine=np.zeros((0, d), group["fine"].dtype), fine_xy=np.zeros((0, 2), np.float32),
+        d = ds["fine"].shape[1]
+        a.update(fine=np.zeros((0, d), ds["fine"].dtype), fine_xy=np.zeros((0, 2), np.float32),
                  fine_valid=np.zeros(0, bool))
-    return DenseGrids(a["coarse"], a["coarse_xy"], tuple(group.attrs["coarse_shape"]), a["coarse_valid"],
-                      a["fine"], a["fine_xy"], (0, 0) if coarse_only else tuple(group.attrs["fine_shape"]),
-                      a["fine_valid"], tuple(group.attrs["image_size"]))
+    return DenseGrids(a["coarse"], a["coarse_xy"], shapes["coarse_shape"], a["coarse_valid"],
+                      a["fine"], a["fine_xy"], (0, 0) if coarse_only else shapes["fine_shape"],
+                      a["fine_valid"], shapes["image_size"])

@@ -16,6 +16,7 @@ Binary (packed) descriptors: similarity = 1 - Hamming / bits.
 """
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -181,22 +182,53 @@ def fine_windows(g: DenseGrids, coarse_idx: np.ndarray, n: int) -> np.ndarray:
     return W
 
 
-def _window_sims(q: DenseGrids, db: DenseGrids, Wq: np.ndarray, Wd: np.ndarray) -> np.ndarray:
-    """(M, Kq, Kd) similarities between the fine cells of paired windows; invalid = _NEG."""
+def _fine_f32(g: DenseGrids) -> torch.Tensor:
+    """Fine descriptors as float32 rows whose dot products give the similarity: binary grids unpacked to
+    +-1 (Hamming similarity 1 - h/bits = (1 + <a, b>/bits) / 2, see ``_window_sims``)."""
+    if g.binary:
+        return torch.from_numpy(np.unpackbits(g.fine, axis=1).astype(np.float32) * 2 - 1)
+    return torch.from_numpy(g.fine)
+
+
+def _rows_f32(g: DenseGrids, W: np.ndarray) -> tuple[torch.Tensor, np.ndarray | None]:
+    """The float32 rows the windows ``W`` compare, and the map from fine-cell index to row (index -1 and
+    cells outside ``W`` map to -1; None = identity). A float16 fine grid (``read_grids(fine_float16=True)``)
+    is converted on the windows' cells only (exact: float16 -> float32 loses nothing)."""
+    if g.fine.dtype != np.float16:
+        return _fine_f32(g), None
+    mask = np.zeros(len(g.fine) + 1, bool)
+    mask[W] = True                                        # (W = -1 marks the extra last entry)
+    mask[-1] = False
+    used = np.flatnonzero(mask)
+    lut = np.full(len(g.fine) + 1, -1, np.int64)         # lut[-1] (a -1 entry of W) stays -1
+    lut[used] = np.arange(len(used))
+    f16 = torch.from_numpy(np.ascontiguousarray(g.fine))
+    return f16.index_select(0, torch.from_numpy(used)).float(), lut
+
+
+def _fine_as_f32(g: DenseGrids) -> DenseGrids:
+    if g.fine.dtype != np.float16:
+        return g
+    return dataclasses.replace(g, fine=torch.from_numpy(np.ascontiguousarray(g.fine)).float().numpy())
+
+
+def _gather(f: torch.Tensor, W: np.ndarray) -> torch.Tensor:
+    """(M, K, D) rows ``W`` of ``f`` (-1 read as row 0). index_select on the flat indices: torch's
+    advanced indexing with a 2-D index measured 4x slower for the same copy."""
+    return f.index_select(0, torch.from_numpy(np.maximum(W, 0).ravel())).view(*W.shape, f.shape[1])
+
+
+def _window_sims(q: DenseGrids, db: DenseGrids, Wq: np.ndarray, Wd: np.ndarray,
+                 fq: torch.Tensor | None = None, fd: torch.Tensor | None = None) -> np.ndarray:
+    """(M, Kq, Kd) similarities between the fine cells of paired windows; invalid = _NEG. ``fq`` / ``fd``:
+    the grids' ``_fine_f32`` rows when already computed."""
+    # Hamming similarity 1 - h/bits = (1 + <a, b>/bits) / 2 for +-1 vectors: unpacking the bits lets the
+    # same batched matmul as the float path do the work (numpy XOR + popcount was 2-5x slower)
+    fq = _fine_f32(q) if fq is None else fq
+    fd = _fine_f32(db) if fd is None else fd
+    S = torch.bmm(_gather(fq, Wq), _gather(fd, Wd).transpose(1, 2))
     if q.binary:
-        # Hamming similarity 1 - h/bits = (1 + <a, b>/bits) / 2 for +-1 vectors: unpacking the bits lets
-        # the same batched matmul as the float path do the work (numpy XOR + popcount was 2-5x slower)
-        bits = q.fine.shape[1] * 8
-        fq = torch.from_numpy(np.unpackbits(q.fine, axis=1).astype(np.float32) * 2 - 1)
-        fd = torch.from_numpy(np.unpackbits(db.fine, axis=1).astype(np.float32) * 2 - 1)
-    else:
-        fq = torch.from_numpy(q.fine)
-        fd = torch.from_numpy(db.fine)
-    A = fq[torch.from_numpy(np.maximum(Wq, 0))]
-    B = fd[torch.from_numpy(np.maximum(Wd, 0))]
-    S = torch.bmm(A, B.transpose(1, 2))
-    if q.binary:
-        S = 0.5 + S * (0.5 / bits)
+        S = 0.5 + S * (0.5 / (q.fine.shape[1] * 8))
     S = S.numpy()
     S[Wq < 0] = _NEG                                    # invalid query cells (rows)...
     np.copyto(S, _NEG, where=(Wd < 0)[:, None, :])      # ...and database cells (columns), in place
@@ -206,6 +238,16 @@ def _window_sims(q: DenseGrids, db: DenseGrids, Wq: np.ndarray, Wd: np.ndarray) 
 def _fine_mutual(S: np.ndarray, Wq: np.ndarray, Wd: np.ndarray, mutual: bool):
     m, i, j, best = mutual_best(S, mutual)
     return Wq[m, i], Wd[m, j], best
+
+
+def compact_windows(W: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each window's valid cells first, in their window order (the -1 entries last), and their counts.
+
+    Mutual NN inside a window pair depends only on its valid cells and their order (first on ties), so the
+    compacted windows, cut to the longest one, give the same pairs at a fraction of the products where
+    many cells are invalid (synthetic views: ~2/3 of the fine cells are low-contrast)."""
+    order = np.argsort(W < 0, axis=1, kind="stable")
+    return np.take_along_axis(W, order, 1), (W >= 0).sum(1)
 
 
 # ------------------------------------------------------------------------------ sub-cell refinement
@@ -282,11 +324,29 @@ def local_windows(g: DenseGrids, idx: np.ndarray, r: int) -> np.ndarray:
 
 def _windowed_matches(q: DenseGrids, db: DenseGrids, Wq_all: np.ndarray, Wd_all: np.ndarray,
                       cfg: MatchingConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Mutual NN inside each pair of windows, batched; unique (query cell, db cell) pairs."""
-    out_q, out_d, out_s = [], [], []
-    for s in range(0, len(Wq_all), max(1, cfg.chunk)):  # memory-bounded batches of windows
-        Wq, Wd = Wq_all[s:s + cfg.chunk], Wd_all[s:s + cfg.chunk]
-        a, b, sim = _fine_mutual(_window_sims(q, db, Wq, Wd), Wq, Wd, cfg.mutual)
+    """Mutual NN inside each pair of windows, batched; unique (query cell, db cell) pairs, by cell index.
+
+    ``cfg.compact_windows``: windows compacted to their valid cells (:func:`compact_windows`) and batched by
+    similar length (each batch cut to its longest window): same pairs and similarities (each is the same
+    float32 dot product whichever batch computes it), far fewer products where cells are invalid."""
+    (fq, lq), (fd, ld) = _rows_f32(q, Wq_all), _rows_f32(db, Wd_all)
+    if len(fq) == 0 or len(fd) == 0:                        # no valid cell in any window
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.float32)
+    if cfg.compact_windows and len(Wq_all):
+        (Wq_all, nq), (Wd_all, nd) = compact_windows(Wq_all), compact_windows(Wd_all)
+        keep = np.flatnonzero((nq > 0) & (nd > 0))          # a window pair without valid cells gives nothing
+        order = keep[np.argsort(nq[keep] * nd[keep], kind="stable")]
+        step = max(1, min(cfg.chunk, cfg.compact_batch))
+        batches = [order[s:s + step] for s in range(0, len(order), step)]
+        cut = [(int(nq[b].max()), int(nd[b].max())) for b in batches]
+        batches = [(Wq_all[b, :kq], Wd_all[b, :kd]) for b, (kq, kd) in zip(batches, cut)]
+    else:
+        batches = [(Wq_all[s:s + cfg.chunk], Wd_all[s:s + cfg.chunk])  # memory-bounded batches of windows
+                   for s in range(0, len(Wq_all), max(1, cfg.chunk))]
+    out_q, out_d, out_s = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)], [np.zeros(0, np.float32)]
+    for Wq, Wd in batches:
+        S = _window_sims(q, db, Wq if lq is None else lq[Wq], Wd if ld is None else ld[Wd], fq, fd)
+        a, b, sim = _fine_mutual(S, Wq, Wd, cfg.mutual)
         out_q.append(a)
         out_d.append(b)
         out_s.append(sim)
@@ -302,6 +362,8 @@ def match_coarse_to_fine(q: DenseGrids, db: DenseGrids, cfg: MatchingConfig) -> 
     With ``cfg.fine_subsample = k > 1`` the fine level is matched on every k-th fine cell, then once more
     at full fine resolution inside (2k-1)^2-cell windows around each match (a finer last level only
     where there are matches: a stride-4 grid at about the cost of a stride-8 one).
+    A float16 fine level (a database grid read with ``fine_float16``) gives the same matches as its
+    float32 conversion.
     """
     if q.binary != db.binary or q.coarse.shape[1] != db.coarse.shape[1] or q.fine.shape[1] != db.fine.shape[1]:
         raise InLocError(f"incompatible grids: query {q.coarse.dtype}{q.coarse.shape[1:]} / "
@@ -320,5 +382,7 @@ def match_coarse_to_fine(q: DenseGrids, db: DenseGrids, cfg: MatchingConfig) -> 
         qi, di, sim = _windowed_matches(q, db, local_windows(q, qi, k - 1), local_windows(db, di, k - 1), cfg)
     if len(qi) == 0:
         return _empty(cp)
+    if cfg.refine != "none":  # the sub-cell fit reads neighbouring cells' descriptors in float32
+        q, db = _fine_as_f32(q), _fine_as_f32(db)
     q_xy, db_xy = refine_subcell(q, db, qi, di, sim, cfg.refine)
     return Matches(q_xy, db_xy, sim, cp, qi, di)
