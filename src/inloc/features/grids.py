@@ -18,6 +18,7 @@ import dataclasses
 from dataclasses import dataclass
 
 import cv2
+import h5py
 import numpy as np
 
 from ..config import DenseFeatureConfig
@@ -192,6 +193,17 @@ def write_grids(group, grids: DenseGrids) -> None:
     group.attrs["image_size"] = np.asarray(grids.image_size, np.int64)
 
 
+def _read_whole(obj) -> np.ndarray:
+    """A whole dataset or attribute (low-level h5py id) into a new array."""
+    a = np.empty(obj.shape, obj.dtype)
+    if a.size:
+        if isinstance(obj, h5py.h5d.DatasetID):
+            obj.read(h5py.h5s.ALL, h5py.h5s.ALL, a)
+        else:
+            obj.read(a)
+    return a
+
+
 def read_grids(group, coarse_only: bool = False, fine_float16: bool = False) -> DenseGrids:
     """Inverse of :func:`write_grids`. ``coarse_only`` skips reading the (large) fine level: the
     result has an empty fine grid (re-ranking many candidates needs only the coarse one).
@@ -199,18 +211,19 @@ def read_grids(group, coarse_only: bool = False, fine_float16: bool = False) -> 
     converts only the cells its windows compare: converting a whole 640x480 fine grid costs more than
     reading it).
 
-    Each HDF5 lookup costs tens of microseconds and a query reads hundreds of grids: every dataset and
-    attribute is looked up once (a missing one surfaces as KeyError, reported below)."""
-    names = _ARRAYS[:3] if coarse_only else _ARRAYS
+    Read through h5py's low-level API: a query reads hundreds of grids, and the high-level objects cost
+    ~1 ms per coarse grid (3 small datasets + 3 attributes) against ~0.3 ms this way."""
+    gid = group.id
     try:
-        ds = {n: group[n] for n in _ARRAYS}
-        attrs = group.attrs
-        shapes = {k: tuple(attrs[k]) for k in ("coarse_shape", "fine_shape", "image_size")}
+        ds = {n: h5py.h5d.open(gid, n.encode()) for n in _ARRAYS}
+        shapes = {k: tuple(int(v) for v in _read_whole(h5py.h5a.open(gid, k.encode())))
+                  for k in ("coarse_shape", "fine_shape", "image_size")}
     except KeyError:
         missing = [n for n in _ARRAYS if n not in group]
         raise InLocError(f"dense grids incomplete (missing {missing or ['attributes']})",
                          f"{group.file.filename}:{group.name}") from None
-    a = {n: ds[n][()] for n in names}
+    names = _ARRAYS[:3] if coarse_only else _ARRAYS
+    a = {n: _read_whole(ds[n]) for n in names}
     for n in ("coarse",) if fine_float16 else ("coarse", "fine"):  # float16 storage (``for_storage``):
         if n in a and a[n].dtype == np.float16:                     # matching works in float32
             a[n] = _to_float32(a[n])
