@@ -192,9 +192,10 @@ def _fine_f32(g: DenseGrids) -> torch.Tensor:
 
 def _rows_f32(g: DenseGrids, W: np.ndarray) -> tuple[torch.Tensor, np.ndarray | None]:
     """The float32 rows the windows ``W`` compare, and the map from fine-cell index to row (index -1 and
-    cells outside ``W`` map to -1; None = identity). A float16 fine grid (``read_grids(fine_float16=True)``)
-    is converted on the windows' cells only (exact: float16 -> float32 loses nothing)."""
-    if g.fine.dtype != np.float16:
+    cells outside ``W`` map to -1; None = identity, a float32 grid used as it is). Binary grids are
+    unpacked and float16 ones (``read_grids(fine_float16=True)``) converted on the windows' cells only: the
+    same rows as converting the whole grid (float16 -> float32 is exact), without the whole-grid pass."""
+    if not g.binary and g.fine.dtype != np.float16:
         return _fine_f32(g), None
     mask = np.zeros(len(g.fine) + 1, bool)
     mask[W] = True                                        # (W = -1 marks the extra last entry)
@@ -202,6 +203,8 @@ def _rows_f32(g: DenseGrids, W: np.ndarray) -> tuple[torch.Tensor, np.ndarray | 
     used = np.flatnonzero(mask)
     lut = np.full(len(g.fine) + 1, -1, np.int64)         # lut[-1] (a -1 entry of W) stays -1
     lut[used] = np.arange(len(used))
+    if g.binary:
+        return torch.from_numpy(np.unpackbits(g.fine[used], axis=1).astype(np.float32) * 2 - 1), lut
     f16 = torch.from_numpy(np.ascontiguousarray(g.fine))
     return f16.index_select(0, torch.from_numpy(used)).float(), lut
 
