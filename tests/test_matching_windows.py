@@ -119,3 +119,19 @@ def test_float16_fine_level_gives_the_float32_matches(refine, tmp_path):
         for x, y in ((a.q_idx, b.q_idx), (a.db_idx, b.db_idx), (a.sim, b.sim), (a.q_xy, b.q_xy),
                      (a.db_xy, b.db_xy)):
             np.testing.assert_array_equal(x, y)
+
+
+def test_read_grids_reports_what_is_missing(tmp_path):
+    from inloc.errors import InLocError
+
+    g = _synthetic_grids(np.random.default_rng(0), False, 0.5)
+    with h5py.File(tmp_path / "g.h5", "w") as f:
+        for name in ("no_fine_xy", "no_attr"):
+            write_grids(f.create_group(name), g)
+        del f["no_fine_xy/fine_xy"]
+        del f["no_attr"].attrs["fine_shape"]
+    with h5py.File(tmp_path / "g.h5", "r") as f:
+        with pytest.raises(InLocError, match="fine_xy"):
+            read_grids(f["no_fine_xy"], coarse_only=True)        # checked even when not read
+        with pytest.raises(InLocError, match="attributes"):
+            read_grids(f["no_attr"])
