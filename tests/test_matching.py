@@ -356,3 +356,19 @@ def test_inlier_matches_keeps_the_two_planes_only():
     assert len(inlier_matches(m, (640, 480), (640, 480), 1000, cfg)) == 0
     cfg.enabled = False
     assert len(inlier_matches(m, (640, 480), (640, 480), 1000, cfg)) == len(m)
+
+
+def test_fine_matches_from_the_batched_coarse_pairs(pair):
+    """The localizer hands the fine level the coarse pairs its re-ranking found (batched, padded): the same
+    fine matches as recomputing them per image."""
+    from inloc.config import MatchingConfig
+    from inloc.matching.coarse_to_fine import CoarseCells, coarse_mutual_nn_many, match_coarse_to_fine
+
+    q, dbs = _grids(pair[0]), [_grids(pair[1]), _grids(cv2.resize(skimage.data.coffee(), (640, 480)))]
+    got = coarse_mutual_nn_many(CoarseCells.of(q), [CoarseCells.of(g) for g in dbs], 16)
+    for g, (pairs, _) in zip(dbs, got):
+        a = match_coarse_to_fine(q, g, MatchingConfig())
+        b = match_coarse_to_fine(q, g, MatchingConfig(), pairs)
+        assert len(a.sim) > 0
+        for f in ("q_xy", "db_xy", "sim", "coarse_pairs", "q_idx", "db_idx"):
+            assert np.array_equal(getattr(a, f), getattr(b, f)), f

@@ -406,6 +406,7 @@ class _QueryState:
     n_h: np.ndarray = None                # homography inliers per shortlisted image, -1 = not verified
     pruned: set = field(default_factory=set)              # skipped by homography.prune (cannot reach the top)
     cells: CoarseCells | None = None      # the query's coarse cells (coarse re-ranking)
+    coarse: dict[int, np.ndarray] = field(default_factory=dict)    # coarse mutual-NN pairs found re-ranking
     fine: dict[int, Matches] = field(default_factory=dict)         # fine matches of candidates
     pnp_in: dict[int, Matches] = field(default_factory=dict)       # the matches each P3P got (pnp.input)
     poses: dict[int, PoseEstimate] = field(default_factory=dict)   # P3P-LO-RANSAC per candidate
@@ -626,6 +627,7 @@ class Localizer:
             chunks = [cells[s:s + b] for s in range(0, len(cells), b)]
             pairs = [p for ch in thread_map(lambda ch: coarse_mutual_nn_many(st.cells, ch, b), chunks, thr)
                      for p in ch]
+            st.coarse.update((k, pr) for k, (pr, _) in zip(todo, pairs))  # the fine level starts from them
         with timer("homography"):
             matches = {k: coarse_cell_matches(st.grids, pr, c.all_xy, sim) for k, c, (pr, sim)
                        in zip(todo, cells, pairs)}
@@ -663,7 +665,7 @@ class Localizer:
         # fine level read as stored (float16 by default): the matcher converts only the cells it compares
         ms = thread_map(lambda k: match_coarse_to_fine(
             st.grids, self.store.read_grids(int(st.idx[k]), self.shard_size, fine_float16=True),
-            self.config.matching), todo, self.config.num_threads)
+            self.config.matching, st.coarse.get(k)), todo, self.config.num_threads)
         st.fine.update(zip(todo, ms))
 
     def _poses(self, st: "_QueryState", order: np.ndarray) -> None:

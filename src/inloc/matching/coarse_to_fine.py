@@ -359,20 +359,22 @@ def _windowed_matches(q: DenseGrids, db: DenseGrids, Wq_all: np.ndarray, Wd_all:
 
 
 # ------------------------------------------------------------------------------ entry point
-def match_coarse_to_fine(q: DenseGrids, db: DenseGrids, cfg: MatchingConfig) -> Matches:
+def match_coarse_to_fine(q: DenseGrids, db: DenseGrids, cfg: MatchingConfig,
+                         coarse_pairs: np.ndarray | None = None) -> Matches:
     """Dense coarse-to-fine matches between query grids ``q`` and database grids ``db``.
 
     With ``cfg.fine_subsample = k > 1`` the fine level is matched on every k-th fine cell, then once more
     at full fine resolution inside (2k-1)^2-cell windows around each match (a finer last level only
     where there are matches: a stride-4 grid at about the cost of a stride-8 one).
     A float16 fine level (a database grid read with ``fine_float16``) gives the same matches as its
-    float32 conversion.
+    float32 conversion. ``coarse_pairs``: this pair's ``coarse_mutual_nn``, when already computed (the
+    localizer's coarse re-ranking finds them for the whole shortlist).
     """
     if q.binary != db.binary or q.coarse.shape[1] != db.coarse.shape[1] or q.fine.shape[1] != db.fine.shape[1]:
         raise InLocError(f"incompatible grids: query {q.coarse.dtype}{q.coarse.shape[1:]} / "
                          f"{q.fine.shape[1:]}, database {db.coarse.dtype}{db.coarse.shape[1:]} / "
                          f"{db.fine.shape[1:]}")
-    cp = coarse_mutual_nn(q, db)
+    cp = coarse_mutual_nn(q, db) if coarse_pairs is None else coarse_pairs
     if len(cp) == 0:
         return _empty(cp)
     k = max(1, int(cfg.fine_subsample))
