@@ -612,7 +612,7 @@ class Localizer:
         thr = cfg.num_threads
         if cfg.homography.rerank_level != "coarse":
             def fine_verified(k: int) -> int:
-                dbg = self.store.read_grids(int(st.idx[k]), self.shard_size)
+                dbg = self.store.read_grids(int(st.idx[k]), self.shard_size, fine_float16=True)
                 m = match_coarse_to_fine(st.grids, dbg, cfg.matching)
                 st.fine[k] = m
                 return verify(m, st.grids.image_size, dbg.image_size, len(dbg.fine), cfg.homography).n_inliers
