@@ -168,8 +168,10 @@ class HomographyConfig:
                                       # >= early_min_agreeing agreeing candidates; else verify the rest of
                                       # the shortlist as usual (0 = the whole shortlist at once, paper)
     early_min_agreeing: PosInt = 3       # agreeing candidates an early answer needs (acceptance's n_agreeing)
-    early_top: PosInt = 5                # candidates the first stage poses and verifies (<= rerank_top); the
-                                         # full stage adds the rest of its top rerank_top
+    early_top: PosInt = 10               # candidates the first stage poses and verifies (<= rerank_top); the
+                                         # full stage adds the rest of its top rerank_top. 5 measured faster
+                                         # (real wide0.75 1.02 vs 1.12 s) but lost 0.25 m answers whose best
+                                         # candidate was 6th-10th of the head (wide1.0: 15 vs 18 of 30)
 
 
 @dataclass
