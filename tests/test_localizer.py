@@ -191,6 +191,10 @@ def test_store_keeps_shuffled_scan_points_for_densepv(tiny_building, tiny_db):
     assert np.array_equal(xyz, ref[0]) and np.array_equal(rgb, ref[1])
     pts = loc.points_for(loc.db[0], loc.db[0].pose)               # the localizer renders the stored points
     assert len(pts[0]) > 0 and isinstance(loc._points.cache.get(scan)[0], np.memmap)
+    # ... and the culling cells the build computed from them
+    from inloc.verify.points import bin_points
+    cells = loc.store.read_cells(scan)
+    assert cells is not None and np.array_equal(cells["order"], bin_points(xyz, loc.config.pv.cull_grid).order)
 
 
 def test_coarse_grid_cache_is_bounded_and_exact(tiny_db):

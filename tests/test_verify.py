@@ -540,3 +540,20 @@ def test_frustum_culling_renders_the_same_image(room):
             assert len(b[0]) <= len(a[0]) and np.isfinite(b[0]).all()
             kept.append(len(b[0]) / len(a[0]))
         assert np.median(kept) < 0.6                               # a 60 deg camera sees part of the room
+
+
+def test_culling_cells_round_trip_and_stored_cells_are_used(room):
+    from inloc.verify.points import Cells, bin_points
+    xyz, rgb, cam, _, _ = room
+    c = bin_points(xyz, 8)
+    d = Cells.from_arrays(c.arrays())
+    assert all(np.array_equal(getattr(c, f), getattr(d, f)) for f in ("order", "start", "lo", "size", "occupied"))
+    assert d.grid == 8
+    scans = {"a": Scan("a", "F1", ArrayPoints(xyz, rgb))}
+    calls = []
+    # as in a store: the stored points and the cells the build computed from them
+    cache = ScanCache(scans, 2, stored=lambda s: (xyz, rgb), stored_cells=lambda s: calls.append(s) or c.arrays())
+    assert cache.get("a")[0] is xyz
+    assert cache.cells("a", 8) is not c and np.array_equal(cache.cells("a", 8).order, c.order)
+    assert calls == ["a"]              # read once, then cached
+    assert cache.cells("a", 6).grid == 6  # another grid: binned here

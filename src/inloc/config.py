@@ -206,6 +206,7 @@ class PVConfig:
     cache_scans: NonNegInt = 16                # scan point clouds kept in memory by the localizer
     cull_grid: NonNegInt = 16                  # > 0: frustum culling on a G^3 grid per scan (the same rendering,
                                             # less work: verify/points.py); 0 = every point to the renderer
+    cull_cache_mb: NonNegFloat = 512           # binned scans kept for culling (4 bytes a point: 512 MB = 134 M points)
     splat: PosInt = 1                       # point splat size in pixels (1 = paper)
     fill_holes: bool = False                # inpaint blank pixels before DenseSIFT (paper footnote)
     sift_bin: PosInt = 8

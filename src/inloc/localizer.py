@@ -41,7 +41,7 @@ from .store import Store
 from .runlog import TASK_FAILED
 from .threads import pin_library_threads, thread_map
 from .verify.acceptance import CandidateEvidence, decide, inlier_spread
-from .verify.points import CandidatePoints, check_scans, shuffled
+from .verify.points import CandidatePoints, bin_points, check_scans, shuffled
 from .verify.pv import PVResult, verify_candidates
 from .verify.render import render_camera
 
@@ -291,6 +291,10 @@ def _store_scan_points(store: Store, dataset: Dataset, config: Config, progress:
     points = pool.map(_scan_points, scans, cap) if pool is not None else map(_scan_points, scans, cap)
     for s, pts in tqdm(zip(todo, points), total=len(todo), desc="scan points", disable=not progress):
         store.write_points(s, *pts)
+    if config.pv.cull_grid > 0:  # culling cells (``verify.points.Cells``), also for scans stored before them
+        for s in tqdm([s for s in names if store.has_points(s) and store.read_cells(s) is None],
+                      desc="scan cells", disable=not progress):
+            store.write_cells(s, bin_points(store.read_points(s)[0], config.pv.cull_grid).arrays())
 
 
 def _scan_points(scan, cap: int):
@@ -449,7 +453,8 @@ class Localizer:
         self.describer = load_global_describer(cfg, self.store.describer_path) \
             if cfg.retrieval.method == "densevlad" else make_global_describer(cfg, self.cnn)
         self.index = GlobalIndex.load(self.store.index_path)
-        self._points = CandidatePoints(dataset.scans, self.db, cfg.pv, stored=self.store.read_points)
+        self._points = CandidatePoints(dataset.scans, self.db, cfg.pv, stored=self.store.read_points,
+                                       stored_cells=self.store.read_cells)
         self._coarse_cache: OrderedDict[int, CoarseCells] = OrderedDict()
         self._coarse_bytes = 0
         self._coarse_lock = threading.Lock()

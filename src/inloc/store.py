@@ -100,6 +100,25 @@ class Store:
         safe = re.sub(r"[^A-Za-z0-9_.-]", "_", scan)[-60:] + "-" + hashlib.sha1(scan.encode()).hexdigest()[:10]
         return self.root / "points" / f"{safe}.xyz.npy", self.root / "points" / f"{safe}.rgb.npy"
 
+    def cells_path(self, scan: str) -> Path:
+        return self.points_paths(scan)[0].with_name(self.points_paths(scan)[0].name[:-len(".xyz.npy")] + ".cells.npz")
+
+    def write_cells(self, scan: str, arrays: dict[str, np.ndarray]) -> None:
+        """A scan's culling cells (``verify.points.Cells`` as arrays), next to its points."""
+        with atomic_path(self.cells_path(scan)) as tmp, open(tmp, "wb") as fh:
+            np.savez(fh, **arrays)
+
+    def read_cells(self, scan: str) -> dict[str, np.ndarray] | None:
+        """The stored culling cells of a scan, or None (a store built before them: computed when needed)."""
+        path = self.cells_path(scan)
+        if not path.is_file():
+            return None
+        try:
+            with np.load(path) as z:
+                return {k: z[k] for k in z.files}
+        except (OSError, ValueError) as e:
+            raise InLocError(f"cannot read stored culling cells ({e})", path) from None
+
     def has_points(self, scan: str) -> bool:
         return all(p.is_file() for p in self.points_paths(scan))
 

@@ -37,6 +37,7 @@ Points = tuple[np.ndarray, np.ndarray]  # (N,3) float32 world xyz, (N,3) uint8 r
 EMPTY: Points = (np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8))
 CULL_MARGIN_PX = 2.0  # the culling frustum is this much wider than the image (float32 projection vs float64 test)
 NEAR_M = 1e-3         # the renderer drops points nearer than this (``render.NEAR``)
+CULL_MAX_FRACTION = 0.5  # above this visible fraction a part is rendered whole (gather ~ render cost a point)
 
 
 def check_scans(dataset: Dataset, cfg: PVConfig) -> list[str]:
@@ -130,6 +131,15 @@ class Cells:
     def n_cells(self) -> int:
         return self.grid ** 3
 
+    def arrays(self) -> dict[str, np.ndarray]:
+        """For storage (``Store.write_cells``); ``Cells.from_arrays`` inverts it."""
+        return {"order": self.order, "start": self.start, "lo": self.lo, "size": self.size,
+                "occupied": self.occupied, "grid": np.array(self.grid)}
+
+    @classmethod
+    def from_arrays(cls, a: Mapping[str, np.ndarray]) -> "Cells":
+        return cls(a["order"], a["start"], a["lo"], a["size"], a["occupied"], int(a["grid"]))
+
 
 def bin_points(xyz: np.ndarray, grid: int) -> Cells:
     """The cells of a ``grid``^3 binning of ``xyz``'s bounding box."""
@@ -159,9 +169,13 @@ def bin_points(xyz: np.ndarray, grid: int) -> Cells:
 
 def culled(points: Points, cells: Cells, visible: np.ndarray, k: int) -> Points:
     """The points of the ``visible`` cells among the first ``k`` of ``points`` (their stored order), in
-    that order: exactly what the renderer would keep of the prefix, ties between equal depths included."""
+    that order: exactly what the renderer would keep of the prefix, ties between equal depths included.
+    When most points are visible (RGB-D frames near the candidate's view), gathering them costs more than
+    rendering the rest: then the prefix itself (the renderer drops the others, the same rendering)."""
     a, b = cells.start[visible], cells.start[visible + 1]
     lens = b - a
+    if lens.sum() > CULL_MAX_FRACTION * len(cells.order):
+        return points[0][:k], points[1][:k]
     # positions a_i .. b_i - 1 of every visible cell's group, concatenated
     pos = np.arange(int(lens.sum())) + np.repeat(a - np.concatenate([[0], np.cumsum(lens)[:-1]]), lens)
     sel = cells.order[pos]
@@ -201,12 +215,15 @@ class ScanCache:
     """Thread-safe LRU of loaded scan point clouds, each shuffled once (see the module docstring)."""
 
     def __init__(self, scans: Mapping[str, Scan], capacity: int, seed: int = 0,
-                 stored: Callable[[str], Points | None] | None = None, allow_missing: bool = False) -> None:
+                 stored: Callable[[str], Points | None] | None = None, allow_missing: bool = False,
+                 cells_mb: float = 512, stored_cells: Callable[[str], Mapping | None] | None = None) -> None:
         self.scans, self.capacity, self.seed, self.stored = scans, max(1, capacity), seed, stored
+        self.stored_cells = stored_cells          # cells the build stored (else binned here)
+        self.cells_bytes = int(cells_mb * 2**20)  # binned scans kept: binning costs ~80 ns a point, so keep
+        self._cells_used = 0                      # them longer than the (memory-mapped, cheap) points
         self.allow_missing = allow_missing  # a scan without points yields none (pv.missing_scans = "skip")
         self._cache: OrderedDict[str, Points] = OrderedDict()
-        self._cells: OrderedDict[tuple[str, int], Cells] = OrderedDict()  # own LRU: 4 bytes a point, kept
-                                                                         # longer than the (memory-mapped) points
+        self._cells: OrderedDict[tuple[str, int], Cells] = OrderedDict()  # own LRU, bounded in bytes
         self._lock = threading.Lock()
 
     def get(self, name: str) -> Points:
@@ -221,9 +238,13 @@ class ScanCache:
             if key in self._cells:
                 self._cells.move_to_end(key)
             else:
-                self._cells[key] = bin_points(pts[0], grid)
-                while len(self._cells) > 2 * self.capacity:
-                    self._cells.popitem(last=False)
+                a = self.stored_cells(name) if self.stored_cells is not None else None
+                c = Cells.from_arrays(a) if a is not None else None
+                ok = c is not None and c.grid == grid and len(c.order) == len(pts[0])
+                self._cells[key] = c if ok else bin_points(pts[0], grid)
+                self._cells_used += self._cells[key].order.nbytes
+                while self._cells_used > self.cells_bytes and len(self._cells) > 1:
+                    self._cells_used -= self._cells.popitem(last=False)[1].order.nbytes
             return self._cells[key]
 
     def _get(self, name: str) -> Points:
@@ -247,10 +268,12 @@ class CandidatePoints:
     """``points(db_image, pose)``: the coloured points DensePV renders for a candidate."""
 
     def __init__(self, scans: Mapping[str, Scan], db: Sequence[DatabaseImage], cfg: PVConfig,
-                 stored: Callable[[str], Points | None] | None = None) -> None:
+                 stored: Callable[[str], Points | None] | None = None,
+                 stored_cells: Callable[[str], Mapping | None] | None = None) -> None:
         self.cfg = cfg
         self.centres = scan_centres(db)
-        self.cache = ScanCache(scans, cfg.cache_scans, stored=stored, allow_missing=cfg.missing_scans == "skip")
+        self.cache = ScanCache(scans, cfg.cache_scans, stored=stored, allow_missing=cfg.missing_scans == "skip",
+                               cells_mb=cfg.cull_cache_mb, stored_cells=stored_cells)
 
     def __call__(self, db_image: DatabaseImage, pose: Pose | None, camera: Camera | None = None) -> Points:
         """With ``camera`` (the render camera) and ``pv.cull_grid`` > 0: only the points that can project
