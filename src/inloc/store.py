@@ -10,6 +10,8 @@ Layout of a store folder::
   points/<scan>.{xyz,rgb}.npy   each scan's coloured points for DensePV, shuffled (fixed seed) and capped at
                       ``pv.max_points``, uncompressed: memory-mapped at query time instead of decoding a
                       compressed .mat or re-registering an RGB-D frame per load
+  points/<scan>.cells.npz   the scan's points binned for DensePV's frustum culling (``verify.points.Cells``,
+                      ``pv.cull_grid``); optional: a store built before them bins a scan when first rendered
   weights.json        the CNN weights file the features were computed with (path, sha256), if a CNN is used
   global.h5           final global descriptors (after PCA-whitening)
   index.faiss         the retrieval index over them
