@@ -268,6 +268,28 @@ def test_speed_options_keep_the_tiny_answers(tiny_building, tiny_db, tiny_result
     assert any(r.evidence["n_verified"] < len(r.shortlist) for r in res)   # the options did skip work
 
 
+def test_head_stage_skips_densepv_only_when_it_cannot_stop(tiny_building, tiny_db):
+    """``homography.early_skip_pv``: a head stage whose poses hold no group of ``early_min_agreeing`` agreeing
+    candidates skips its DensePV; the answers are those of scoring the head anyway, and with a group size no
+    head can reach (so every query goes on to the whole shortlist) fewer candidates are rendered."""
+    ds = read_inloc_layout(tiny_building)
+    qs = [Query(q.name, q.image_path, q.camera) for q in ds.queries]
+    base = {"homography.rerank_first": 5, "homography.early_top": 3, "pv.dedup_position_m": 0.0}
+    runs = {}
+    for need in (2, 4):
+        for skip in (True, False):
+            loc = Localizer(tiny_db, get_config("default").replace(
+                **base, **{"homography.early_min_agreeing": need, "homography.early_skip_pv": skip}))
+            scored = []
+            orig = loc._densepv
+            loc._densepv = lambda st, order, orig=orig: (scored.append(len(order)), orig(st, order))[1]
+            runs[need, skip] = ([(r.status, r.db_name, None if r.pose is None else tuple(np.round(r.pose.t, 9)))
+                                 for r in map(loc.localize, qs)], len(scored))
+    for need in (2, 4):
+        assert runs[need, True][0] == runs[need, False][0]
+    assert runs[4, True][1] < runs[4, False][1]     # 4 agreeing of a 3-candidate head: never, so never scored
+
+
 def test_pnp_on_homography_inliers(tiny_building, tiny_db, tiny_results):
     """pnp.input = "homography_inliers" (paper): every PnP inlier of the answer is an inlier of a fresh
     homography verification of the candidate's fine matches, and the tiny queries still localize."""

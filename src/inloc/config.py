@@ -168,6 +168,8 @@ class HomographyConfig:
                                       # >= early_min_agreeing agreeing candidates; else verify the rest of
                                       # the shortlist as usual (0 = the whole shortlist at once, paper)
     early_min_agreeing: PosInt = 3       # agreeing candidates an early answer needs (acceptance's n_agreeing)
+    early_skip_pv: bool = True           # the head stage skips DensePV when no group of early_min_agreeing poses
+                                         # agrees (no early answer is possible); False = score the head anyway
     early_top: PosInt = 10               # candidates the first stage poses and verifies (<= rerank_top); the
                                          # full stage adds the rest of its top rerank_top. 5 measured faster
                                          # (real wide0.75 1.02 vs 1.12 s) but lost 0.25 m answers whose best

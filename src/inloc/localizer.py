@@ -40,7 +40,7 @@ from .retrieval.index import GlobalIndex
 from .store import Store
 from .runlog import TASK_FAILED
 from .threads import pin_library_threads, thread_map
-from .verify.acceptance import CandidateEvidence, decide, inlier_spread
+from .verify.acceptance import CandidateEvidence, agreeing, decide, inlier_spread
 from .verify.points import CandidatePoints, bin_points, check_scans, shuffled
 from .verify.pv import PVResult, verify_candidates
 from .verify.render import render_camera
@@ -568,6 +568,8 @@ class Localizer:
                 self._fine_matches(st, order)
             with timer("pnp"):
                 self._poses(st, order)
+            if n < stages[-1] and not self._may_stop_early(st, order):
+                continue  # no early answer possible: the head's DensePV would be wasted
             with timer("pv"):
                 self._densepv(st, order)
             cands = self._candidates(st, order)
@@ -664,6 +666,17 @@ class Localizer:
         ver = np.flatnonzero(st.n_h >= 0)
         order = ver[np.asarray(rerank(st.scores[ver], st.n_h[ver], self.config.homography), int)]
         return order if top is None else order[:top]
+
+    def _may_stop_early(self, st: "_QueryState", order: np.ndarray) -> bool:
+        """Can the head's answer stop the search? It needs ``early_min_agreeing`` candidates whose poses agree
+        (``acceptance.agreeing``), which DensePV does not change: without such a group, skip the head's DensePV
+        (``homography.early_skip_pv``) and go on with the whole shortlist."""
+        cfg = self.config
+        if not cfg.homography.early_skip_pv:
+            return True
+        ev = [c.evidence() for c in self._candidates(st, order)]
+        need = cfg.homography.early_min_agreeing
+        return any(len(agreeing(ev, i, cfg.acceptance)) >= need for i, e in enumerate(ev) if e.pose is not None)
 
     def _fine_matches(self, st: "_QueryState", order: np.ndarray) -> None:
         todo = [int(k) for k in order if int(k) not in st.fine]
