@@ -557,3 +557,21 @@ def test_culling_cells_round_trip_and_stored_cells_are_used(room):
     assert cache.cells("a", 8) is not c and np.array_equal(cache.cells("a", 8).order, c.order)
     assert calls == ["a"]              # read once, then cached
     assert cache.cells("a", 6).grid == 6  # another grid: binned here
+
+
+def test_dense_sift_where_gives_the_same_descriptors():
+    """``dense_sift(where=...)`` (DensePV computes only descriptors centred in the mask): the wanted ones are
+    bit-identical to the full grid's, the others 0."""
+    from inloc.features.dense_sift import descriptor_centres
+    rng = np.random.default_rng(2)
+    g = cv2.GaussianBlur(rng.random((97, 131)).astype(np.float32), (0, 0), 1.5)
+    for contrast, thr in (("mass", 0.005), ("l2", 0.5)):
+        full = dense_sift(g, 8, 4, 8 / 6, thr, root=True, contrast=contrast)
+        xs, ys = descriptor_centres(g.shape, 8, 4)
+        assert np.array_equal(xs, full.xs) and np.array_equal(ys, full.ys)
+        where = rng.random((len(ys), len(xs))) < 0.4
+        part = dense_sift(g, 8, 4, 8 / 6, thr, root=True, contrast=contrast, where=where)
+        assert np.array_equal(part.desc[where], full.desc[where]) and np.array_equal(part.norm[where], full.norm[where])
+        assert not part.desc[~where].any() and (full.desc[~where] != 0).any()
+    with pytest.raises(InLocError, match="where"):
+        dense_sift(g, 8, 4, 8 / 6, where=np.ones((3, 3), bool))

@@ -121,9 +121,19 @@ def normalize_sift(raw: np.ndarray, contrast_threshold: float = 0.0,
     return d.astype(np.float32), norm.astype(np.float32)
 
 
+def descriptor_centres(shape: tuple[int, int], bin_size: int, step: int) -> tuple[np.ndarray, np.ndarray]:
+    """(xs, ys) pixel centres of the descriptor grid ``dense_sift`` computes on an image of ``shape`` (h, w)."""
+    half = (N_BINS - 1) / 2 * bin_size
+    return grid_positions(shape[1], bin_size, step) + half, grid_positions(shape[0], bin_size, step) + half
+
+
 def dense_sift(gray: np.ndarray, bin_size: int, step: int, smooth_sigma: float | None = None,
-               contrast_threshold: float = 0.0, root: bool = True, contrast: str = "l2") -> DenseDescriptors:
-    """Dense (Root)SIFT of a float gray image (see the module docstring for the exact definition)."""
+               contrast_threshold: float = 0.0, root: bool = True, contrast: str = "l2",
+               where: np.ndarray | None = None) -> DenseDescriptors:
+    """Dense (Root)SIFT of a float gray image (see the module docstring for the exact definition).
+
+    ``where``: (ny, nx) bool, the descriptors wanted; the others come back 0 with norm 0 (the wanted ones are
+    the same, bit for bit: DensePV compares only descriptors centred in the rendered mask)."""
     gray = np.asarray(gray, np.float32)
     if gray.ndim != 2:
         raise InLocError(f"dense_sift expects a 2-D gray image, got {gray.shape}")
@@ -135,6 +145,16 @@ def dense_sift(gray: np.ndarray, bin_size: int, step: int, smooth_sigma: float |
     y0 = grid_positions(gray.shape[0], bin_size, step)
     ny, nx = len(y0), len(x0)
     w = bin_weights()
+    if where is not None:
+        if where.shape != (ny, nx):
+            raise InLocError(f"dense_sift: where has shape {where.shape}, the grid is {(ny, nx)}")
+        iy, ix = np.nonzero(where)
+        sub = _dense_sift_at(planes, y0[iy], x0[ix], bin_size, w, contrast_threshold, root, contrast)
+        desc = np.zeros((ny, nx, N_BINS * N_BINS * N_ORI), np.float32)
+        norm = np.zeros((ny, nx), np.float32)
+        desc[iy, ix], norm[iy, ix] = sub
+        half = (N_BINS - 1) / 2 * bin_size
+        return DenseDescriptors(desc, x0 + half, y0 + half, norm)
     # bin (by, bx) of every descriptor sits on one strided sub-grid of the planes: 16 slices, no gather;
     # written plane-major (contiguous writes), then one transpose to (ny, nx, by, bx, o)
     raw = np.empty((N_BINS, N_BINS, N_ORI, ny, nx), np.float32)
@@ -144,16 +164,33 @@ def dense_sift(gray: np.ndarray, bin_size: int, step: int, smooth_sigma: float |
             xs = slice(bx * bin_size, bx * bin_size + (nx - 1) * step + 1, step)
             np.multiply(planes[:, ys, xs], w[by] * w[bx], out=raw[by, bx])
     raw = np.ascontiguousarray(raw.reshape(N_BINS * N_BINS * N_ORI, ny, nx).transpose(1, 2, 0))
+    desc, norm = _normalize(raw, bin_size, contrast_threshold, root, contrast)
+    half = (N_BINS - 1) / 2 * bin_size
+    return DenseDescriptors(desc, x0 + half, y0 + half, norm)
+
+
+def _normalize(raw: np.ndarray, bin_size: int, contrast_threshold: float, root: bool,
+               contrast: str) -> tuple[np.ndarray, np.ndarray]:
+    """(descriptors, contrast norms) of raw (..., 128) histograms (step 5; the contrast measure)."""
     if contrast == "mass":  # VLFeat vl_dsift frame norm; zeroing is the same rule on another measure
         desc, _ = normalize_sift(raw, 0.0, root)
         norm = raw.sum(-1) / np.float32((N_BINS - 1) * bin_size + 1) ** 2
         desc[norm < max(contrast_threshold, 1e-12)] = 0
-    elif contrast == "l2":
-        desc, norm = normalize_sift(raw, contrast_threshold, root)
-    else:
-        raise InLocError(f"dense_sift: contrast must be 'l2' or 'mass', got {contrast!r}")
-    half = (N_BINS - 1) / 2 * bin_size
-    return DenseDescriptors(desc, x0 + half, y0 + half, norm)
+        return desc, norm
+    if contrast == "l2":
+        return normalize_sift(raw, contrast_threshold, root)
+    raise InLocError(f"dense_sift: contrast must be 'l2' or 'mass', got {contrast!r}")
+
+
+def _dense_sift_at(planes: np.ndarray, ys: np.ndarray, xs: np.ndarray, bin_size: int, w: np.ndarray,
+                   contrast_threshold: float, root: bool, contrast: str) -> tuple[np.ndarray, np.ndarray]:
+    """Descriptors whose first bin sits at pixel (ys[i], xs[i]) of the filtered ``planes``: the grid path's
+    values (the same products, gathered instead of sliced)."""
+    raw = np.empty((len(ys), N_BINS, N_BINS, N_ORI), np.float32)
+    for by in range(N_BINS):
+        for bx in range(N_BINS):
+            np.multiply(planes[:, ys + by * bin_size, xs + bx * bin_size].T, w[by] * w[bx], out=raw[:, by, bx])
+    return _normalize(raw.reshape(len(ys), N_BINS * N_BINS * N_ORI), bin_size, contrast_threshold, root, contrast)
 
 
 class SiftMemo:

@@ -21,7 +21,7 @@ import numpy as np
 
 from ..config import PVConfig
 from ..errors import InLocError
-from ..features.dense_sift import DenseDescriptors, dense_sift, to_gray
+from ..features.dense_sift import DenseDescriptors, dense_sift, descriptor_centres, to_gray
 from ..geometry import Camera, Pose
 from ..threads import thread_map
 from .points import Points
@@ -61,10 +61,20 @@ def normalize_masked(gray: np.ndarray, mask: np.ndarray) -> np.ndarray:
     return out
 
 
-def pv_descriptors(gray_norm: np.ndarray, cfg: PVConfig) -> DenseDescriptors:
-    """DenseRootSIFT with DensePV's parameters."""
+SPARSE_BELOW = 0.6  # descriptors wanted below this fraction of the grid: computed where needed (gathering
+                    # them costs more than the strided grid pass above it; measured at 504x378)
+
+
+def pv_descriptors(gray_norm: np.ndarray, cfg: PVConfig, mask: np.ndarray | None = None) -> DenseDescriptors:
+    """DenseRootSIFT with DensePV's parameters; with ``mask``, only the descriptors ``compare`` uses (centred
+    in the mask) are computed when they are few (the same values; the others are 0)."""
+    where = None
+    if mask is not None:
+        xs, ys = descriptor_centres(gray_norm.shape, cfg.sift_bin, cfg.sift_step)
+        inside = mask[np.rint(ys).astype(np.int64)[:, None], np.rint(xs).astype(np.int64)[None, :]]
+        where = inside if inside.mean() < SPARSE_BELOW else None
     return dense_sift(gray_norm, cfg.sift_bin, cfg.sift_step, cfg.sift_smooth, cfg.contrast_threshold, root=True,
-                      contrast=cfg.contrast_measure)
+                      contrast=cfg.contrast_measure, where=where)
 
 
 def _resize_to(rgb: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -107,8 +117,8 @@ def _score_gray(query_gray: np.ndarray, rendering: Rendering, cfg: PVConfig,
     if isinstance(prep, PVResult):
         return prep
     mask = prep.mask
-    dr = pv_descriptors(normalize_masked(to_gray(prep.rgb), mask), cfg)
-    dq = query_desc if query_desc is not None else pv_descriptors(normalize_masked(query_gray, mask), cfg)
+    dr = pv_descriptors(normalize_masked(to_gray(prep.rgb), mask), cfg, mask)
+    dq = query_desc if query_desc is not None else pv_descriptors(normalize_masked(query_gray, mask), cfg, mask)
     return compare(dq, dr, mask)
 
 
