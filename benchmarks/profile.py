@@ -53,16 +53,18 @@ STAGES = ("load", "features", "dense_grids", "retrieval", "matching", "grid_io",
 ACC: dict[str, float] = defaultdict(float)
 
 
-def _wrap(owner, name: str, key: str) -> None:
+def _wrap(owner, name: str, key: str, clock=time.perf_counter, acc: dict | None = None) -> None:
+    """Replace ``owner.name`` by a version adding its ``clock`` seconds to ``acc[key]`` (default ``ACC``)."""
     fn = getattr(owner, name)
+    acc = ACC if acc is None else acc
 
     @functools.wraps(fn)
     def timed(*a, **kw):
-        t = time.perf_counter()
+        t = clock()
         try:
             return fn(*a, **kw)
         finally:
-            ACC[key] += time.perf_counter() - t
+            acc[key] += clock() - t
 
     setattr(owner, name, timed)
 

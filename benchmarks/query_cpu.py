@@ -17,7 +17,6 @@ bit, every candidate's counts, PV score and position, the shortlist) equals that
 from __future__ import annotations
 
 import argparse
-import functools
 import importlib.util
 import json
 import sys
@@ -31,20 +30,6 @@ if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
     sys.path.pop(0)  # benchmarks/profile.py is named like the stdlib ``profile`` module: do not shadow it
 
 ACC: dict[str, float] = defaultdict(float)
-
-
-def _wrap(owner, name: str, key: str) -> None:
-    fn = getattr(owner, name)
-
-    @functools.wraps(fn)
-    def timed(*a, **kw):
-        c = time.process_time()
-        try:
-            return fn(*a, **kw)
-        finally:
-            ACC[key] += time.process_time() - c
-
-    setattr(owner, name, timed)
 
 
 def _answer(q, r) -> dict:
@@ -79,7 +64,7 @@ def main() -> None:
                              "verify_shortlist"), (L.Localizer, "_fine_matches", "fine_matches"),
                              (L.Localizer, "_poses", "pnp"), (L.Localizer, "_densepv", "pv"),
                              (Store, "read_grids", "grid_io"), (L, "match_coarse_to_fine", "c2f")):
-        _wrap(owner, name, key)
+        prof._wrap(owner, name, key, clock=time.process_time, acc=ACC)  # CPU seconds, this script's ACC
     if a.building:
         ds, qs = prof.synth_data(a.building, None, a.queries)
     elif a.rgbd:
