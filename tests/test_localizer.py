@@ -315,3 +315,21 @@ def test_pnp_on_homography_inliers(tiny_building, tiny_db, tiny_results):
     # an unknown value is refused by the config itself, naming the key and the choices
     with pytest.raises(InLocError, match="pnp.input.*tentatives"):
         loc.config.replace(**{"pnp.input": "everything"})
+
+
+def test_describe_image_threads_bit_identical(tiny_building, tiny_db):
+    """The query's dense SIFT on 2 threads (``SiftMemo.prefetch``, the word assignment in row blocks) gives
+    the same grids and global descriptor, bit for bit, as one thread."""
+    from inloc.localizer import describe_image
+
+    loc = Localizer(tiny_db, get_config("default"))
+    q = read_inloc_layout(tiny_building).queries[0]
+    rgb = q.load_image()
+    one = describe_image(rgb, loc.config, loc.describer, None, raw=False, threads=1)
+    two = describe_image(rgb, loc.config, loc.describer, None, raw=False, threads=2)
+    for name in ("coarse", "coarse_xy", "coarse_valid", "fine", "fine_xy", "fine_valid"):
+        assert np.array_equal(getattr(one[0], name), getattr(two[0], name)), name
+    assert np.array_equal(one[1], two[1])
+    desc = loc.describer.local_descriptors(rgb)
+    assert len(desc) > 2 * 4096  # several of faiss' query blocks: the split path is taken
+    assert np.array_equal(loc.describer.vlad(desc, threads=1), loc.describer.vlad(desc, threads=2))

@@ -29,6 +29,7 @@ from .datasets.source import SourceSpec, load_source, make_spec
 from .errors import InLocError
 from .features.dense_sift import SiftMemo
 from .features.grids import DenseGrids, extract_grids, for_storage, grids_from_cnn_maps
+from .features.grids import sift_requests as grid_sift_requests
 from .geometry import Camera, Pose, pose_error
 from .matching.coarse_to_fine import (CoarseCells, Matches, coarse_cell_matches, coarse_mutual_nn_many,
                                       match_coarse_to_fine)
@@ -180,9 +181,10 @@ def cnn_input(rgb: np.ndarray, config: Config) -> np.ndarray:
     return resize_max_side(np.asarray(rgb), config.image.max_side)
 
 
-def describe_image(rgb: np.ndarray, config: Config, describer, cnn, raw: bool) -> tuple:
+def describe_image(rgb: np.ndarray, config: Config, describer, cnn, raw: bool, threads: int = 1) -> tuple:
     """(dense grids, global descriptor) of one image; one CNN pass serves both when a CNN is used, and
-    without one the dense SIFT computations the two share are done once (``SiftMemo``)."""
+    without one the dense SIFT computations the two share are done once (``SiftMemo``), all of them first,
+    on ``threads`` threads (the same values)."""
     glob = None
     if cnn is not None:
         maps = cnn.forward_all(cnn_input(rgb, config))
@@ -190,10 +192,14 @@ def describe_image(rgb: np.ndarray, config: Config, describer, cnn, raw: bool) -
             if config.dense.kind == "vgg16" else extract_grids(rgb, config.dense)
         glob = np.asarray(maps["global"], np.float32) if config.retrieval.method == "netvlad" else None
     memo = SiftMemo()
+    vlad = glob is None and isinstance(describer, DenseVLAD)
+    if threads > 1:
+        memo.prefetch((grid_sift_requests(rgb, config.dense) if cnn is None else [])
+                      + (describer.sift_requests(rgb) if vlad else []), threads)
     if cnn is None:
         g = extract_grids(rgb, config.dense, memo=memo)
     if glob is None:
-        kw = {"memo": memo} if isinstance(describer, DenseVLAD) else {}
+        kw = {"memo": memo, "threads": threads} if vlad else {}
         glob = describer.describe_raw(rgb, **kw) if raw else describer.describe(rgb, **kw)
     return g, glob
 
@@ -596,13 +602,8 @@ class Localizer:
 
     # ------------------------------------------------------------------------------ stages
     def _features(self, rgb: np.ndarray):
-        """(dense grids, global descriptor) of the query; the two run side by side without a CNN."""
-        cfg = self.config
-        if self.cnn is not None or cfg.num_threads < 2:
-            return describe_image(rgb, cfg, self.describer, self.cnn, raw=False)
-        jobs = [lambda: extract_grids(rgb, cfg.dense), lambda: self.describer.describe(rgb)]
-        grids, glob = thread_map(lambda f: f(), jobs, 2)
-        return grids, glob
+        """(dense grids, global descriptor) of the query (their dense SIFT on ``num_threads`` threads)."""
+        return describe_image(rgb, self.config, self.describer, self.cnn, raw=False, threads=self.config.num_threads)
 
     def _verify_shortlist(self, st: "_QueryState", n: int, timer: "StageTimer") -> None:
         """Homography inliers of the first ``n`` shortlisted images not yet verified (``st.n_h``).

@@ -23,12 +23,14 @@ Grid: bin centres of the first descriptor at pixel 0 (VLFeat's default bounds); 
 """
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import cv2
 import numpy as np
 
 from ..errors import InLocError
+from ..threads import thread_map
 
 N_ORI = 8
 N_BINS = 4
@@ -193,6 +195,9 @@ def _dense_sift_at(planes: np.ndarray, ys: np.ndarray, xs: np.ndarray, bin_size:
     return _normalize(raw.reshape(len(ys), N_BINS * N_BINS * N_ORI), bin_size, contrast_threshold, root, contrast)
 
 
+SiftRequest = tuple[np.ndarray, int, int, float]  # (gray image, bin size, step, smoothing sigma)
+
+
 class SiftMemo:
     """Dense RootSIFT of one image, computed once per (gray size, bin, step, smoothing): the DensePE fine
     grid and DenseVLAD's scale of the same bin size are the same call (``inloc.localizer.describe_image``).
@@ -201,8 +206,21 @@ class SiftMemo:
     def __init__(self) -> None:
         self._done: dict[tuple, DenseDescriptors] = {}
 
+    @staticmethod
+    def _key(gray: np.ndarray, bin_size: int, step: int, smooth_sigma: float) -> tuple:
+        return gray.shape, int(bin_size), int(step), float(smooth_sigma)
+
     def rootsift(self, gray: np.ndarray, bin_size: int, step: int, smooth_sigma: float) -> DenseDescriptors:
-        key = (gray.shape, int(bin_size), int(step), float(smooth_sigma))
+        key = self._key(gray, bin_size, step, smooth_sigma)
         if key not in self._done:
             self._done[key] = dense_sift(gray, bin_size, step, smooth_sigma=smooth_sigma, root=True)
         return self._done[key]
+
+    def prefetch(self, requests: Sequence[SiftRequest], threads: int) -> None:
+        """Compute the distinct ``(gray, bin_size, step, smooth_sigma)`` requests not yet done on ``threads``
+        threads (dense SIFT releases the GIL in numpy / OpenCV), so that later ``rootsift`` calls find them."""
+        todo = {self._key(*r): r for r in requests}
+        todo = [r for k, r in todo.items() if k not in self._done]
+        for r, d in zip(todo, thread_map(lambda r: dense_sift(r[0], r[1], r[2], smooth_sigma=r[3], root=True),
+                                         todo, threads)):
+            self._done[self._key(*r)] = d

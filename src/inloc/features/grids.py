@@ -24,7 +24,7 @@ import numpy as np
 from ..config import DenseFeatureConfig
 from ..errors import InLocError
 from .binarize import binarize
-from .dense_sift import SiftMemo, to_gray
+from .dense_sift import SiftMemo, SiftRequest, to_gray
 
 
 @dataclass
@@ -110,6 +110,15 @@ def _finish(grids: DenseGrids, cfg: DenseFeatureConfig) -> DenseGrids:
         grids.coarse = binarize(grids.coarse, cfg.binary_threshold)
         grids.fine = binarize(grids.fine, cfg.binary_threshold)
     return grids
+
+
+def sift_requests(rgb: np.ndarray, cfg: DenseFeatureConfig) -> list[SiftRequest]:
+    """The dense SIFT computations :func:`extract_grids` makes (for ``SiftMemo.prefetch``); none for CNN grids."""
+    if cfg.kind != "rootsift":
+        return []
+    gray = to_gray(_resize(np.asarray(rgb), cfg))
+    return [(gray, b, s, b * cfg.smooth_ratio) for b, s in ((cfg.coarse_bin, cfg.coarse_stride),
+                                                            (cfg.fine_bin, cfg.fine_stride))]
 
 
 def extract_grids(rgb: np.ndarray, cfg: DenseFeatureConfig, cnn=None, memo: SiftMemo | None = None) -> DenseGrids:

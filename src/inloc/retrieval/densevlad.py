@@ -24,7 +24,8 @@ import scipy.sparse
 from ..config import DenseVLADConfig
 from ..datasets.imageio import atomic_path
 from ..errors import InLocError
-from ..features.dense_sift import SiftMemo, to_gray
+from ..features.dense_sift import SiftMemo, SiftRequest, to_gray
+from ..threads import thread_map
 
 FORMAT = "inloc.densevlad/1"
 
@@ -53,20 +54,27 @@ class DenseVLAD:
         self._index: faiss.IndexFlatL2 | None = None
 
     # ------------------------------------------------------------------ local features
-    def local_descriptors(self, rgb: np.ndarray, memo: SiftMemo | None = None) -> np.ndarray:
-        """(N, 128) float32 dense RootSIFT of all scales, low-contrast cells removed (``memo``: shared with
-        the dense grids of the same image)."""
+    def sift_requests(self, rgb: np.ndarray) -> list[SiftRequest]:
+        """The dense SIFT computations of :meth:`local_descriptors` (for ``SiftMemo.prefetch``)."""
         a = np.asarray(rgb)
         if a.ndim not in (2, 3) or min(a.shape[:2]) < 8:
             raise InLocError(f"DenseVLAD expects an HxW(x3) image, got shape {a.shape}")
         gray = to_gray(resize_max_side(a, self.cfg.max_side))
-        out = []
+        return [(gray, b, self.cfg.step, b * self.cfg.smooth_ratio) for b in self.cfg.bin_sizes]
+
+    def local_descriptors(self, rgb: np.ndarray, memo: SiftMemo | None = None) -> np.ndarray:
+        """(N, 128) float32 dense RootSIFT of all scales, low-contrast cells removed (``memo``: shared with
+        the dense grids of the same image)."""
         memo = memo or SiftMemo()
-        for b in self.cfg.bin_sizes:
-            d = memo.rootsift(gray, b, self.cfg.step, b * self.cfg.smooth_ratio)
-            keep = d.norm.ravel() >= self.cfg.contrast_threshold
-            out.append(d.desc.reshape(-1, 128)[keep])
-        return np.concatenate(out) if out else np.zeros((0, 128), np.float32)
+        scales = [memo.rootsift(*req) for req in self.sift_requests(rgb)]
+        keeps = [d.norm.ravel() >= self.cfg.contrast_threshold for d in scales]
+        out = np.empty((sum(int(k.sum()) for k in keeps), 128), np.float32)
+        at = 0
+        for d, keep in zip(scales, keeps):  # kept rows written in place: no concatenation copy
+            n = int(keep.sum())
+            np.compress(keep, d.desc.reshape(-1, 128), axis=0, out=out[at:at + n])
+            at += n
+        return out
 
     # ------------------------------------------------------------------ VLAD
     @property
@@ -93,14 +101,19 @@ class DenseVLAD:
             self._index.add(np.ascontiguousarray(self.centers, np.float32))
         return self._index
 
-    def vlad(self, desc: np.ndarray) -> np.ndarray:
-        """(N, 128) local descriptors -> (K*128,) intra-, power- and L2-normalised VLAD."""
+    def vlad(self, desc: np.ndarray, threads: int = 1) -> np.ndarray:
+        """(N, 128) local descriptors -> (K*128,) intra-, power- and L2-normalised VLAD (``threads``: the word
+        assignment split into row blocks, the same words)."""
         self._require_fitted()
         K = len(self.centers)
         v = np.zeros((K, 128), np.float32)
         if len(desc):
-            _, a = self._words().search(np.ascontiguousarray(desc, np.float32), 1)
-            a = a[:, 0]
+            desc, words = np.ascontiguousarray(desc, np.float32), self._words()
+            # row blocks cut at multiples of faiss' own query block (its BLAS products are then the same)
+            bs = faiss.cvar.distance_compute_blas_query_bs
+            per = -(-len(desc) // (bs * max(1, threads))) * bs
+            a = np.concatenate(thread_map(lambda s: words.search(desc[s:s + per], 1)[1][:, 0],
+                                          list(range(0, len(desc), per)), threads))
             onehot = scipy.sparse.csr_matrix((np.ones(len(a), np.float32), (a, np.arange(len(a)))),
                                              shape=(K, len(a)))
             counts = np.bincount(a, minlength=K).astype(np.float32)
@@ -110,9 +123,9 @@ class DenseVLAD:
         v = v.ravel()
         return (v / max(float(np.linalg.norm(v)), 1e-12)).astype(np.float32)
 
-    def describe_raw(self, rgb: np.ndarray, memo: SiftMemo | None = None) -> np.ndarray:
+    def describe_raw(self, rgb: np.ndarray, memo: SiftMemo | None = None, threads: int = 1) -> np.ndarray:
         """(K*128,) unit-norm VLAD before PCA-whitening."""
-        return self.vlad(self.local_descriptors(rgb, memo))
+        return self.vlad(self.local_descriptors(rgb, memo), threads)
 
     def whiten(self, raw: np.ndarray) -> np.ndarray:
         """Raw VLAD(s) (D,) or (N, D) -> whitened, L2-normalised (identity when whitening is off)."""
@@ -121,9 +134,9 @@ class DenseVLAD:
             return l2_rows(raw).astype(np.float32)
         return l2_rows((raw - self.pca_mean) @ self.pca_proj).astype(np.float32)
 
-    def describe(self, rgb: np.ndarray, memo: SiftMemo | None = None) -> np.ndarray:
+    def describe(self, rgb: np.ndarray, memo: SiftMemo | None = None, threads: int = 1) -> np.ndarray:
         """(D,) float32 unit-norm global descriptor."""
-        return self.whiten(self.describe_raw(rgb, memo))
+        return self.whiten(self.describe_raw(rgb, memo, threads))
 
     # ------------------------------------------------------------------ learning
     def fit(self, images: Iterable[np.ndarray]) -> "DenseVLAD":
