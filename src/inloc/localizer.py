@@ -8,6 +8,7 @@ top-n -> one P3P-LO-RANSAC per candidate -> DensePV score per candidate pose -> 
 from __future__ import annotations
 
 import multiprocessing
+import queue
 import threading
 import time
 import traceback
@@ -798,22 +799,67 @@ class Localizer:
         return results
 
     def _run_queries(self, queries: Sequence[Query], workers: int) -> Iterator[LocalizationResult]:
-        """Results of ``queries`` as they finish: here, or on ``workers`` local processes."""
+        """Results of ``queries`` as they finish: here, or on ``workers`` streams: this process (a thread
+        with its own one-thread Localizer: it starts at once, while the others start up) and ``workers - 1``
+        local processes. Each stream takes the next query when it is free, so none idles at the end."""
         if workers <= 1 or len(queries) <= 1:
             yield from (self.localize(q) for q in queries)
             return
         cfg = self.config.replace(num_threads=1)
-        with ProcessPoolExecutor(min(workers, len(queries)), mp_context=multiprocessing.get_context("spawn"),
+        todo, lock = iter(queries), threading.Lock()
+        done: queue.Queue = queue.Queue()
+        stop = threading.Event()
+
+        def take() -> Query | None:
+            with lock:
+                return None if stop.is_set() else next(todo, None)
+
+        def local() -> None:  # this process's stream
+            with Localizer(self.store.root, cfg, dataset=self.dataset) as loc:
+                while (q := take()) is not None:
+                    done.put(loc.localize(q))
+            done.put(None)
+
+        def remote(f, q: Query) -> None:  # a worker's query finished: its result, then its next query
+            try:
+                r = LocalizationResult.from_json(f.result())
+            except Exception as e:  # a lost worker process: that query fails (re-run on resume)
+                r = LocalizationResult(q.name, "failed", reason=f"worker process failed: {type(e).__name__}: {e}",
+                                       evidence={TASK_FAILED: True})
+            done.put(r)
+            submit()
+
+        def submit() -> None:
+            q = take()
+            if q is None:
+                done.put(None)
+                return
+            try:
+                pool.submit(_worker_localize, q).add_done_callback(lambda f, q=q: remote(f, q))
+            except RuntimeError as e:  # the pool is broken or shut down: this query fails, the stream ends
+                done.put(LocalizationResult(q.name, "failed", reason=f"worker pool failed: {e}",
+                                            evidence={TASK_FAILED: True}))
+                done.put(None)
+
+        n_proc = min(workers, len(queries)) - 1
+        with ProcessPoolExecutor(n_proc, mp_context=multiprocessing.get_context("spawn"),
                                  initializer=_init_worker, initargs=(str(self.store.root), cfg, self.dataset)) as pool:
-            futures = {pool.submit(_worker_localize, q): q for q in queries}
-            for f in as_completed(futures):
-                q = futures[f]
-                try:
-                    r = LocalizationResult.from_json(f.result())
-                except Exception as e:  # a lost worker process: that query fails (re-run on resume)
-                    r = LocalizationResult(q.name, "failed", reason=f"worker process failed: {type(e).__name__}: {e}",
-                                           evidence={TASK_FAILED: True})
-                yield r
+            streams = 2 * n_proc  # two queries queued per process: it never waits for the next one
+            for _ in range(streams):
+                submit()
+            here = threading.Thread(target=local, daemon=True)
+            here.start()
+            streams += 1
+            try:
+                while streams:
+                    r = done.get()
+                    if r is None:
+                        streams -= 1
+                    else:
+                        yield r
+            finally:  # also when the consumer stops early: no new query starts
+                stop.set()
+                here.join()
 
 
 _WORKER: dict[str, Localizer] = {}

@@ -63,24 +63,40 @@ def to_gray(img: np.ndarray) -> np.ndarray:
     return a / 255.0 if np.asarray(img).dtype == np.uint8 else a
 
 
+def gradient(g: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``np.gradient`` of a 2-D float32 image, (gy, gx), bit for bit (central differences halved, one-sided
+    at the borders), without its generic-axis overhead (~4x faster at 504x378)."""
+    gy, gx = np.empty_like(g), np.empty_like(g)
+    for d, a in ((gy, g), (gx.T, g.T)):  # the x pass on transposed views
+        if a.shape[0] < 2:
+            raise InLocError(f"dense_sift: image {g.shape} too small for gradients")
+        np.subtract(a[2:], a[:-2], out=d[1:-1])
+        d[1:-1] /= 2.0
+        np.subtract(a[1], a[0], out=d[0])
+        np.subtract(a[-1], a[-2], out=d[-1])
+    return gy, gx
+
+
 def orientation_planes(gray: np.ndarray, smooth_sigma: float | None = None) -> np.ndarray:
     """(8, H, W) gradient magnitude split over 8 orientation bins (steps 1-2 above)."""
     g = np.asarray(gray, np.float32)
     if smooth_sigma and smooth_sigma > 0:
         g = cv2.GaussianBlur(g, (0, 0), float(smooth_sigma), borderType=cv2.BORDER_REPLICATE)
-    gy, gx = np.gradient(g)
+    gy, gx = gradient(g)
     mag = np.hypot(gx, gy)
     # orientation in bins [0, N_ORI]: the float32 operations of ``(arctan2 % 2 pi) * N_ORI / 2 pi`` (numpy's
     # remainder adds 2 pi to negatives and makes -0 +0), without its slow fmod: results are bit-identical
-    at = np.arctan2(gy, gx)
-    t = np.where(at < 0, at + np.float32(2 * np.pi), at)
+    t = np.arctan2(gy, gx)
+    np.add(t, np.float32(2 * np.pi), out=t, where=t < 0)
     t += np.float32(0)
     t *= np.float32(N_ORI / (2 * np.pi))
     f = np.floor(t)
-    w1 = t - f                       # share of the upper bin (exact: t and floor(t) are close)
+    w1 = np.subtract(t, f, out=t)    # share of the upper bin (exact: t and floor(t) are close)
     b0 = f.astype(np.int8)
     b0[b0 == N_ORI] = 0              # t rounded up to N_ORI: bin 0
-    lower, upper = mag * (1 - w1), mag * w1
+    lower = np.subtract(1, w1, out=f)
+    lower *= mag
+    upper = np.multiply(mag, w1, out=mag)
     # each pixel's two bilinear shares into planes b0 and b0 + 1: products with the one-hot masks are
     # exact (x * 1, x * 0, x + 0) and ~4x faster than fancy-index scattering
     planes = np.empty((N_ORI,) + g.shape, np.float32)
