@@ -344,3 +344,38 @@ def test_store_has_one_handle_per_thread_and_closes_them_all(tiny_building, tmp_
     assert s._handles == {}
     assert np.array_equal(s.read_grids(5, 4).fine, main_grids.fine)  # and it can still be read
     s.close()
+
+
+def test_store_reads_mapped_arrays_equal_to_h5py_and_falls_back_for_chunked_datasets(tiny_db, tmp_path):
+    """Grids and fine XYZ come from read-only maps of the shard files, bit for bit what h5py reads; a
+    dataset that is not plain contiguous (chunked, compressed) is read through h5py."""
+    import h5py
+
+    from inloc.features.grids import read_grids, write_grids
+    from inloc.store import Store, _Layout
+
+    with Store(tiny_db) as s:
+        ss = s.read_json(s.root / "build.json")["shard_size"]
+        for i in (0, 3):
+            item = s._item(i, ss)
+            slow = read_grids(item["grids"], fine_float16=True)
+            fast = s.read_grids(i, ss, fine_float16=True)
+            assert s._layout(i, ss) is not None
+            for name in ("coarse", "coarse_xy", "coarse_valid", "fine", "fine_xy", "fine_valid"):
+                a, b = getattr(slow, name), getattr(fast, name)
+                assert a.dtype == b.dtype and np.array_equal(a, b), name
+            assert fast.coarse_shape == slow.coarse_shape and fast.fine_shape == slow.fine_shape
+            assert fast.image_size == slow.image_size
+            assert not fast.fine.flags.writeable          # a view of the map: writing would raise
+            assert np.array_equal(s.read_fine_xyz(i, ss), item["fine_xyz"][()], equal_nan=True)
+            assert s.fine_cells(i, ss) == len(slow.fine)
+            coarse = s.read_grids(i, ss, coarse_only=True)
+            assert np.array_equal(coarse.coarse, slow.coarse) and len(coarse.fine) == 0
+        grids = s.read_grids(0, ss)
+    with h5py.File(tmp_path / "x.h5", "w") as f:
+        item = f.create_group("000000")
+        write_grids(item.create_group("grids"), grids)
+        assert _Layout.of(item, tmp_path / "x.h5") is not None
+        del item["grids"]["fine"]
+        item["grids"].create_dataset("fine", data=grids.fine, chunks=True, compression="gzip")
+        assert _Layout.of(item, tmp_path / "x.h5") is None  # -> Store.read_grids reads it through h5py

@@ -22,15 +22,20 @@ file that looks complete; a resumed build skips the shards that exist.
 
 Reading: feature shards stay open while localizing (re-opening an HDF5 file per candidate costs more than
 the read), one handle per thread (the PnP / DensePV stages read on threads, ``inloc.threads``); ``close()``
-(or ``with Store(...) as s:``) closes them all.
+(or ``with Store(...) as s:``) closes them all. An image's grids and fine-cell XYZ are found through h5py
+once, then read as read-only arrays over a map of the shard file (``_Layout``: no copy, no h5py call, so
+threads do not queue on h5py's global lock); datasets that are not plain contiguous ones go through h5py.
 """
 from __future__ import annotations
 
 import hashlib
 import json
+import mmap
 import re
 import threading
+import warnings
 from contextlib import contextmanager
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterator
 
@@ -41,7 +46,8 @@ from .config import Config
 from .datasets.imageio import atomic_path, write_text
 from .datasets.source import SourceSpec
 from .errors import InLocError
-from .features.grids import DenseGrids, read_grids, write_grids
+from .features.grids import _ARRAYS as GRID_ARRAYS
+from .features.grids import DenseGrids, grids_from_arrays, read_grids, write_grids
 
 
 def file_sha256(path: str | Path, chunk: int = 1 << 22) -> str:
@@ -56,11 +62,47 @@ def file_sha256(path: str | Path, chunk: int = 1 << 22) -> str:
     return h.hexdigest()
 
 
+# Arrays read from a store are read-only views of its mapped files (``_Layout``); the matcher wraps some in
+# torch tensors only to read them (index_select, float()), which torch warns about for non-writable arrays.
+warnings.filterwarnings("ignore", message="The given NumPy array is not writable", category=UserWarning)
+
+
+@dataclass(frozen=True)
+class _Layout:
+    """Byte extents (offset, shape, dtype) of one image's datasets in its shard file, and its grid shapes.
+
+    Reading through file maps instead of h5py: h5py serialises every call behind one global lock, so the
+    threads of a query (coarse re-ranking reads ~100 grids, fine matching ~10-20 fine levels) queued on it;
+    a mapped array is read without a call, and fine matching touches only its windows' cells."""
+    path: Path
+    extents: dict[str, tuple[int, tuple[int, ...], np.dtype]]
+    shapes: dict[str, tuple[int, ...]]
+
+    @staticmethod
+    def of(item: h5py.Group, path: Path) -> "_Layout | None":
+        grids = item["grids"]
+        ext = {}
+        for name, obj in [(n, grids[n]) for n in GRID_ARRAYS] + ([("fine_xyz", item["fine_xyz"])]
+                                                                  if "fine_xyz" in item else []):
+            dsid = obj.id
+            plist = dsid.get_create_plist()
+            off = dsid.get_offset()
+            if plist.get_layout() != h5py.h5d.CONTIGUOUS or plist.get_nfilters() or (off is None and obj.size):
+                return None
+            if obj.dtype.byteorder == ">" or obj.dtype.kind not in "fiub":
+                return None
+            ext[name] = (int(off or 0), tuple(int(v) for v in obj.shape), obj.dtype)
+        shapes = {k: tuple(int(v) for v in grids.attrs[k]) for k in ("coarse_shape", "fine_shape", "image_size")}
+        return _Layout(path, ext, shapes)
+
+
 class Store:
     def __init__(self, root: str | Path) -> None:
         self.root = Path(root)
         self._handles: dict[threading.Thread, dict[int, h5py.File]] = {}  # thread -> shard index -> open file
         self._lock = threading.Lock()
+        self._layouts: dict[int, _Layout | None] = {}  # image index -> where its arrays are (see read_grids)
+        self._maps: dict[Path, mmap.mmap] = {}          # shard file -> read-only map
 
     def __enter__(self) -> "Store":
         return self
@@ -246,6 +288,29 @@ class Store:
             self._handles.setdefault(me, {})[i] = f
         return f
 
+    def _layout(self, index: int, shard_size: int) -> "_Layout | None":
+        """Where image ``index``'s arrays lie in its shard file (found once, through h5py), or None when one
+        is not a plain contiguous dataset (chunked, filtered: read through h5py then)."""
+        with self._lock:
+            if index in self._layouts:
+                return self._layouts[index]
+        g = self._item(index, shard_size)
+        lay = _Layout.of(g, self.shard_path(index // shard_size))
+        with self._lock:
+            self._layouts[index] = lay
+        return lay
+
+    def _view(self, lay: "_Layout", name: str) -> np.ndarray:
+        """A read-only array over the mapped bytes of dataset ``name`` (no copy, no h5py call)."""
+        with self._lock:
+            mm = self._maps.get(lay.path)
+            if mm is None:
+                with open(lay.path, "rb") as fh:
+                    mm = self._maps[lay.path] = mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ)
+        off, shape, dtype = lay.extents[name]
+        n = int(np.prod(shape))
+        return np.frombuffer(mm, dtype, n, off).reshape(shape) if n else np.zeros(shape, dtype)
+
     def _item(self, index: int, shard_size: int) -> h5py.Group:
         key = f"{index % shard_size:06d}"
         f = self._shard_handle(index // shard_size)
@@ -257,21 +322,35 @@ class Store:
                    fine_float16: bool = False) -> DenseGrids:
         """Dense grids of the database image at ``index`` (index order = names.json); ``fine_float16``:
         see ``inloc.features.grids.read_grids``."""
-        return read_grids(self._item(index, shard_size)["grids"], coarse_only, fine_float16)
+        lay = self._layout(index, shard_size)
+        if lay is None:
+            return read_grids(self._item(index, shard_size)["grids"], coarse_only, fine_float16)
+        names = GRID_ARRAYS[:3] if coarse_only else GRID_ARRAYS
+        fine = lay.extents["fine"]
+        return grids_from_arrays({n: self._view(lay, n) for n in names}, lay.shapes, fine[1][1], fine[2],
+                                 coarse_only, fine_float16)
 
     def fine_cells(self, index: int, shard_size: int) -> int:
         """Number of fine grid cells of image ``index`` (from the dataset's shape: nothing is read)."""
+        lay = self._layout(index, shard_size)
+        if lay is not None:
+            return int(lay.extents["fine"][1][0])
         return int(self._shard_handle(index // shard_size)[f"{index % shard_size:06d}"]["grids"]["fine"].shape[0])
 
     def read_fine_xyz(self, index: int, shard_size: int) -> np.ndarray | None:
         """World points at the fine cell centres of image ``index``, or None (a store built without them)."""
+        lay = self._layout(index, shard_size)
+        if lay is not None:
+            return self._view(lay, "fine_xyz") if "fine_xyz" in lay.extents else None
         g = self._item(index, shard_size)
         return g["fine_xyz"][()] if "fine_xyz" in g else None
 
     def close(self) -> None:
-        """Close every open shard handle (of every thread); the store can still be read afterwards."""
+        """Close every open shard handle (of every thread); the store can still be read afterwards. File
+        maps are dropped (unmapped once no array read from them is left)."""
         with self._lock:
             handles, self._handles = self._handles, {}
+            self._maps, self._layouts = {}, {}
         for per_thread in handles.values():
             for f in per_thread.values():
                 f.close()

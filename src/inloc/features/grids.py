@@ -232,13 +232,20 @@ def read_grids(group, coarse_only: bool = False, fine_float16: bool = False) -> 
         raise InLocError(f"dense grids incomplete (missing {missing or ['attributes']})",
                          f"{group.file.filename}:{group.name}") from None
     names = _ARRAYS[:3] if coarse_only else _ARRAYS
-    a = {n: _read_whole(ds[n]) for n in names}
+    return grids_from_arrays({n: _read_whole(ds[n]) for n in names}, shapes, ds["fine"].shape[1],
+                             ds["fine"].dtype, coarse_only, fine_float16)
+
+
+def grids_from_arrays(a: dict[str, np.ndarray], shapes: dict[str, tuple[int, ...]], fine_dim: int, fine_dtype,
+                      coarse_only: bool = False, fine_float16: bool = False) -> DenseGrids:
+    """:func:`read_grids`' result from the stored arrays (``_ARRAYS``; without the fine ones when
+    ``coarse_only``) and shape attributes, however they were read (``Store`` maps contiguous datasets)."""
+    a = dict(a)
     for n in ("coarse",) if fine_float16 else ("coarse", "fine"):  # float16 storage (``for_storage``):
         if n in a and a[n].dtype == np.float16:                     # matching works in float32
             a[n] = _to_float32(a[n])
     if coarse_only:
-        d = ds["fine"].shape[1]
-        a.update(fine=np.zeros((0, d), ds["fine"].dtype), fine_xy=np.zeros((0, 2), np.float32),
+        a.update(fine=np.zeros((0, fine_dim), fine_dtype), fine_xy=np.zeros((0, 2), np.float32),
                  fine_valid=np.zeros(0, bool))
     return DenseGrids(a["coarse"], a["coarse_xy"], shapes["coarse_shape"], a["coarse_valid"],
                       a["fine"], a["fine_xy"], (0, 0) if coarse_only else shapes["fine_shape"],
