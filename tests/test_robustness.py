@@ -375,7 +375,7 @@ def test_store_reads_mapped_arrays_equal_to_h5py_and_falls_back_for_chunked_data
     with h5py.File(tmp_path / "x.h5", "w") as f:
         item = f.create_group("000000")
         write_grids(item.create_group("grids"), grids)
-        assert _Layout.of(item, tmp_path / "x.h5") is not None
+        assert _Layout.of(f, "000000", tmp_path / "x.h5") is not None
         del item["grids"]["fine"]
         item["grids"].create_dataset("fine", data=grids.fine, chunks=True, compression="gzip")
-        assert _Layout.of(item, tmp_path / "x.h5") is None  # -> Store.read_grids reads it through h5py
+        assert _Layout.of(f, "000000", tmp_path / "x.h5") is None  # -> Store.read_grids reads it through h5py

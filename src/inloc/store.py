@@ -79,20 +79,32 @@ class _Layout:
     shapes: dict[str, tuple[int, ...]]
 
     @staticmethod
-    def of(item: h5py.Group, path: Path) -> "_Layout | None":
-        grids = item["grids"]
-        ext = {}
-        for name, obj in [(n, grids[n]) for n in GRID_ARRAYS] + ([("fine_xyz", item["fine_xyz"])]
-                                                                  if "fine_xyz" in item else []):
-            dsid = obj.id
-            plist = dsid.get_create_plist()
-            off = dsid.get_offset()
-            if plist.get_layout() != h5py.h5d.CONTIGUOUS or plist.get_nfilters() or (off is None and obj.size):
+    def of(file: h5py.File, key: str, path: Path) -> "_Layout | None":
+        """The layout of group ``key`` of an open shard (h5py's low-level calls: ~0.4 ms, 2.5x less than
+        through groups); None when a dataset is chunked, filtered, unallocated or not a plain number type."""
+        fid, ext = file.id, {}
+        names = [(n, f"{key}/grids/{n}") for n in GRID_ARRAYS] + [("fine_xyz", f"{key}/fine_xyz")]
+        for name, where in names:
+            try:
+                dsid = h5py.h5d.open(fid, where.encode())
+            except KeyError:
+                if name == "fine_xyz":  # optional (older stores)
+                    continue
+                raise InLocError(f"database image {key}: dataset {where} missing (damaged store?)", path) from None
+            plist, off, dtype = dsid.get_create_plist(), dsid.get_offset(), dsid.dtype
+            shape = tuple(int(v) for v in dsid.shape)
+            if plist.get_layout() != h5py.h5d.CONTIGUOUS or plist.get_nfilters() or (off is None and np.prod(shape)):
                 return None
-            if obj.dtype.byteorder == ">" or obj.dtype.kind not in "fiub":
+            if dtype.byteorder == ">" or dtype.kind not in "fiub":
                 return None
-            ext[name] = (int(off or 0), tuple(int(v) for v in obj.shape), obj.dtype)
-        shapes = {k: tuple(int(v) for v in grids.attrs[k]) for k in ("coarse_shape", "fine_shape", "image_size")}
+            ext[name] = (int(off or 0), shape, dtype)
+        gid = h5py.h5g.open(fid, f"{key}/grids".encode())
+        shapes = {}
+        for k in ("coarse_shape", "fine_shape", "image_size"):
+            a = h5py.h5a.open(gid, k.encode())
+            v = np.empty(a.shape, a.dtype)
+            a.read(v)
+            shapes[k] = tuple(int(x) for x in v)
         return _Layout(path, ext, shapes)
 
 
@@ -294,8 +306,11 @@ class Store:
         with self._lock:
             if index in self._layouts:
                 return self._layouts[index]
-        g = self._item(index, shard_size)
-        lay = _Layout.of(g, self.shard_path(index // shard_size))
+        key = f"{index % shard_size:06d}"
+        f = self._shard_handle(index // shard_size)
+        if key not in f:
+            raise InLocError(f"database image {index} is not in its feature shard (damaged store?)", f.filename)
+        lay = _Layout.of(f, key, self.shard_path(index // shard_size))
         with self._lock:
             self._layouts[index] = lay
         return lay
