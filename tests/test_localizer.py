@@ -203,11 +203,16 @@ def test_coarse_grid_cache_is_bounded_and_exact(tiny_db):
     assert loc._coarse_cells(0) is a                               # served from memory
     ref = loc.store.read_grids(0, loc.shard_size, coarse_only=True)
     assert np.array_equal(a.desc, ref.coarse[ref.coarse_valid]) and np.array_equal(a.idx, np.flatnonzero(ref.coarse_valid))
-    loc.config.matching.coarse_cache_mb = 2 * a.nbytes() / 2**20   # room for two images
+    two = loc._with_threads(2)  # shares the cache, its byte count included
+    assert two.config.num_threads == 2 and two._coarse is loc._coarse and two.store is loc.store
+    for c in (loc.config, two.config):
+        c.matching.coarse_cache_mb = 2 * a.nbytes() / 2**20         # room for two images
     for i in range(5):
         loc._coarse_cells(i)
-    assert len(loc._coarse_cache) == 2 and list(loc._coarse_cache) == [3, 4]
-    assert loc._coarse_bytes == sum(g.nbytes() for g in loc._coarse_cache.values())
+    assert len(loc._coarse.cells) == 2 and list(loc._coarse.cells) == [3, 4]
+    assert loc._coarse.nbytes == sum(g.nbytes() for g in loc._coarse.cells.values())
+    two._coarse_cells(1)
+    assert list(loc._coarse.cells) == [4, 1] and loc._coarse.nbytes == sum(g.nbytes() for g in loc._coarse.cells.values())
 
 
 def _same_answers(a: LocalizationResult, b: LocalizationResult) -> bool:

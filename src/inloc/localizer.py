@@ -7,6 +7,7 @@ top-n -> one P3P-LO-RANSAC per candidate -> DensePV score per candidate pose -> 
 """
 from __future__ import annotations
 
+import copy
 import multiprocessing
 import queue
 import threading
@@ -428,6 +429,15 @@ class _QueryState:
             self.n_h = np.full(len(self.idx), -1, np.int64)
 
 
+@dataclass
+class _CoarseCache:
+    """Byte-bounded LRU of database images' ``CoarseCells`` (``matching.coarse_cache_mb``); one object, so that
+    the Localizers sharing it (``Localizer._with_threads``) also share its byte count."""
+    cells: OrderedDict = field(default_factory=OrderedDict)
+    nbytes: int = 0
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+
 class Localizer:
     """Localize query images against a built database (``build_database``)."""
 
@@ -462,9 +472,7 @@ class Localizer:
         self.index = GlobalIndex.load(self.store.index_path)
         self._points = CandidatePoints(dataset.scans, self.db, cfg.pv, stored=self.store.read_points,
                                        stored_cells=self.store.read_cells)
-        self._coarse_cache: OrderedDict[int, CoarseCells] = OrderedDict()
-        self._coarse_bytes = 0
-        self._coarse_lock = threading.Lock()
+        self._coarse = _CoarseCache()
         if cfg.pin_library_threads:
             pin_library_threads()
 
@@ -509,19 +517,26 @@ class Localizer:
     def _coarse_cells(self, i: int) -> CoarseCells:
         """Coarse-level matching input of database image ``i`` through a byte-bounded LRU
         (``matching.coarse_cache_mb``); thread-safe (the coarse stage runs on several threads)."""
-        with self._coarse_lock:
-            cache = self._coarse_cache
-            if i in cache:
-                cache.move_to_end(i)
-                return cache[i]
+        lru = self._coarse
+        with lru.lock:
+            if i in lru.cells:
+                lru.cells.move_to_end(i)
+                return lru.cells[i]
         c = CoarseCells.of(self.store.read_grids(i, self.shard_size, coarse_only=True))
-        with self._coarse_lock:
-            if i not in cache:
-                cache[i] = c
-                self._coarse_bytes += c.nbytes()
-            while self._coarse_bytes > self.config.matching.coarse_cache_mb * 2**20 and len(cache) > 1:
-                self._coarse_bytes -= cache.popitem(last=False)[1].nbytes()
+        with lru.lock:
+            if i not in lru.cells:
+                lru.cells[i] = c
+                lru.nbytes += c.nbytes()
+            while lru.nbytes > self.config.matching.coarse_cache_mb * 2**20 and len(lru.cells) > 1:
+                lru.nbytes -= lru.cells.popitem(last=False)[1].nbytes()
         return c
+
+    def _with_threads(self, n: int) -> "Localizer":
+        """This Localizer with ``num_threads = n``: the same store, database, models and caches (all
+        thread-safe), so a second stream of queries in this process starts warm."""
+        other = copy.copy(self)
+        other.config = self.config.replace(num_threads=n)
+        return other
 
     def _fine_points(self, i: int, m: Matches) -> np.ndarray | None:
         """The matches' 3D points from the store's fine-cell XYZ when that equals the XYZ-map lookup
@@ -815,9 +830,9 @@ class Localizer:
                 return None if stop.is_set() else next(todo, None)
 
         def local() -> None:  # this process's stream
-            with Localizer(self.store.root, cfg, dataset=self.dataset) as loc:
-                while (q := take()) is not None:
-                    done.put(loc.localize(q))
+            loc = self._with_threads(1)  # this Localizer's caches, warm when it has localized before
+            while (q := take()) is not None:
+                done.put(loc.localize(q))
             done.put(None)
 
         def remote(f, q: Query) -> None:  # a worker's query finished: its result, then its next query
