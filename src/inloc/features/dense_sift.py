@@ -136,7 +136,7 @@ def normalize_sift(raw: np.ndarray, contrast_threshold: float = 0.0,
         d *= (1.0 / (np.abs(d).sum(-1) + 1e-12))[..., None]
         np.sqrt(d, out=d)
     d[norm < max(contrast_threshold, 1e-12)] = 0
-    return d.astype(np.float32), norm.astype(np.float32)
+    return d.astype(np.float32, copy=False), norm.astype(np.float32, copy=False)  # (already float32: no copy)
 
 
 def descriptor_centres(shape: tuple[int, int], bin_size: int, step: int) -> tuple[np.ndarray, np.ndarray]:
