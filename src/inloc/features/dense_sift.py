@@ -155,10 +155,12 @@ def dense_sift(gray: np.ndarray, bin_size: int, step: int, smooth_sigma: float |
     gray = np.asarray(gray, np.float32)
     if gray.ndim != 2:
         raise InLocError(f"dense_sift expects a 2-D gray image, got {gray.shape}")
-    planes = orientation_planes(gray, smooth_sigma)
+    raw_planes = orientation_planes(gray, smooth_sigma)
     k = triangular_kernel(bin_size)
+    planes = np.empty_like(raw_planes)  # filtered straight into one array: no temporary per plane
     for o in range(N_ORI):
-        planes[o] = cv2.sepFilter2D(planes[o], -1, k, k, borderType=cv2.BORDER_CONSTANT)
+        cv2.sepFilter2D(raw_planes[o], -1, k, k, dst=planes[o], borderType=cv2.BORDER_CONSTANT)
+    del raw_planes
     x0 = grid_positions(gray.shape[1], bin_size, step)
     y0 = grid_positions(gray.shape[0], bin_size, step)
     ny, nx = len(y0), len(x0)
