@@ -113,7 +113,7 @@ def _add_dask_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("parallelism (local processes; or dask.distributed, extra inloc[distributed])")
     g.add_argument("--workers", type=int, default=None,
                    help="local worker processes (default: the CPU cores, at most 4; each holds its own caches, "
-                        "~1-2 GB); with --scheduler local: the dask workers")
+                        "~1-2 GB; localize: this process is one of them); with --scheduler local: the dask workers")
     g.add_argument("--scheduler", help="dask scheduler address, e.g. tcp://host:8786 (a dask-jobqueue cluster), "
                    "or 'local' for a local dask cluster of --workers processes")
 

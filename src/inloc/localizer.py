@@ -787,8 +787,9 @@ class Localizer:
         benchmark expects; rewritten whole, atomically, at the end), a JSON-lines log of every query's
         evidence (appended and flushed as each query finishes; locked against a second writer) and the
         config used. Resumable: queries already in the log are not run again (an interrupt loses nothing
-        finished). ``workers`` > 1: that many local processes, each with its own Localizer on
-        ``num_threads=1`` (results identical to one process; the log is in completion order)."""
+        finished). ``workers`` > 1: that many streams on ``num_threads=1``, this process and ``workers - 1``
+        local processes with their own Localizer (results identical to one process; the log is in
+        completion order)."""
         from .runlog import RunLog
 
         log_path = Path(log_path) if log_path else (Path(results_path).with_suffix(".log.jsonl")
@@ -814,9 +815,9 @@ class Localizer:
         return results
 
     def _run_queries(self, queries: Sequence[Query], workers: int) -> Iterator[LocalizationResult]:
-        """Results of ``queries`` as they finish: here, or on ``workers`` streams: this process (a thread
-        with its own one-thread Localizer: it starts at once, while the others start up) and ``workers - 1``
-        local processes. Each stream takes the next query when it is free, so none idles at the end."""
+        """Results of ``queries`` as they finish: here, or on ``workers`` streams: this process (a thread on
+        this Localizer's caches with ``num_threads=1``: it starts at once, while the others start up) and
+        ``workers - 1`` local processes. Each stream takes the next query when it is free."""
         if workers <= 1 or len(queries) <= 1:
             yield from (self.localize(q) for q in queries)
             return
