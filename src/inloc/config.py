@@ -132,6 +132,8 @@ class MatchingConfig:
                                       # re-reads the same shortlisted images (~0.6 MB each at 640x480)
     coarse_batch: PosInt = 16            # shortlisted images whose coarse mutual NN is one batched matrix
                                       # product (1 = one product per image; same pairs either way)
+    coarse_gemm: Literal["numpy", "torch"] = "numpy"  # BLAS of that product: numpy's OpenBLAS | torch's MKL (before;
+                                      # 1.6-1.8x slower on an AMD EPYC, where MKL avoids its fast kernels)
     compact_windows: bool = True      # fine windows cut to their valid cells, batched by length (same matches;
                                       # False = every window padded to (2n+1)^2 coarse cells, as before)
     compact_batch: PosInt = 16        # window pairs per batched product when compacted (similar lengths)

@@ -42,7 +42,7 @@ from .retrieval.densevlad import DenseVLAD, resize_max_side
 from .retrieval.index import GlobalIndex
 from .store import Store
 from .runlog import TASK_FAILED
-from .threads import pin_library_threads, thread_map
+from .threads import pin_library_threads, pin_this_thread, thread_map
 from .verify.acceptance import CandidateEvidence, agreeing, decide, inlier_spread
 from .verify.points import CandidatePoints, bin_points, check_scans, shuffled
 from .verify.pv import PVResult, verify_candidates
@@ -549,6 +549,7 @@ class Localizer:
     # ------------------------------------------------------------------------------ localize
     def localize(self, query: Query, floor: str | None = None) -> LocalizationResult:
         """Never raises for a bad query: returns a 'failed' result with the reason."""
+        pin_this_thread()  # whichever thread calls (a batch stream, the service): the same sums
         try:
             res = self._localize(query, floor)
         except InLocError as e:
@@ -649,7 +650,7 @@ class Localizer:
             cells = thread_map(lambda k: self._coarse_cells(int(st.idx[k])), todo, thr)
             b = max(1, cfg.matching.coarse_batch)
             chunks = [cells[s:s + b] for s in range(0, len(cells), b)]
-            pairs = [p for ch in thread_map(lambda ch: coarse_mutual_nn_many(st.cells, ch, b), chunks, thr)
+            pairs = [p for ch in thread_map(lambda ch: coarse_mutual_nn_many(st.cells, ch, b, cfg.matching.coarse_gemm), chunks, thr)
                      for p in ch]
             st.coarse.update((k, pr) for k, (pr, _) in zip(todo, pairs))  # the fine level starts from them
         with timer("homography"):

@@ -6,6 +6,7 @@ the pickling cost of processes. Results keep the order of the items.
 """
 from __future__ import annotations
 
+import sys
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import TypeVar
@@ -14,10 +15,28 @@ A = TypeVar("A")
 B = TypeVar("B")
 
 
+_OMP_PINNED = False  # set by pin_library_threads: pool threads pin their own OpenMP settings too
+
+
+def pin_this_thread() -> None:
+    """After ``pin_library_threads``: pin the calling thread's OpenMP too (else nothing). OpenMP's thread
+    count is a per-thread setting and a new thread starts with the default (all cores), so faiss' OpenMP
+    search, its OpenBLAS and torch's MKL (which follow the calling thread's OpenMP count) would run
+    multi-threaded in a pool thread or a batch's stream thread: oversubscribed cores, and sums rounded
+    differently from the same call on a pinned thread (answers that depend on which thread ran the query)."""
+    if _OMP_PINNED:
+        import faiss
+
+        faiss.omp_set_num_threads(1)
+        torch = sys.modules.get("torch")  # MKL also follows the thread's own count (measured: 2 cores busy)
+        if torch is not None:
+            torch.set_num_threads(1)
+
+
 def thread_map(fn: Callable[[A], B], items: Sequence[A], threads: int) -> list[B]:
     if threads <= 1 or len(items) <= 1:
         return [fn(x) for x in items]
-    with ThreadPoolExecutor(min(threads, len(items))) as ex:
+    with ThreadPoolExecutor(min(threads, len(items)), initializer=pin_this_thread) as ex:
         return list(ex.map(fn, items))
 
 
@@ -30,9 +49,11 @@ def pin_library_threads() -> None:
     import faiss
     from threadpoolctl import threadpool_limits
 
+    global _OMP_PINNED
     threadpool_limits(1)  # BLAS (numpy's OpenBLAS) and OpenMP pools that threadpoolctl knows
     cv2.setNumThreads(1)
     faiss.omp_set_num_threads(1)
+    _OMP_PINNED = True
     try:
         import torch
 

@@ -106,14 +106,17 @@ class CoarseCells:
         return self.idx.nbytes + self.desc.nbytes + self.all_xy.nbytes
 
 
-def coarse_mutual_nn_many(q: CoarseCells, dbs: Sequence[CoarseCells], batch: int = 16
+def coarse_mutual_nn_many(q: CoarseCells, dbs: Sequence[CoarseCells], batch: int = 16, gemm: str = "numpy"
                           ) -> list[tuple[np.ndarray, np.ndarray]]:
     """Coarse mutual-NN pairs (query cell, database cell) and their similarities, of one query against
     many database images: one batched matrix product per ``batch`` images (zero-padded to the largest,
-    padding masked) instead of a small product per image."""
+    padding masked) instead of a small product per image. ``gemm`` (``matching.coarse_gemm``): whose BLAS
+    computes the product, numpy's (OpenBLAS) or torch's (MKL); the sums are rounded differently."""
+    if gemm not in ("numpy", "torch"):
+        raise InLocError(f"matching.coarse_gemm must be 'numpy' or 'torch', got {gemm!r}")
     out: list[tuple[np.ndarray, np.ndarray]] = []
     empty = (np.zeros((0, 2), np.int64), np.zeros(0, np.float32))
-    A = torch.from_numpy(q.desc)
+    A = torch.from_numpy(q.desc) if gemm == "torch" else q.desc
     for s in range(0, len(dbs), max(1, batch)):
         chunk = dbs[s:s + max(1, batch)]
         n = max(len(c.idx) for c in chunk)
@@ -123,7 +126,10 @@ def coarse_mutual_nn_many(q: CoarseCells, dbs: Sequence[CoarseCells], batch: int
         B = np.zeros((len(chunk), n, q.desc.shape[1]), np.float32)
         for k, c in enumerate(chunk):
             B[k, :len(c.idx)] = c.desc
-        S = torch.matmul(A, torch.from_numpy(B).transpose(1, 2)).numpy()   # (b, Na, n)
+        if gemm == "torch":
+            S = torch.matmul(A, torch.from_numpy(B).transpose(1, 2)).numpy()   # (b, Na, n)
+        else:
+            S = np.matmul(A, B.transpose(0, 2, 1))
         for k, c in enumerate(chunk):
             S[k, :, len(c.idx):] = _NEG
         b, i, j, sim = mutual_best(S)
