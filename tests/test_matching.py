@@ -288,14 +288,16 @@ def test_batched_coarse_mutual_nn_equals_per_pair_reference(pair):
     dbs = [_grids(pair[1]), _grids(cv2.resize(skimage.data.coffee(), (640, 480))), _grids(pair[0])]
     dbs[1].coarse_valid[::3] = False                       # images with different numbers of valid cells
     qc = CoarseCells.of(q)
-    for batch in (1, 2, 3):
-        got = coarse_mutual_nn_many(qc, [CoarseCells.of(g) for g in dbs], batch)
+    for batch, gemm in ((1, "numpy"), (2, "numpy"), (3, "numpy"), (2, "torch")):  # both BLAS backends
+        got = coarse_mutual_nn_many(qc, [CoarseCells.of(g) for g in dbs], batch, gemm)
         for g, (pairs, sim) in zip(dbs, got):
             qi, di = np.flatnonzero(q.coarse_valid), np.flatnonzero(g.coarse_valid)
             ref = {(int(qi[i]), int(di[j])) for i, j in _brute_mutual(q.coarse[qi], g.coarse[di])}
             assert {tuple(p) for p in pairs.tolist()} == ref and len(pairs) == len(ref) > 0
             assert np.allclose(sim, np.einsum("ij,ij->i", q.coarse[pairs[:, 0]], g.coarse[pairs[:, 1]]), atol=1e-5)
     assert {tuple(p) for p in got[2][0].tolist()} == {(i, i) for i in np.flatnonzero(q.coarse_valid)}  # itself
+    with pytest.raises(InLocError, match="coarse_gemm"):
+        coarse_mutual_nn_many(qc, [qc], 1, "mkl")
     # ties: equal maxima in a column pair only its first row; padding (<= _NEG / 2) is never matched
     S = np.array([[[1.0, 0.2, -1e9], [1.0, 0.1, -1e9], [0.3, 0.9, -1e9]]], np.float32)
     b, i, j, s = mutual_best(S)
