@@ -31,6 +31,22 @@ def test_pose_matrix_quaternion_round_trips(rng):
         np.testing.assert_allclose(Pose.from_qt(-p.quaternion, p.t).R, p.R, atol=1e-12)
 
 
+def test_quaternion_written_back_is_the_one_read(rng):
+    """A pose read from its quaternion (a log, a worker's JSON) writes the same digits: R -> q is not exact
+    to the last bit, so without this a batch's results file differed from the single-process one."""
+    changed = 0
+    for _ in range(200):
+        p = random_pose(rng)
+        q = p.quaternion
+        changed += not np.array_equal(Pose.from_qt(q, p.t).R, p.R) or not np.array_equal(
+            Pose(Pose.from_qt(q, p.t).R, p.t).quaternion, q)
+        assert np.array_equal(Pose.from_qt(q, p.t).quaternion, q)
+        assert np.array_equal(Pose.from_qt(-q, p.t).quaternion, q)  # sign convention w >= 0 kept
+    assert changed > 0  # the round trip through R does change bits: the test exercises that case
+    u = Pose.from_qt([2.0, 0, 0, 0], [0, 0, 0]).quaternion  # a non-unit quaternion comes back normalised
+    assert np.array_equal(u, [1.0, 0, 0, 0])
+
+
 def test_quaternion_convention_is_wxyz_hamilton():
     # 90 deg about z: q = (cos45, 0, 0, sin45); maps x -> y
     p = Pose.from_qt([np.cos(np.pi / 4), 0, 0, np.sin(np.pi / 4)], [0, 0, 0])

@@ -9,7 +9,7 @@ Convention (everywhere, converted only in dataset readers/writers):
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.spatial.transform import Rotation
@@ -110,6 +110,9 @@ class Pose:
 
     R: np.ndarray
     t: np.ndarray
+    # the unit quaternion this pose was made from (``from_qt``): ``quaternion`` returns it as given, so a
+    # pose read back from a log or a worker's JSON writes the same digits (R -> q is not exact to the last bit)
+    q_given: np.ndarray | None = field(default=None, compare=False, repr=False)
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "R", _check_rotation(self.R))
@@ -146,7 +149,8 @@ class Pose:
         if q.shape != (4,) or not np.isfinite(n) or n < 1e-8:
             raise InLocError(f"invalid quaternion {q}")
         R = Rotation.from_quat([q[1], q[2], q[3], q[0]]).as_matrix()
-        return cls(R, t)
+        unit = q if abs(n - 1.0) <= 1e-12 else q / n
+        return cls(R, t, unit if unit[0] >= 0 else -unit)
 
     @classmethod
     def from_center(cls, R: np.ndarray, center: np.ndarray) -> "Pose":
@@ -163,6 +167,8 @@ class Pose:
     @property
     def quaternion(self) -> np.ndarray:
         """(w, x, y, z) of R, with w >= 0."""
+        if self.q_given is not None:
+            return self.q_given.copy()
         x, y, z, w = Rotation.from_matrix(self.R).as_quat()
         q = np.array([w, x, y, z])
         return q if q[0] >= 0 else -q
