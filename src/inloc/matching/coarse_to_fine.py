@@ -140,11 +140,11 @@ def coarse_mutual_nn_many(q: CoarseCells, dbs: Sequence[CoarseCells], batch: int
     return out
 
 
-def coarse_mutual_nn(q: DenseGrids, db: DenseGrids) -> np.ndarray:
+def coarse_mutual_nn(q: DenseGrids, db: DenseGrids, gemm: str = "numpy") -> np.ndarray:
     """(Mc, 2) mutual-NN pairs of valid coarse cells (query index, database index)."""
     if q.binary != db.binary:
         raise InLocError("coarse_mutual_nn: one grid is binary, the other float")
-    return coarse_mutual_nn_many(CoarseCells.of(q), [CoarseCells.of(db)])[0][0]
+    return coarse_mutual_nn_many(CoarseCells.of(q), [CoarseCells.of(db)], 1, gemm)[0][0]
 
 
 def coarse_matches(q: DenseGrids, db: DenseGrids) -> Matches:
@@ -380,7 +380,7 @@ def match_coarse_to_fine(q: DenseGrids, db: DenseGrids, cfg: MatchingConfig,
         raise InLocError(f"incompatible grids: query {q.coarse.dtype}{q.coarse.shape[1:]} / "
                          f"{q.fine.shape[1:]}, database {db.coarse.dtype}{db.coarse.shape[1:]} / "
                          f"{db.fine.shape[1:]}")
-    cp = coarse_mutual_nn(q, db) if coarse_pairs is None else coarse_pairs
+    cp = coarse_mutual_nn(q, db, cfg.coarse_gemm) if coarse_pairs is None else coarse_pairs
     if len(cp) == 0:
         return _empty(cp)
     k = max(1, int(cfg.fine_subsample))
