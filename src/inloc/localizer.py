@@ -650,7 +650,8 @@ class Localizer:
             cells = thread_map(lambda k: self._coarse_cells(int(st.idx[k])), todo, thr)
             b = max(1, cfg.matching.coarse_batch)
             chunks = [cells[s:s + b] for s in range(0, len(cells), b)]
-            pairs = [p for ch in thread_map(lambda ch: coarse_mutual_nn_many(st.cells, ch, b, cfg.matching.coarse_gemm), chunks, thr)
+            gemm = cfg.matching.coarse_gemm
+            pairs = [p for ch in thread_map(lambda ch: coarse_mutual_nn_many(st.cells, ch, b, gemm), chunks, thr)
                      for p in ch]
             st.coarse.update((k, pr) for k, (pr, _) in zip(todo, pairs))  # the fine level starts from them
         with timer("homography"):
