@@ -3,12 +3,16 @@ exactly the matches of a brute-force reference (issue 13: same qi, di, sim, bit 
 from __future__ import annotations
 
 import dataclasses
+import subprocess
+import sys
+from pathlib import Path
 
 import h5py
 import numpy as np
 import pytest
 
 from inloc.config import MatchingConfig
+from inloc.errors import InLocError
 from inloc.features.grids import DenseGrids, read_grids, write_grids
 from inloc.matching.coarse_to_fine import (_windowed_matches, compact_windows, fine_windows,
                                            match_coarse_to_fine)
@@ -85,11 +89,34 @@ def test_compacted_windows_equal_reference(binary, valid_frac):
     for mutual in (True, False):
         ref = _reference(q, db, Wq, Wd, mutual)
         assert len(ref[0]) > 100                                 # many matches, many ties among them
-        for compact, batch in ((False, 16), (True, 16), (True, 5), (True, 1024)):
-            cfg = MatchingConfig(mutual=mutual, compact_windows=compact, compact_batch=batch, chunk=37)
+        for compact, batch, gemm in ((False, 16, "numpy"), (True, 16, "numpy"), (True, 5, "numpy"),
+                                     (True, 1024, "numpy"), (True, 16, "torch")):  # both BLAS backends
+            cfg = MatchingConfig(mutual=mutual, compact_windows=compact, compact_batch=batch, chunk=37,
+                                 fine_gemm=gemm)
             got = _windowed_matches(q, db, Wq, Wd, cfg)
             for a, b in zip(got, ref):
                 np.testing.assert_array_equal(a, b)
+    with pytest.raises(InLocError, match="fine_gemm"):
+        _windowed_matches(q, db, Wq, Wd, MatchingConfig(fine_gemm="mkl"))
+
+
+def test_default_matching_runs_without_torch():
+    """torch is optional (the cnn extra): the default pipeline's modules and its coarse-to-fine matching
+    must not import it (it also costs ~1.8 s at every process start: CLI, batch workers, service)."""
+    code = (
+        "import sys, numpy as np\n"
+        "import inloc.localizer, inloc.cli, inloc.service.app\n"
+        "from inloc.config import get_config\n"
+        "from inloc.matching.coarse_to_fine import match_coarse_to_fine\n"
+        f"sys.path.insert(0, {str(Path(__file__).parent)!r})\n"
+        "from test_matching_windows import _synthetic_grids\n"
+        "rng = np.random.default_rng(0)\n"
+        "q, db = _synthetic_grids(rng, False, 0.9), _synthetic_grids(rng, False, 0.9)\n"
+        "db = db.__class__(**{**db.__dict__, 'coarse': q.coarse})\n"  # same coarse cells: coarse matches
+        "assert len(match_coarse_to_fine(q, db, get_config().matching)) > 0\n"
+        "assert 'torch' not in sys.modules, 'torch was imported'\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
 
 
 def test_compact_windows_keeps_window_order():

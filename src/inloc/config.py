@@ -134,6 +134,9 @@ class MatchingConfig:
                                       # product (1 = one product per image; same pairs either way)
     coarse_gemm: Literal["numpy", "torch"] = "numpy"  # BLAS of that product: numpy's OpenBLAS | torch's MKL (before;
                                       # 1.6-1.8x slower on an AMD EPYC, where MKL avoids its fast kernels)
+    fine_gemm: Literal["numpy", "torch"] = "numpy"  # BLAS of the fine windows' batched products: numpy's | torch's
+                                      # bmm (before; as fast, but the default path then needs torch: ~1.8 s
+                                      # more to start each process). The sums round differently
     compact_windows: bool = True      # fine windows cut to their valid cells, batched by length (same matches;
                                       # False = every window padded to (2n+1)^2 coarse cells, as before)
     compact_batch: PosInt = 16        # window pairs per batched product when compacted (similar lengths)

@@ -33,7 +33,6 @@ import json
 import mmap
 import re
 import threading
-import warnings
 from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
@@ -60,11 +59,6 @@ def file_sha256(path: str | Path, chunk: int = 1 << 22) -> str:
     except OSError as e:
         raise InLocError(f"cannot read file to checksum it ({e})", Path(path)) from None
     return h.hexdigest()
-
-
-# Arrays read from a store are read-only views of its mapped files (``_Layout``); the matcher wraps some in
-# torch tensors only to read them (index_select, float()), which torch warns about for non-writable arrays.
-warnings.filterwarnings("ignore", message="The given NumPy array is not writable", category=UserWarning)
 
 
 @dataclass(frozen=True)

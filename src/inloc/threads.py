@@ -54,9 +54,6 @@ def pin_library_threads() -> None:
     cv2.setNumThreads(1)
     faiss.omp_set_num_threads(1)
     _OMP_PINNED = True
-    try:
-        import torch
-
+    torch = sys.modules.get("torch")  # not imported for this: the default pipeline runs without torch; the
+    if torch is not None:             # modules that import it pin it then (``pin_this_thread``)
         torch.set_num_threads(1)
-    except ImportError:  # torch is optional (the cnn extra)
-        pass

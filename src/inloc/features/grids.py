@@ -174,13 +174,6 @@ def grids_from_cnn_maps(conv3, conv5, image_size: tuple[int, int],
 _ARRAYS = ("coarse", "coarse_xy", "coarse_valid", "fine", "fine_xy", "fine_valid")
 
 
-def _to_float32(a: np.ndarray) -> np.ndarray:
-    # torch's vectorised half -> float conversion is ~3x faster than numpy's astype here
-    import torch
-
-    return torch.from_numpy(np.ascontiguousarray(a)).float().numpy()
-
-
 def for_storage(grids: DenseGrids, dtype: str) -> DenseGrids:
     """The grids as written to a database store (``DenseFeatureConfig.storage_dtype``): float descriptors
     as float16 or float32; binary (packed uint8) ones unchanged."""
@@ -243,7 +236,7 @@ def grids_from_arrays(a: dict[str, np.ndarray], shapes: dict[str, tuple[int, ...
     a = dict(a)
     for n in ("coarse",) if fine_float16 else ("coarse", "fine"):  # float16 storage (``for_storage``):
         if n in a and a[n].dtype == np.float16:                     # matching works in float32
-            a[n] = _to_float32(a[n])
+            a[n] = a[n].astype(np.float32)  # exact
     if coarse_only:
         a.update(fine=np.zeros((0, fine_dim), fine_dtype), fine_xy=np.zeros((0, 2), np.float32),
                  fine_valid=np.zeros(0, bool))

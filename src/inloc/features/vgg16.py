@@ -28,6 +28,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from ..errors import InLocError
+from ..threads import pin_this_thread
+
+pin_this_thread()  # imported into a pinned process: torch's threads pinned too (see inloc.threads)
 
 VGG16_WIDTHS = (64, 128, 256, 512, 512)
 VGG16_BLOCKS = (2, 2, 3, 3, 3)         # convs per block

@@ -21,12 +21,12 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-import torch
 
 from ..config import MatchingConfig
 from ..errors import InLocError
 from ..features.binarize import hamming_distances
 from ..features.grids import DenseGrids
+from ..threads import pin_this_thread
 
 _NEG = -1e9
 
@@ -116,7 +116,8 @@ def coarse_mutual_nn_many(q: CoarseCells, dbs: Sequence[CoarseCells], batch: int
         raise InLocError(f"matching.coarse_gemm must be 'numpy' or 'torch', got {gemm!r}")
     out: list[tuple[np.ndarray, np.ndarray]] = []
     empty = (np.zeros((0, 2), np.int64), np.zeros(0, np.float32))
-    A = torch.from_numpy(q.desc) if gemm == "torch" else q.desc
+    torch = _torch() if gemm == "torch" else None
+    A = torch.from_numpy(q.desc) if torch is not None else q.desc
     for s in range(0, len(dbs), max(1, batch)):
         chunk = dbs[s:s + max(1, batch)]
         n = max(len(c.idx) for c in chunk)
@@ -126,7 +127,7 @@ def coarse_mutual_nn_many(q: CoarseCells, dbs: Sequence[CoarseCells], batch: int
         B = np.zeros((len(chunk), n, q.desc.shape[1]), np.float32)
         for k, c in enumerate(chunk):
             B[k, :len(c.idx)] = c.desc
-        if gemm == "torch":
+        if torch is not None:
             S = torch.matmul(A, torch.from_numpy(B).transpose(1, 2)).numpy()   # (b, Na, n)
         else:
             S = np.matmul(A, B.transpose(0, 2, 1))
@@ -188,15 +189,26 @@ def fine_windows(g: DenseGrids, coarse_idx: np.ndarray, n: int) -> np.ndarray:
     return W
 
 
-def _fine_f32(g: DenseGrids) -> torch.Tensor:
+def _torch():
+    """torch, imported on demand: only the ``"torch"`` product settings need it (the default path does not,
+    so a process starts ~1.8 s faster and torch stays an optional dependency)."""
+    try:
+        import torch
+    except ImportError as e:
+        raise InLocError("matching.coarse_gemm / fine_gemm = 'torch' needs torch (pip install torch)") from e
+    pin_this_thread()  # a pinned process pins torch's threads once it is loaded
+    return torch
+
+
+def _fine_f32(g: DenseGrids) -> np.ndarray:
     """Fine descriptors as float32 rows whose dot products give the similarity: binary grids unpacked to
     +-1 (Hamming similarity 1 - h/bits = (1 + <a, b>/bits) / 2, see ``_window_sims``)."""
     if g.binary:
-        return torch.from_numpy(np.unpackbits(g.fine, axis=1).astype(np.float32) * 2 - 1)
-    return torch.from_numpy(g.fine)
+        return np.unpackbits(g.fine, axis=1).astype(np.float32) * 2 - 1
+    return np.asarray(g.fine, np.float32)  # float16 -> float32 is exact
 
 
-def _rows_f32(g: DenseGrids, W: np.ndarray) -> tuple[torch.Tensor, np.ndarray | None]:
+def _rows_f32(g: DenseGrids, W: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
     """The float32 rows the windows ``W`` compare, and the map from fine-cell index to row (index -1 and
     cells outside ``W`` map to -1; None = identity, a float32 grid used as it is). Binary grids are
     unpacked and float16 ones (``read_grids(fine_float16=True)``) converted on the windows' cells only: the
@@ -209,36 +221,42 @@ def _rows_f32(g: DenseGrids, W: np.ndarray) -> tuple[torch.Tensor, np.ndarray | 
     used = np.flatnonzero(mask)
     lut = np.full(len(g.fine) + 1, -1, np.int64)         # lut[-1] (a -1 entry of W) stays -1
     lut[used] = np.arange(len(used))
+    rows = np.take(g.fine, used, axis=0)
     if g.binary:
-        return torch.from_numpy(np.unpackbits(g.fine[used], axis=1).astype(np.float32) * 2 - 1), lut
-    f16 = torch.from_numpy(np.ascontiguousarray(g.fine))
-    return f16.index_select(0, torch.from_numpy(used)).float(), lut
+        return np.unpackbits(rows, axis=1).astype(np.float32) * 2 - 1, lut
+    return rows.astype(np.float32), lut
 
 
 def _fine_as_f32(g: DenseGrids) -> DenseGrids:
     if g.fine.dtype != np.float16:
         return g
-    return dataclasses.replace(g, fine=torch.from_numpy(np.ascontiguousarray(g.fine)).float().numpy())
+    return dataclasses.replace(g, fine=g.fine.astype(np.float32))
 
 
-def _gather(f: torch.Tensor, W: np.ndarray) -> torch.Tensor:
-    """(M, K, D) rows ``W`` of ``f`` (-1 read as row 0). index_select on the flat indices: torch's
-    advanced indexing with a 2-D index measured 4x slower for the same copy."""
-    return f.index_select(0, torch.from_numpy(np.maximum(W, 0).ravel())).view(*W.shape, f.shape[1])
+def _gather(f: np.ndarray, W: np.ndarray) -> np.ndarray:
+    """(M, K, D) rows ``W`` of ``f`` (-1 read as row 0)."""
+    return np.take(f, np.maximum(W, 0).ravel(), axis=0).reshape(*W.shape, f.shape[1])
 
 
 def _window_sims(q: DenseGrids, db: DenseGrids, Wq: np.ndarray, Wd: np.ndarray,
-                 fq: torch.Tensor | None = None, fd: torch.Tensor | None = None) -> np.ndarray:
+                 fq: np.ndarray | None = None, fd: np.ndarray | None = None, gemm: str = "numpy") -> np.ndarray:
     """(M, Kq, Kd) similarities between the fine cells of paired windows; invalid = _NEG. ``fq`` / ``fd``:
-    the grids' ``_fine_f32`` rows when already computed."""
+    the grids' ``_fine_f32`` rows when already computed. ``gemm`` (``matching.fine_gemm``): numpy's BLAS or
+    torch's ``bmm`` (before); the sums are rounded differently."""
     # Hamming similarity 1 - h/bits = (1 + <a, b>/bits) / 2 for +-1 vectors: unpacking the bits lets the
     # same batched matmul as the float path do the work (numpy XOR + popcount was 2-5x slower)
     fq = _fine_f32(q) if fq is None else fq
     fd = _fine_f32(db) if fd is None else fd
-    S = torch.bmm(_gather(fq, Wq), _gather(fd, Wd).transpose(1, 2))
+    A, B = _gather(fq, Wq), _gather(fd, Wd)
+    if gemm == "torch":
+        torch = _torch()
+        S = torch.bmm(torch.from_numpy(A), torch.from_numpy(B).transpose(1, 2)).numpy()
+    elif gemm == "numpy":
+        S = np.matmul(A, B.transpose(0, 2, 1))
+    else:
+        raise InLocError(f"matching.fine_gemm must be 'numpy' or 'torch', got {gemm!r}")
     if q.binary:
-        S = 0.5 + S * (0.5 / (q.fine.shape[1] * 8))
-    S = S.numpy()
+        S = np.float32(0.5) + S * np.float32(0.5 / (q.fine.shape[1] * 8))
     S[Wq < 0] = _NEG                                    # invalid query cells (rows)...
     np.copyto(S, _NEG, where=(Wd < 0)[:, None, :])      # ...and database cells (columns), in place
     return S
@@ -354,7 +372,7 @@ def _windowed_matches(q: DenseGrids, db: DenseGrids, Wq_all: np.ndarray, Wd_all:
                    for s in range(0, len(Wq_all), max(1, cfg.chunk))]
     out_q, out_d, out_s = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)], [np.zeros(0, np.float32)]
     for Wq, Wd in batches:
-        S = _window_sims(q, db, Wq if lq is None else lq[Wq], Wd if ld is None else ld[Wd], fq, fd)
+        S = _window_sims(q, db, Wq if lq is None else lq[Wq], Wd if ld is None else ld[Wd], fq, fd, cfg.fine_gemm)
         a, b, sim = _fine_mutual(S, Wq, Wd, cfg.mutual)
         out_q.append(a)
         out_d.append(b)
