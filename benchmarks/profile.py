@@ -29,7 +29,10 @@ a split measured by wrapping functions (benchmark-only instrumentation, no libra
 grids from the store, inside matching), ``points`` (loading/fusing DensePV point clouds), ``render``
 (z-buffer) and ``pv_sift`` (DenseRootSIFT of the query and renderings, inside pv); ``cpu`` = process CPU
 seconds of the whole query (all threads; the stable figure on a loaded machine).
-Wall times on a shared box are noisy: medians over the queries are printed.
+Wall times on a shared box are noisy: medians over the queries are printed. ``box`` = ms of a fixed
+single-thread workload (numpy GEMM, OpenCV filters, a sort; not inloc code) before / after a run's queries:
+the machine's speed at that moment. ``--repeat N`` runs old and new alternately N times and adds a summary:
+medians over the runs, and every run's old / new ratio (the figure that survives a drifting machine).
 """
 from __future__ import annotations
 
@@ -79,6 +82,33 @@ def instrument() -> None:
     _wrap(L.Localizer, "points_for", "points")
     _wrap(PV, "render_points", "render")
     _wrap(PV, "pv_descriptors", "pv_sift")
+
+
+def box_ms(repeats: int = 7) -> float:
+    """Speed of the machine right now: median ms of a fixed single-thread workload of the pipeline's kinds
+    (a float32 GEMM, 8 separable filters at 504x378, a 1M-element sort), independent of the inloc code. This
+    VM's speed drifts up to 2x within minutes (benchmarks/RESULTS.md "Fourth round"): a row is comparable with
+    another only at a similar ``box`` figure."""
+    import cv2
+    from threadpoolctl import threadpool_limits
+
+    rng = np.random.default_rng(0)
+    a, b = rng.random((900, 128), np.float32), rng.random((128, 4 * 900), np.float32)
+    planes, k = rng.random((8, 378, 504), np.float32), np.float32(1) - np.abs(np.arange(-7, 8, dtype=np.float32)) / 8
+    v = rng.random(1 << 20).astype(np.float32)
+    ts = []
+    with threadpool_limits(1):
+        n = cv2.getNumThreads()
+        cv2.setNumThreads(1)
+        for _ in range(repeats):
+            t = time.perf_counter()
+            a @ b
+            for pl in planes:
+                cv2.sepFilter2D(pl, -1, k, k)
+            np.sort(v)
+            ts.append(time.perf_counter() - t)
+        cv2.setNumThreads(n)
+    return float(np.median(ts) * 1e3)
 
 
 def maxrss_mib() -> float:
@@ -168,6 +198,7 @@ def run_one(a) -> dict:
     rss_build = maxrss_mib()
     loc = Localizer(db_dir, cfg, dataset=ds)
     instrument()
+    box = box_ms()
     per_q: list[dict] = []
     statuses = []
     for q in queries:
@@ -183,7 +214,7 @@ def run_one(a) -> dict:
             "top_k": loc.config.retrieval.top_k, "rerank_top": loc.config.homography.rerank_top,
             "build_s_per_image": None if build_s is None else build_s / len(loc.db),
             "rss_build_mib": rss_build, "rss_peak_mib": maxrss_mib(), "median_s": med, "top_cost": top,
-            "statuses": statuses, "note": note, "db_dir": str(db_dir)}
+            "statuses": statuses, "note": note, "db_dir": str(db_dir), "box_ms": box, "box_ms_after": box_ms()}
 
 
 def main() -> None:
@@ -202,6 +233,8 @@ def main() -> None:
     p.add_argument("--json", default=None)
     p.add_argument("--real-split", default=None, help="a benchmarks/real_frames.py split, e.g. wide0.75")
     p.add_argument("--old-tree", default=None, help="worktree of an earlier commit: run its src too (old vs new)")
+    p.add_argument("--repeat", type=int, default=1, help="run every (dataset, preset, code) this many times, "
+                   "old and new alternating: medians over the runs and the per-run old / new ratios are printed")
     p.add_argument("--one", nargs=2, metavar=("DATASET", "PRESET"), help=argparse.SUPPRESS)
     a = p.parse_args()
     Path(a.work).mkdir(parents=True, exist_ok=True)
@@ -220,35 +253,59 @@ def main() -> None:
     rows = []
     for ds in datasets:
         for preset in a.presets.split(","):
-            for code, src in trees:  # old and new back to back: the same machine state for both
-                cmd = [sys.executable, __file__, "--one", ds, preset] + [
-                    x for k, v in vars(a).items() if k not in ("one", "presets", "json", "old_tree") and v is not None
-                    for x in (f"--{k.replace('_', '-')}", str(v))]
-                env = {**os.environ, "PYTHONPATH": src + os.pathsep + os.environ.get("PYTHONPATH", "")}
-                t = time.perf_counter()
-                proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
-                line = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
-                if proc.returncode != 0 or not line:
-                    print(f"{ds}/{preset}/{code}: FAILED (rc {proc.returncode})\n{proc.stderr[-2000:]}", flush=True)
-                    continue
-                r = json.loads(line[0][len("RESULT "):])
-                r["wall_s"], r["code"] = time.perf_counter() - t, code
-                rows.append(r)
-                m = r["median_s"]
-                print(f"{ds}/{preset}/{code}: db {r['n_db']}, {r['n_queries']} queries, top-k {r['top_k']}, "
-                      f"top cost {r['top_cost']}, peak {r['rss_peak_mib']:.0f} MiB; " +
-                      ", ".join(f"{s} {m[s]:.2f}" for s in STAGES) + (f" [{r['note']}]" if r["note"] else ""),
-                      flush=True)
+            for run in range(max(1, a.repeat)):
+                for code, src in trees:  # old and new back to back: the same machine state for both
+                    cmd = [sys.executable, __file__, "--one", ds, preset] + [
+                        x for k, v in vars(a).items()
+                        if k not in ("one", "presets", "json", "old_tree", "repeat") and v is not None
+                        for x in (f"--{k.replace('_', '-')}", str(v))]
+                    env = {**os.environ, "PYTHONPATH": src + os.pathsep + os.environ.get("PYTHONPATH", "")}
+                    t = time.perf_counter()
+                    proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
+                    line = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
+                    if proc.returncode != 0 or not line:
+                        print(f"{ds}/{preset}/{code}: FAILED (rc {proc.returncode})\n{proc.stderr[-2000:]}", flush=True)
+                        continue
+                    r = json.loads(line[0][len("RESULT "):])
+                    r["wall_s"], r["code"], r["run"] = time.perf_counter() - t, code, run
+                    rows.append(r)
+                    m = r["median_s"]
+                    print(f"{ds}/{preset}/{code} (run {run + 1}, box {r['box_ms']:.0f} / {r['box_ms_after']:.0f} ms): "
+                          f"db {r['n_db']}, {r['n_queries']} queries, top-k {r['top_k']}, top cost {r['top_cost']}, peak {r['rss_peak_mib']:.0f} MiB; " +
+                          ", ".join(f"{s} {m[s]:.2f}" for s in STAGES) + (f" [{r['note']}]" if r["note"] else ""),
+                          flush=True)
     print("\n| dataset | preset | code | db / queries | " + " | ".join(STAGES) +
-          " | top cost | build s/img | RSS after build / peak (MiB) |")
-    print("|" + "---|" * (len(STAGES) + 7))
+          " | top cost | build s/img | RSS after build / peak (MiB) | box ms |")
+    print("|" + "---|" * (len(STAGES) + 8))
     for r in rows:
         b = "reused" if r["build_s_per_image"] is None else f"{r['build_s_per_image']:.2f}"
         print(f"| {r['dataset']} | {r['preset']} | {r['code']} | {r['n_db']} / {r['n_queries']} | " +
               " | ".join(f"{r['median_s'][s]:.2f}" for s in STAGES) +
-              f" | {r['top_cost']} | {b} | {r['rss_build_mib']:.0f} / {r['rss_peak_mib']:.0f} |")
+              f" | {r['top_cost']} | {b} | {r['rss_build_mib']:.0f} / {r['rss_peak_mib']:.0f} | "
+              f"{r['box_ms']:.0f} / {r['box_ms_after']:.0f} |")
+    if a.repeat > 1:
+        _summary(rows)
     if a.json:
         Path(a.json).write_text(json.dumps(rows, indent=1))
+
+
+def _summary(rows: list[dict]) -> None:
+    """Per (dataset, preset): median total / cpu over the runs per code, and each run's old / new ratio."""
+    print("\n| dataset | preset | code | runs | total: median (min-max) | cpu: median | old / new total per run |")
+    print("|---|---|---|---|---|---|---|")
+    for key in dict.fromkeys((r["dataset"], r["preset"]) for r in rows):
+        mine = [r for r in rows if (r["dataset"], r["preset"]) == key]
+        by = {c: {r["run"]: r for r in mine if r["code"] == c} for c in ("old", "new")}
+        ratios = [by["old"][k]["median_s"]["total"] / by["new"][k]["median_s"]["total"]
+                  for k in by["new"] if k in by["old"]]
+        for code, runs in by.items():
+            if not runs:
+                continue
+            tot = [r["median_s"]["total"] for r in runs.values()]
+            cpu = [r["median_s"]["cpu"] for r in runs.values()]
+            rat = ", ".join(f"{x:.2f}" for x in ratios) + f" (median {np.median(ratios):.2f})" if ratios and code == "new" else ""
+            print(f"| {key[0]} | {key[1]} | {code} | {len(runs)} | {np.median(tot):.2f} ({min(tot):.2f}-{max(tot):.2f}) | "
+                  f"{np.median(cpu):.2f} | {rat} |")
 
 
 if __name__ == "__main__":

@@ -101,9 +101,10 @@ def orientation_planes(gray: np.ndarray, smooth_sigma: float | None = None) -> n
     # exact (x * 1, x * 0, x + 0) and ~4x faster than fancy-index scattering
     planes = np.empty((N_ORI,) + g.shape, np.float32)
     tmp = np.empty_like(lower)
+    onehot = [b0 == o for o in range(N_ORI)]  # each mask serves two planes
     for o in range(N_ORI):
-        np.multiply(lower, b0 == o, out=planes[o])
-        np.multiply(upper, b0 == (o - 1) % N_ORI, out=tmp)
+        np.multiply(lower, onehot[o], out=planes[o])
+        np.multiply(upper, onehot[o - 1], out=tmp)
         planes[o] += tmp
     return planes
 
@@ -133,7 +134,7 @@ def normalize_sift(raw: np.ndarray, contrast_threshold: float = 0.0,
     np.minimum(d, 0.2, out=d)
     d *= (1.0 / np.maximum(np.sqrt(np.einsum("...i,...i->...", d, d)), 1e-12))[..., None]
     if root:
-        d *= (1.0 / (np.abs(d).sum(-1) + 1e-12))[..., None]
+        d *= (1.0 / (d.sum(-1) + 1e-12))[..., None]  # d >= 0: its L1 norm is its sum
         np.sqrt(d, out=d)
     d[norm < max(contrast_threshold, 1e-12)] = 0
     return d.astype(np.float32, copy=False), norm.astype(np.float32, copy=False)  # (already float32: no copy)

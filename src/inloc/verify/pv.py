@@ -90,8 +90,8 @@ def compare(dq: DenseDescriptors, dr: DenseDescriptors, mask: np.ndarray) -> PVR
         raise InLocError(f"DensePV: descriptor grids differ {dq.desc.shape} vs {dr.desc.shape}")
     iy, ix = np.rint(dr.ys).astype(np.int64), np.rint(dr.xs).astype(np.int64)
     inside = mask[iy[:, None], ix[None, :]]
-    err = np.linalg.norm(dq.desc - dr.desc, axis=-1).astype(np.float32)
-    err[~inside] = np.nan
+    err = np.full(inside.shape, np.nan, np.float32)  # distances only where they count (the same values:
+    err[inside] = np.linalg.norm(dq.desc[inside] - dr.desc[inside], axis=-1)  # each row is its own sum)
     n = int(inside.sum())
     if n == 0:
         return PVResult(0.0, float("nan"), 0, frac, err, "no descriptor centre in the mask", dr.xs, dr.ys)
