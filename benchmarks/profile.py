@@ -271,7 +271,8 @@ def main() -> None:
                     rows.append(r)
                     m = r["median_s"]
                     print(f"{ds}/{preset}/{code} (run {run + 1}, box {r['box_ms']:.0f} / {r['box_ms_after']:.0f} ms): "
-                          f"db {r['n_db']}, {r['n_queries']} queries, top-k {r['top_k']}, top cost {r['top_cost']}, peak {r['rss_peak_mib']:.0f} MiB; " +
+                          f"db {r['n_db']}, {r['n_queries']} queries, top-k {r['top_k']}, top cost {r['top_cost']}, "
+                          f"peak {r['rss_peak_mib']:.0f} MiB; " +
                           ", ".join(f"{s} {m[s]:.2f}" for s in STAGES) + (f" [{r['note']}]" if r["note"] else ""),
                           flush=True)
     print("\n| dataset | preset | code | db / queries | " + " | ".join(STAGES) +
