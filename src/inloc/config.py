@@ -130,8 +130,11 @@ class MatchingConfig:
                                       # fine resolution in (2k-1)^2 windows around each match only
     coarse_cache_mb: NonNegInt = 512       # coarse grids kept in memory by a Localizer (LRU): a batch of queries
                                       # re-reads the same shortlisted images (~0.6 MB each at 640x480)
-    coarse_batch: PosInt = 16            # shortlisted images whose coarse mutual NN is one batched matrix
-                                      # product (1 = one product per image; same pairs either way)
+    coarse_batch: PosInt = 1             # shortlisted images whose coarse mutual NN is one batched matrix
+                                      # product, zero-padded to the largest (same pairs and similarities
+                                      # either way). 1: numpy runs a batch as a loop of products anyway, and
+                                      # padding + a (b, Na, n) similarity block beyond the cache cost 2x on the
+                                      # demo; 16 (before) suited torch's batched matmul
     coarse_gemm: Literal["numpy", "torch"] = "numpy"  # BLAS of that product: numpy's OpenBLAS | torch's MKL (before;
                                       # 1.6-1.8x slower on an AMD EPYC, where MKL avoids its fast kernels)
     fine_gemm: Literal["numpy", "torch"] = "numpy"  # BLAS of the fine windows' batched products: numpy's | torch's

@@ -124,9 +124,12 @@ def coarse_mutual_nn_many(q: CoarseCells, dbs: Sequence[CoarseCells], batch: int
         if len(q.idx) == 0 or n == 0:
             out += [empty] * len(chunk)
             continue
-        B = np.zeros((len(chunk), n, q.desc.shape[1]), np.float32)
-        for k, c in enumerate(chunk):
-            B[k, :len(c.idx)] = c.desc
+        if len(chunk) == 1:  # nothing to pad
+            B = chunk[0].desc[None]
+        else:
+            B = np.zeros((len(chunk), n, q.desc.shape[1]), np.float32)
+            for k, c in enumerate(chunk):
+                B[k, :len(c.idx)] = c.desc
         if torch is not None:
             S = torch.matmul(A, torch.from_numpy(B).transpose(1, 2)).numpy()   # (b, Na, n)
         else:
