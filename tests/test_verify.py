@@ -98,6 +98,32 @@ def test_render_zbuffer_nearest_wins():
     assert r3.mask.sum() == 9 and r3.mask[4:7, 4:7].all()
 
 
+def test_render_colours_match_a_per_point_zbuffer():
+    """Every rendered pixel holds the colour of its nearest point, and of equal-depth points the last one in
+    order (what frustum culling keeps by preserving the stored order): a per-point loop as reference."""
+    rng = np.random.default_rng(4)
+    cam = Camera(40, 40, 15.5, 11.5, 32, 24)
+    xyz = np.concatenate([rng.uniform([-1, -1, 1], [1, 1, 3], (3000, 3)),
+                          np.tile([[0.1, 0.05, 2.0]], (5, 1))]).astype(np.float32)  # 5 points at one depth
+    rgb = rng.integers(0, 256, xyz.shape, dtype=np.uint8)
+    for splat in (1, 3):
+        r = render_points(xyz, rgb, Pose.identity(), cam, splat=splat)
+        depth = np.full((24, 32), np.inf, np.float32)
+        img = np.zeros((24, 32, 3), np.uint8)
+        zs = xyz[:, 2]
+        us = np.rint(xyz[:, 0] / zs * 40 + 15.5).astype(int)
+        vs = np.rint(xyz[:, 1] / zs * 40 + 11.5).astype(int)
+        lo = -(splat // 2)
+        for i in range(len(xyz)):
+            for dv in range(lo, lo + splat):
+                for du in range(lo, lo + splat):
+                    u, v = us[i] + du, vs[i] + dv
+                    if 0 <= u < 32 and 0 <= v < 24 and zs[i] <= depth[v, u]:
+                        depth[v, u], img[v, u] = zs[i], rgb[i]
+        assert np.array_equal(r.mask, np.isfinite(depth)) and np.array_equal(r.rgb, img)
+        assert r.rgb.flags.writeable and r.rgb.dtype == np.uint8 and r.rgb.shape == (24, 32, 3)
+
+
 def test_render_behind_and_bad_input():
     cam = Camera(10, 10, 5, 5, 11, 11)
     r = render_points(np.array([[0, 0, -1.0]], np.float32), np.zeros((1, 3), np.uint8), Pose.identity(), cam)
@@ -540,6 +566,29 @@ def test_frustum_culling_renders_the_same_image(room):
             assert len(b[0]) <= len(a[0]) and np.isfinite(b[0]).all()
             kept.append(len(b[0]) / len(a[0]))
         assert np.median(kept) < 0.6                               # a 60 deg camera sees part of the room
+
+
+def test_culled_points_keep_their_stored_order_for_few_and_many_cells():
+    """``culled`` returns the points of the visible cells among the first k in stored order, both when it
+    sorts the few selected positions and when it marks many in a mask (``SORT_BELOW_FRACTION``)."""
+    from inloc.verify import points as P
+    rng = np.random.default_rng(5)
+    xyz = rng.uniform(0, 4, (40_000, 3)).astype(np.float32)
+    rgb = rng.integers(0, 256, xyz.shape, dtype=np.uint8)
+    cells = P.bin_points(xyz, 10)
+    cell_of = np.empty(len(xyz), np.int64)
+    for c in range(cells.n_cells + 1):
+        cell_of[cells.order[cells.start[c]:cells.start[c + 1]]] = c
+    shares = []
+    for n_visible in (1, 3, 40, 300):
+        visible = np.sort(rng.choice(cells.occupied, n_visible, replace=False))
+        for k in (len(xyz), len(xyz) // 3):
+            want = np.flatnonzero(np.isin(cell_of[:k], visible))
+            got = P.culled((xyz, rgb), cells, visible, k)
+            assert np.array_equal(got[0], xyz[want]) and np.array_equal(got[1], rgb[want])
+        shares.append(len(want) * 3 / len(xyz))
+    assert min(shares) * P.SORT_BELOW_FRACTION < 1 < max(shares) * P.SORT_BELOW_FRACTION  # both branches ran
+    assert max(shares) <= P.CULL_MAX_FRACTION  # not the whole-prefix shortcut
 
 
 def test_culling_cells_round_trip_and_stored_cells_are_used(room):

@@ -207,11 +207,16 @@ def _dense_sift_at(planes: np.ndarray, ys: np.ndarray, xs: np.ndarray, bin_size:
                    contrast_threshold: float, root: bool, contrast: str) -> tuple[np.ndarray, np.ndarray]:
     """Descriptors whose first bin sits at pixel (ys[i], xs[i]) of the filtered ``planes``: the grid path's
     values (the same products, gathered instead of sliced)."""
-    raw = np.empty((len(ys), N_BINS, N_BINS, N_ORI), np.float32)
+    # as the grid path: written plane-major (flat ``take`` gathers, contiguous writes), then one transpose
+    n, width = len(ys), planes.shape[2]
+    flat = planes.reshape(N_ORI, -1)
+    first = ys * width + xs
+    raw = np.empty((N_BINS, N_BINS, N_ORI, n), np.float32)
     for by in range(N_BINS):
         for bx in range(N_BINS):
-            np.multiply(planes[:, ys + by * bin_size, xs + bx * bin_size].T, w[by] * w[bx], out=raw[:, by, bx])
-    return _normalize(raw.reshape(len(ys), N_BINS * N_BINS * N_ORI), bin_size, contrast_threshold, root, contrast)
+            np.multiply(flat.take(first + (by * width + bx) * bin_size, axis=1), w[by] * w[bx], out=raw[by, bx])
+    raw = np.ascontiguousarray(raw.reshape(N_BINS * N_BINS * N_ORI, n).T)
+    return _normalize(raw, bin_size, contrast_threshold, root, contrast)
 
 
 SiftRequest = tuple[np.ndarray, int, int, float]  # (gray image, bin size, step, smoothing sigma)

@@ -38,6 +38,8 @@ EMPTY: Points = (np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8))
 CULL_MARGIN_PX = 2.0  # the culling frustum is this much wider than the image (float32 projection vs float64 test)
 NEAR_M = 1e-3         # the renderer drops points nearer than this (``render.NEAR``)
 CULL_MAX_FRACTION = 0.5  # above this visible fraction a part is rendered whole (gather ~ render cost a point)
+SORT_BELOW_FRACTION = 40  # culled points are sorted back into stored order when fewer than 1/40 of the scan's,
+                          # else marked in a mask of the scan (measured crossover: ~1/50 at 2M points)
 
 
 def check_scans(dataset: Dataset, cfg: PVConfig) -> list[str]:
@@ -179,9 +181,14 @@ def culled(points: Points, cells: Cells, visible: np.ndarray, k: int) -> Points:
     # positions a_i .. b_i - 1 of every visible cell's group, concatenated
     pos = np.arange(int(lens.sum())) + np.repeat(a - np.concatenate([[0], np.cumsum(lens)[:-1]]), lens)
     sel = cells.order[pos]
-    if k < len(cells.order):
-        sel = sel[sel < k]
-    sel.sort()
+    if len(sel) * SORT_BELOW_FRACTION < len(cells.order):
+        if k < len(cells.order):
+            sel = sel[sel < k]
+        sel.sort()
+    else:  # the stored order of many points: a scatter into a mask and its scan beat sorting them (same positions)
+        hit = np.zeros(len(cells.order), bool)
+        hit[sel] = True
+        sel = np.flatnonzero(hit[:k])
     return np.asarray(points[0]).take(sel, axis=0), np.asarray(points[1]).take(sel, axis=0)
 
 

@@ -101,10 +101,12 @@ def render_points(xyz: np.ndarray, rgb: np.ndarray, pose: Pose, camera: Camera, 
     depth = np.full(h * w, np.inf, np.float32)
     np.minimum.at(depth, idx, z)
     win = np.flatnonzero(z == depth[idx])
-    img = np.zeros((h * w, 3), np.uint8)
-    img[idx[win]] = rgb[sel[win]]
+    # each pixel's colour as one 3-byte item: a gather and an in-order put of items, ~3x faster than numpy's
+    # row indexing of (N, 3) uint8 (the same pixels; of equal-depth points the last in order wins either way)
+    img = np.zeros(h * w, "V3")
+    np.put(img, idx[win], np.ascontiguousarray(rgb, np.uint8).view("V3").reshape(-1).take(sel[win]))
     mask = np.isfinite(depth)
-    return Rendering(img.reshape(h, w, 3), depth.reshape(h, w), mask.reshape(h, w))
+    return Rendering(img.view(np.uint8).reshape(h, w, 3), depth.reshape(h, w), mask.reshape(h, w))
 
 
 def fill_holes(rendering: Rendering, size: int = 3) -> Rendering:
