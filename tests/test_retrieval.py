@@ -149,6 +149,22 @@ def test_densevlad_fit_iterator_equals_list(places):
     np.testing.assert_allclose(a.describe(db[0]), b.describe(db[0]), atol=1e-5)
 
 
+def test_densevlad_local_descriptors_are_the_kept_cells_of_every_scale():
+    """The (N, 128) local descriptors: each scale's cells with contrast >= the threshold, in grid order, scales
+    in ``bin_sizes`` order (written in place item by item: the same rows as a boolean row index)."""
+    from inloc.features.dense_sift import SiftMemo
+    rng = np.random.default_rng(1)
+    rgb = cv2.GaussianBlur(rng.integers(0, 256, (90, 120, 3), dtype=np.uint8), (0, 0), 1.2)
+    rgb[:, :40] = 128                                                     # flat: its cells are dropped
+    cfg = DenseVLADConfig(bin_sizes=(4, 6), contrast_threshold=0.005)
+    vlad, memo = DenseVLAD(cfg), SiftMemo()
+    got = vlad.local_descriptors(rgb, memo)
+    scales = [memo.rootsift(*req) for req in vlad.sift_requests(rgb)]
+    want = [d.desc.reshape(-1, 128)[d.norm.ravel() >= cfg.contrast_threshold] for d in scales]
+    assert 0 < len(got) < sum(d.norm.size for d in scales)               # some cells kept, some dropped
+    assert got.dtype == np.float32 and got.flags.c_contiguous and np.array_equal(got, np.concatenate(want))
+
+
 def test_densevlad_errors(tmp_path):
     with pytest.raises(InLocError, match="fit"):
         DenseVLAD(FAST).describe(np.zeros((50, 50, 3), np.uint8))

@@ -39,6 +39,9 @@ def resize_max_side(img: np.ndarray, max_side: int) -> np.ndarray:
     return cv2.resize(img, (max(1, round(w * s)), max(1, round(h * s))), interpolation=cv2.INTER_AREA)
 
 
+ROW = np.dtype("V512")  # one 128-float descriptor as one item: numpy copies kept items ~2x faster than rows
+
+
 def l2_rows(x: np.ndarray) -> np.ndarray:
     return x / np.maximum(np.linalg.norm(x, axis=-1, keepdims=True), 1e-12)
 
@@ -69,10 +72,11 @@ class DenseVLAD:
         scales = [memo.rootsift(*req) for req in self.sift_requests(rgb)]
         keeps = [d.norm.ravel() >= self.cfg.contrast_threshold for d in scales]
         out = np.empty((sum(int(k.sum()) for k in keeps), 128), np.float32)
+        rows = out.view(ROW)[:, 0]
         at = 0
         for d, keep in zip(scales, keeps):  # kept rows written in place: no concatenation copy
             n = int(keep.sum())
-            np.compress(keep, d.desc.reshape(-1, 128), axis=0, out=out[at:at + n])
+            np.compress(keep, np.ascontiguousarray(d.desc, np.float32).reshape(-1, 128).view(ROW)[:, 0], out=rows[at:at + n])
             at += n
         return out
 
