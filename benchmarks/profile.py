@@ -31,7 +31,8 @@ grids from the store, inside matching), ``points`` (loading/fusing DensePV point
 seconds of the whole query (all threads; the stable figure on a loaded machine).
 Wall times on a shared box are noisy: medians over the queries are printed. ``box`` = ms of a fixed
 single-thread workload (numpy GEMM, OpenCV filters, a sort; not inloc code) before / after a run's queries:
-the machine's speed at that moment. ``--repeat N`` runs old and new alternately N times and adds a summary:
+the machine's speed at that moment; ``steal`` = the share of the whole machine's CPU time that the VM's host took
+away during the run's queries (``/proc/stat``; one busy thread can read fine while two get ~1.3 cores). ``--repeat N`` runs old and new alternately N times and adds a summary:
 medians over the runs, and every run's old / new ratio (the figure that survives a drifting machine).
 """
 from __future__ import annotations
@@ -109,6 +110,23 @@ def box_ms(repeats: int = 7) -> float:
             ts.append(time.perf_counter() - t)
         cv2.setNumThreads(n)
     return float(np.median(ts) * 1e3)
+
+
+def cpu_jiffies() -> tuple[int, int] | None:
+    """(stolen, total) CPU time of the whole machine so far, in jiffies (Linux ``/proc/stat``; None elsewhere).
+    On a VM, "steal" is time the host gave this machine's virtual cores to someone else: at 30 % steal two busy
+    threads get ~1.3 cores, so wall times say little (benchmarks/RESULTS.md "Sixth round")."""
+    try:
+        v = [int(x) for x in Path("/proc/stat").read_text().split("\n", 1)[0].split()[1:]]
+    except (OSError, ValueError):
+        return None
+    return (v[7] if len(v) > 7 else 0), sum(v[:8])
+
+
+def steal_pct(before: tuple[int, int] | None, after: tuple[int, int] | None) -> float | None:
+    if before is None or after is None or after[1] <= before[1]:
+        return None
+    return 100.0 * (after[0] - before[0]) / (after[1] - before[1])
 
 
 def maxrss_mib() -> float:
@@ -199,6 +217,7 @@ def run_one(a) -> dict:
     loc = Localizer(db_dir, cfg, dataset=ds)
     instrument()
     box = box_ms()
+    jiffies = cpu_jiffies()
     per_q: list[dict] = []
     statuses = []
     for q in queries:
@@ -208,13 +227,15 @@ def run_one(a) -> dict:
         ACC["cpu"] = time.process_time() - c
         statuses.append(r.status if r.status != "failed" else f"failed: {r.reason}")
         per_q.append({**r.timings, **ACC})
+    steal = steal_pct(jiffies, cpu_jiffies())
     med = {s: float(np.median([t.get(s, 0.0) for t in per_q])) for s in STAGES}
     top = max((s for s in ("features", "retrieval", "matching", "homography", "pnp", "pv")), key=med.get)
     return {"dataset": a.dataset, "preset": a.preset, "n_db": len(loc.db), "n_queries": len(queries),
             "top_k": loc.config.retrieval.top_k, "rerank_top": loc.config.homography.rerank_top,
             "build_s_per_image": None if build_s is None else build_s / len(loc.db),
             "rss_build_mib": rss_build, "rss_peak_mib": maxrss_mib(), "median_s": med, "top_cost": top,
-            "statuses": statuses, "note": note, "db_dir": str(db_dir), "box_ms": box, "box_ms_after": box_ms()}
+            "statuses": statuses, "note": note, "db_dir": str(db_dir), "box_ms": box, "box_ms_after": box_ms(),
+            "steal_pct": steal}
 
 
 def main() -> None:
@@ -270,24 +291,29 @@ def main() -> None:
                     r["wall_s"], r["code"], r["run"] = time.perf_counter() - t, code, run
                     rows.append(r)
                     m = r["median_s"]
-                    print(f"{ds}/{preset}/{code} (run {run + 1}, box {r['box_ms']:.0f} / {r['box_ms_after']:.0f} ms): "
+                    print(f"{ds}/{preset}/{code} (run {run + 1}, box {r['box_ms']:.0f} / {r['box_ms_after']:.0f} ms, "
+                          f"steal {_pct(r.get('steal_pct'))}): "
                           f"db {r['n_db']}, {r['n_queries']} queries, top-k {r['top_k']}, top cost {r['top_cost']}, "
                           f"peak {r['rss_peak_mib']:.0f} MiB; " +
                           ", ".join(f"{s} {m[s]:.2f}" for s in STAGES) + (f" [{r['note']}]" if r["note"] else ""),
                           flush=True)
     print("\n| dataset | preset | code | db / queries | " + " | ".join(STAGES) +
-          " | top cost | build s/img | RSS after build / peak (MiB) | box ms |")
-    print("|" + "---|" * (len(STAGES) + 8))
+          " | top cost | build s/img | RSS after build / peak (MiB) | box ms | steal |")
+    print("|" + "---|" * (len(STAGES) + 9))
     for r in rows:
         b = "reused" if r["build_s_per_image"] is None else f"{r['build_s_per_image']:.2f}"
         print(f"| {r['dataset']} | {r['preset']} | {r['code']} | {r['n_db']} / {r['n_queries']} | " +
               " | ".join(f"{r['median_s'][s]:.2f}" for s in STAGES) +
               f" | {r['top_cost']} | {b} | {r['rss_build_mib']:.0f} / {r['rss_peak_mib']:.0f} | "
-              f"{r['box_ms']:.0f} / {r['box_ms_after']:.0f} |")
+              f"{r['box_ms']:.0f} / {r['box_ms_after']:.0f} | {_pct(r.get('steal_pct'))} |")
     if a.repeat > 1:
         _summary(rows)
     if a.json:
         Path(a.json).write_text(json.dumps(rows, indent=1))
+
+
+def _pct(v: float | None) -> str:
+    return "-" if v is None else f"{v:.1f} %"
 
 
 def _summary(rows: list[dict]) -> None:
