@@ -32,8 +32,9 @@ seconds of the whole query (all threads; the stable figure on a loaded machine).
 Wall times on a shared box are noisy: medians over the queries are printed. ``box`` = ms of a fixed
 single-thread workload (numpy GEMM, OpenCV filters, a sort; not inloc code) before / after a run's queries:
 the machine's speed at that moment; ``steal`` = the share of the whole machine's CPU time that the VM's host took
-away during the run's queries (``/proc/stat``; one busy thread can read fine while two get ~1.3 cores). ``--repeat N`` runs old and new alternately N times and adds a summary:
-medians over the runs, and every run's old / new ratio (the figure that survives a drifting machine).
+away during the run's queries (``/proc/stat``; one busy thread can read fine while two get ~1.3 cores).
+``--repeat N`` runs old and new alternately N times and adds a summary: medians over the runs, and every run's
+old / new ratio (the figure that survives a drifting machine).
 """
 from __future__ import annotations
 

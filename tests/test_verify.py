@@ -586,7 +586,7 @@ def test_culled_points_keep_their_stored_order_for_few_and_many_cells():
             want = np.flatnonzero(np.isin(cell_of[:k], visible))
             got = P.culled((xyz, rgb), cells, visible, k)
             assert np.array_equal(got[0], xyz[want]) and np.array_equal(got[1], rgb[want])
-        shares.append(len(want) * 3 / len(xyz))
+        shares.append((cells.start[visible + 1] - cells.start[visible]).sum() / len(xyz))  # what culled tests
     assert min(shares) * P.SORT_BELOW_FRACTION < 1 < max(shares) * P.SORT_BELOW_FRACTION  # both branches ran
     assert max(shares) <= P.CULL_MAX_FRACTION  # not the whole-prefix shortcut
 

@@ -76,7 +76,8 @@ class DenseVLAD:
         at = 0
         for d, keep in zip(scales, keeps):  # kept rows written in place: no concatenation copy
             n = int(keep.sum())
-            np.compress(keep, np.ascontiguousarray(d.desc, np.float32).reshape(-1, 128).view(ROW)[:, 0], out=rows[at:at + n])
+            items = np.ascontiguousarray(d.desc, np.float32).reshape(-1, 128).view(ROW)[:, 0]
+            np.compress(keep, items, out=rows[at:at + n])
             at += n
         return out
 
