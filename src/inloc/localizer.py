@@ -700,9 +700,11 @@ class Localizer:
     def _fine_matches(self, st: "_QueryState", order: np.ndarray) -> None:
         todo = [int(k) for k in order if int(k) not in st.fine]
         # fine level read as stored (float16 by default): the matcher converts only the cells it compares
+        # longest first: the fine level's cost grows with the coarse pairs it starts from
         ms = thread_map(lambda k: match_coarse_to_fine(
             st.grids, self.store.read_grids(int(st.idx[k]), self.shard_size, fine_float16=True),
-            self.config.matching, st.coarse.get(k)), todo, self.config.num_threads)
+            self.config.matching, st.coarse.get(k)), todo, self.config.num_threads,
+            cost=lambda k: len(st.coarse.get(k, ())))
         st.fine.update(zip(todo, ms))
 
     def _poses(self, st: "_QueryState", order: np.ndarray) -> None:
@@ -722,7 +724,8 @@ class Localizer:
             return estimate_pose(m.q_xy, m.db_xy, self.db[i].load_xyz(), st.camera, cfg.pnp)
 
         todo = [int(k) for k in order if int(k) not in st.poses]
-        st.poses.update(zip(todo, thread_map(pose_of, todo, cfg.num_threads)))
+        # longest first: a P3P-LO-RANSAC's cost grows with its matches
+        st.poses.update(zip(todo, thread_map(pose_of, todo, cfg.num_threads, cost=lambda k: len(st.fine[k].q_xy))))
 
     def _densepv(self, st: "_QueryState", order: np.ndarray) -> None:
         """DensePV of the candidates' poses; with ``pv.dedup_*`` a pose that agrees with an already scored

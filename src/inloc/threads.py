@@ -33,11 +33,23 @@ def pin_this_thread() -> None:
             torch.set_num_threads(1)
 
 
-def thread_map(fn: Callable[[A], B], items: Sequence[A], threads: int) -> list[B]:
+def thread_map(fn: Callable[[A], B], items: Sequence[A], threads: int,
+               cost: Callable[[A], float] | None = None) -> list[B]:
+    """``[fn(x) for x in items]`` on ``threads`` threads, each taking the next item when it is free.
+
+    ``cost``: an estimate of each item's run time; the items then start in decreasing cost (longest first),
+    so that no long item starts last while the other threads have nothing left (a shorter tail; the results
+    are the same and keep the order of ``items``)."""
     if threads <= 1 or len(items) <= 1:
         return [fn(x) for x in items]
+    order = list(range(len(items)))
+    if cost is not None:
+        order.sort(key=lambda i: -cost(items[i]))  # stable: equal costs keep their order
+    out: list = [None] * len(items)
     with ThreadPoolExecutor(min(threads, len(items)), initializer=pin_this_thread) as ex:
-        return list(ex.map(fn, items))
+        for i, r in zip(order, ex.map(lambda i: fn(items[i]), order)):
+            out[i] = r
+    return out
 
 
 def pin_library_threads() -> None:

@@ -65,20 +65,25 @@ class DenseVLAD:
         gray = to_gray(resize_max_side(a, self.cfg.max_side))
         return [(gray, b, self.cfg.step, b * self.cfg.smooth_ratio) for b in self.cfg.bin_sizes]
 
-    def local_descriptors(self, rgb: np.ndarray, memo: SiftMemo | None = None) -> np.ndarray:
+    def local_descriptors(self, rgb: np.ndarray, memo: SiftMemo | None = None, threads: int = 1) -> np.ndarray:
         """(N, 128) float32 dense RootSIFT of all scales, low-contrast cells removed (``memo``: shared with
-        the dense grids of the same image)."""
+        the dense grids of the same image; ``threads``: the scales' dense SIFT not in ``memo`` and their
+        copies on that many threads, the same array)."""
         memo = memo or SiftMemo()
-        scales = [memo.rootsift(*req) for req in self.sift_requests(rgb)]
+        reqs = self.sift_requests(rgb)
+        memo.prefetch(reqs, threads)
+        scales = [memo.rootsift(*req) for req in reqs]
         keeps = [d.norm.ravel() >= self.cfg.contrast_threshold for d in scales]
-        out = np.empty((sum(int(k.sum()) for k in keeps), 128), np.float32)
+        counts = [int(k.sum()) for k in keeps]
+        out = np.empty((sum(counts), 128), np.float32)
         rows = out.view(ROW)[:, 0]
-        at = 0
-        for d, keep in zip(scales, keeps):  # kept rows written in place: no concatenation copy
-            n = int(keep.sum())
-            items = np.ascontiguousarray(d.desc, np.float32).reshape(-1, 128).view(ROW)[:, 0]
-            np.compress(keep, items, out=rows[at:at + n])
-            at += n
+        ends = np.cumsum(counts)
+
+        def copy(s: int) -> None:  # each scale's kept rows into its own slice: no concatenation copy
+            items = np.ascontiguousarray(scales[s].desc, np.float32).reshape(-1, 128).view(ROW)[:, 0]
+            np.compress(keeps[s], items, out=rows[ends[s] - counts[s]:ends[s]])
+
+        thread_map(copy, list(range(len(scales))), threads)  # (the first touch of ``out``'s pages too)
         return out
 
     # ------------------------------------------------------------------ VLAD
@@ -130,7 +135,7 @@ class DenseVLAD:
 
     def describe_raw(self, rgb: np.ndarray, memo: SiftMemo | None = None, threads: int = 1) -> np.ndarray:
         """(K*128,) unit-norm VLAD before PCA-whitening."""
-        return self.vlad(self.local_descriptors(rgb, memo), threads)
+        return self.vlad(self.local_descriptors(rgb, memo, threads), threads)
 
     def whiten(self, raw: np.ndarray) -> np.ndarray:
         """Raw VLAD(s) (D,) or (N, D) -> whitened, L2-normalised (identity when whitening is off)."""
