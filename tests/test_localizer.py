@@ -339,5 +339,6 @@ def test_describe_image_threads_bit_identical(tiny_building, tiny_db):
         assert np.array_equal(getattr(one[0], name), getattr(two[0], name)), name
     assert np.array_equal(one[1], two[1])
     desc = loc.describer.local_descriptors(rgb)
+    assert np.array_equal(desc, loc.describer.local_descriptors(rgb, threads=2))  # scales copied on 2 threads
     assert len(desc) > 2 * 4096  # several of faiss' query blocks: the split path is taken
     assert np.array_equal(loc.describer.vlad(desc, threads=1), loc.describer.vlad(desc, threads=2))
