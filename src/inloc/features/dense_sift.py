@@ -29,6 +29,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from .. import kernels
 from ..errors import InLocError
 from ..threads import thread_map
 
@@ -83,13 +84,17 @@ def orientation_planes(gray: np.ndarray, smooth_sigma: float | None = None) -> n
     if smooth_sigma and smooth_sigma > 0:
         g = cv2.GaussianBlur(g, (0, 0), float(smooth_sigma), borderType=cv2.BORDER_REPLICATE)
     gy, gx = gradient(g)
-    mag = np.hypot(gx, gy)
     # orientation in bins [0, N_ORI]: the float32 operations of ``(arctan2 % 2 pi) * N_ORI / 2 pi`` (numpy's
     # remainder adds 2 pi to negatives and makes -0 +0), without its slow fmod: results are bit-identical
     t = np.arctan2(gy, gx)
+    if kernels.enabled():  # the same planes, the steps below in one compiled pass
+        planes = np.zeros((N_ORI,) + g.shape, np.float32)
+        kernels.orientation_shares(t, gx, gy, planes)
+        return planes
     np.add(t, np.float32(2 * np.pi), out=t, where=t < 0)
     t += np.float32(0)
     t *= np.float32(N_ORI / (2 * np.pi))
+    mag = np.hypot(gx, gy)
     f = np.floor(t)
     w1 = np.subtract(t, f, out=t)    # share of the upper bin (exact: t and floor(t) are close)
     b0 = f.astype(np.int8)

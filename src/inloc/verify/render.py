@@ -11,6 +11,7 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from .. import kernels
 from ..config import PVConfig
 from ..errors import InLocError
 from ..geometry import Camera, Pose
@@ -72,7 +73,13 @@ def render_points(xyz: np.ndarray, rgb: np.ndarray, pose: Pose, camera: Camera, 
     h, w = camera.height, camera.width
     # one 3x4 projection K [R | t]: rows give (u z, v z, z); cv2.transform is much faster than numpy here
     P = (camera.K @ np.hstack([pose.R, pose.t[:, None]])).astype(np.float32)
-    p = cv2.transform(np.ascontiguousarray(xyz, dtype=np.float32).reshape(-1, 1, 3), P).reshape(-1, 3).T.copy()
+    p = cv2.transform(np.ascontiguousarray(xyz, dtype=np.float32).reshape(-1, 1, 3), P).reshape(-1, 3)
+    if kernels.enabled():  # the same rendering in one compiled pass over the points
+        depth = np.full(h * w, np.inf, np.float32)
+        img = np.zeros((h * w, 3), np.uint8)
+        kernels.zbuffer(p, np.ascontiguousarray(rgb, np.uint8), w, h, splat, NEAR, depth, img)
+        return Rendering(img.reshape(h, w, 3), depth.reshape(h, w), np.isfinite(depth).reshape(h, w))
+    p = p.T.copy()
     x, y, z = p  # contiguous rows: the element-wise passes below are memory-bound
     with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
         inv = 1.0 / z

@@ -1,0 +1,152 @@
+"""Compiled inner loops (numba) of two per-pixel / per-point passes, bit for bit the numpy code they replace.
+
+numpy runs these passes as a chain of whole-array operations, each a fresh temporary that is written and read
+back (for DensePV's renderings: 1.3 M points, ~15 passes). One compiled loop does the same float32 operations
+per element in one pass:
+
+- :func:`orientation_shares`: dense SIFT's split of each pixel's gradient magnitude between its two nearest
+  orientation planes (``inloc.features.dense_sift.orientation_planes``);
+- :func:`zbuffer`: the point renderer's projection, nearest-point depth test and colour write, the last
+  of equal-depth points winning (``inloc.verify.render.render_points``).
+
+Both give the same arrays as the numpy path (tests compare them on random and real-like inputs): the same
+IEEE float32 operations in the same order (no fast-math, so no fused multiply-adds or reassociation), and the
+magnitude as ``float32(sqrt(double(x)^2 + double(y)^2))``, which is glibc's float hypot (the numpy path's
+``np.hypot``). So choosing a path changes the speed, never a result. numba is imported on first use (it
+costs ~0.3 s); ``INLOC_KERNELS=numpy`` (or :func:`use`) selects the numpy path, and it is used when numba is
+missing.
+"""
+from __future__ import annotations
+
+import os
+import threading
+from typing import Callable
+
+import numpy as np
+
+N_ORI = 8
+_lock = threading.Lock()
+_compiled: dict[str, Callable] = {}
+_choice: list[str] = [os.environ.get("INLOC_KERNELS", "numba")]
+
+
+def use(name: str) -> None:
+    """Select the path: ``"numba"`` (compiled, the default when numba is installed) or ``"numpy"``."""
+    if name not in ("numba", "numpy"):
+        raise ValueError(f"kernels: 'numba' or 'numpy', got {name!r}")
+    _choice[0] = name
+
+
+def enabled() -> bool:
+    """True when the compiled kernels are used (selected and numba importable)."""
+    return _choice[0] == "numba" and _kernels() is not None
+
+
+def _kernels() -> dict[str, Callable] | None:
+    with _lock:
+        if not _compiled:
+            try:
+                _compiled.update(_compile())
+            except ImportError:
+                _compiled["missing"] = None  # no numba: the numpy path, once decided
+        return None if "missing" in _compiled else _compiled
+
+
+def _compile() -> dict[str, Callable]:
+    import numba
+
+    # cache=True: compiled once per machine into __pycache__, so later processes (workers) load it
+    jit = numba.njit(nogil=True, cache=True)
+    two_pi = np.float32(2 * np.pi)
+    scale = np.float32(N_ORI / (2 * np.pi))
+
+    @jit
+    def shares(t, gx, gy, planes):
+        zero, one = np.float32(0.0), np.float32(1.0)
+        h, w = t.shape
+        for i in range(h):
+            for j in range(w):
+                a, b = np.float64(gx[i, j]), np.float64(gy[i, j])
+                mag = np.float32(np.sqrt(a * a + b * b))
+                v = t[i, j]
+                if v < zero:
+                    v = v + two_pi
+                v = (v + zero) * scale  # + 0 turns -0 into +0, as the numpy path
+                f = np.floor(v)
+                w1 = v - f
+                b0 = np.int64(f)
+                if b0 == N_ORI:
+                    b0 = 0
+                planes[b0, i, j] = (one - w1) * mag
+                planes[b0 + 1 if b0 + 1 < N_ORI else 0, i, j] = mag * w1
+
+    @jit
+    def zbuf(p, rgb, w, h, splat, near, depth, img, where):
+        r = splat // 2
+        # ``where``: each drawn point's pixel, v * w + u (splat 1) or (v0 + r) << 32 | (u0 + r) in the
+        # splat-padded image; -1 = not drawn
+        one = np.float32(1.0)
+        lo_u, hi_u = np.float32(-r - 0.5), np.float32(w + r - 0.5)
+        lo_v, hi_v = np.float32(-r - 0.5), np.float32(h + r - 0.5)
+        for i in range(p.shape[0]):  # 1: the nearest depth per pixel
+            z = p[i, 2]
+            inv = one / z
+            x, y = p[i, 0] * inv, p[i, 1] * inv
+            if not (z > near and x >= lo_u and x < hi_u and y >= lo_v and y < hi_v):
+                where[i] = -1
+                continue
+            u0 = min(max(np.int64(np.rint(x)), -r), w - 1 + r)
+            v0 = min(max(np.int64(np.rint(y)), -r), h - 1 + r)
+            if splat == 1:  # (the general loops below run ~2x slower for one pixel)
+                k = v0 * w + u0
+                where[i] = k
+                if z < depth[k]:
+                    depth[k] = z
+                continue
+            where[i] = ((v0 + r) << 32) | (u0 + r)  # (no division to decode it: ~25 cycles each)
+            for v in range(max(v0 - r, 0), min(v0 - r + splat, h)):
+                for u in range(max(u0 - r, 0), min(u0 - r + splat, w)):
+                    if z < depth[v * w + u]:
+                        depth[v * w + u] = z
+        for i in range(p.shape[0]):  # 2: the colours of the points at that depth, in order (the last wins)
+            c = where[i]
+            if c < 0:
+                continue
+            z = p[i, 2]
+            if splat == 1:
+                if z == depth[c]:
+                    img[c, 0], img[c, 1], img[c, 2] = rgb[i, 0], rgb[i, 1], rgb[i, 2]
+                continue
+            v0, u0 = (c >> 32) - r, (c & 0xFFFFFFFF) - r
+            for v in range(max(v0 - r, 0), min(v0 - r + splat, h)):
+                for u in range(max(u0 - r, 0), min(u0 - r + splat, w)):
+                    k = v * w + u
+                    if z == depth[k]:
+                        img[k, 0], img[k, 1], img[k, 2] = rgb[i, 0], rgb[i, 1], rgb[i, 2]
+
+    return {"shares": shares, "zbuffer": zbuf}
+
+
+def orientation_shares(t: np.ndarray, gx: np.ndarray, gy: np.ndarray, planes: np.ndarray) -> None:
+    """Write into ``planes`` (8, H, W), zeros, each pixel's two bilinear shares of its gradient magnitude
+    (``t`` = ``np.arctan2(gy, gx)``, all float32 H x W)."""
+    _kernels()["shares"](t, gx, gy, planes)
+
+
+def zbuffer(p: np.ndarray, rgb: np.ndarray, width: int, height: int, splat: int, near: float,
+            depth: np.ndarray, img: np.ndarray) -> None:
+    """Render projected points ``p`` (N, 3) float32 (u z, v z, z) with colours ``rgb`` (N, 3) uint8 into
+    ``depth`` (H*W,) float32, inf, and ``img`` (H*W, 3) uint8, zeros; points with z <= ``near`` are dropped."""
+    _kernels()["zbuffer"](p, rgb, width, height, splat, np.float32(near), depth, img, _scratch(len(p)))
+
+
+_local = threading.local()
+
+
+def _scratch(n: int) -> np.ndarray:
+    """An int64 work array of ``n`` items, kept per thread across calls: a fresh one of ~10 MB a rendering
+    would cost a page fault per 4 KB page."""
+    buf = getattr(_local, "buf", None)
+    if buf is None or len(buf) < n:
+        buf = _local.buf = np.empty(max(n, 1), np.int64)
+    return buf[:n]
