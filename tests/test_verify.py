@@ -7,6 +7,7 @@ import pytest
 from scipy.ndimage import map_coordinates
 from scipy.spatial.transform import Rotation
 
+from inloc import kernels
 from inloc.config import AcceptanceConfig, PVConfig, get_config
 from inloc.errors import InLocError
 from inloc.features.dense_sift import dense_sift
@@ -584,8 +585,11 @@ def test_culled_points_keep_their_stored_order_for_few_and_many_cells():
         visible = np.sort(rng.choice(cells.occupied, n_visible, replace=False))
         for k in (len(xyz), len(xyz) // 3):
             want = np.flatnonzero(np.isin(cell_of[:k], visible))
-            got = P.culled((xyz, rgb), cells, visible, k)
-            assert np.array_equal(got[0], xyz[want]) and np.array_equal(got[1], rgb[want])
+            for path in ("numpy", "numba"):  # both sorting branches, and the compiled pass (inloc.kernels)
+                kernels.use(path)
+                got = P.culled((xyz, rgb), cells, visible, k)
+                assert np.array_equal(got[0], xyz[want]) and np.array_equal(got[1], rgb[want])
+                assert got[0].flags.c_contiguous and got[1].flags.c_contiguous
         shares.append((cells.start[visible + 1] - cells.start[visible]).sum() / len(xyz))  # what culled tests
     assert min(shares) * P.SORT_BELOW_FRACTION < 1 < max(shares) * P.SORT_BELOW_FRACTION  # both branches ran
     assert max(shares) <= P.CULL_MAX_FRACTION  # not the whole-prefix shortcut

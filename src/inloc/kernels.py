@@ -7,7 +7,9 @@ per element in one pass:
 - :func:`orientation_shares`: dense SIFT's split of each pixel's gradient magnitude between its two nearest
   orientation planes (``inloc.features.dense_sift.orientation_planes``);
 - :func:`zbuffer`: the point renderer's projection, nearest-point depth test and colour write, the last
-  of equal-depth points winning (``inloc.verify.render.render_points``).
+  of equal-depth points winning (``inloc.verify.render.render_points``);
+- :func:`cells_in_order`: DensePV's frustum culling, the points of the visible cells in their stored order
+  (``inloc.verify.points.culled``).
 
 Both give the same arrays as the numpy path (tests compare them on random and real-like inputs): the same
 IEEE float32 operations in the same order (no fast-math, so no fused multiply-adds or reassociation), and the
@@ -124,7 +126,28 @@ def _compile() -> dict[str, Callable]:
                     if z == depth[k]:
                         img[k, 0], img[k, 1], img[k, 2] = rgb[i, 0], rgb[i, 1], rgb[i, 2]
 
-    return {"shares": shares, "zbuffer": zbuf}
+    @jit
+    def cells_in_order(order, first, last, k, xyz, rgb, hit):
+        """The points of the cells ``first[c]:last[c]`` (ranges of ``order``) among the first ``k``, in their
+        stored order: a mark per point, then one scan of the marks that copies and clears them."""
+        for c in range(len(first)):
+            for j in range(first[c], last[c]):
+                hit[order[j]] = True
+        n = 0
+        for i in range(k):
+            n += hit[i]
+        out_xyz, out_rgb = np.empty((n, 3), np.float32), np.empty((n, 3), np.uint8)
+        m = 0
+        for i in range(len(hit)):
+            if hit[i]:
+                if i < k:
+                    out_xyz[m, 0], out_xyz[m, 1], out_xyz[m, 2] = xyz[i, 0], xyz[i, 1], xyz[i, 2]
+                    out_rgb[m, 0], out_rgb[m, 1], out_rgb[m, 2] = rgb[i, 0], rgb[i, 1], rgb[i, 2]
+                    m += 1
+                hit[i] = False
+        return out_xyz, out_rgb
+
+    return {"shares": shares, "zbuffer": zbuf, "cells": cells_in_order}
 
 
 def orientation_shares(t: np.ndarray, gx: np.ndarray, gy: np.ndarray, planes: np.ndarray) -> None:
@@ -138,6 +161,16 @@ def zbuffer(p: np.ndarray, rgb: np.ndarray, width: int, height: int, splat: int,
     """Render projected points ``p`` (N, 3) float32 (u z, v z, z) with colours ``rgb`` (N, 3) uint8 into
     ``depth`` (H*W,) float32, inf, and ``img`` (H*W, 3) uint8, zeros; points with z <= ``near`` are dropped."""
     _kernels()["zbuffer"](p, rgb, width, height, splat, np.float32(near), depth, img, _scratch(len(p)))
+
+
+def cells_in_order(order: np.ndarray, first: np.ndarray, last: np.ndarray, k: int, xyz: np.ndarray,
+                   rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(xyz, rgb) of the points at positions ``order[first[c]:last[c]]`` (every c) that are below ``k``, in
+    ascending position: ``xyz`` (N, 3) float32 and ``rgb`` (N, 3) uint8, C-contiguous."""
+    hit = getattr(_local, "hit", None)
+    if hit is None or len(hit) != len(order):  # all False between calls (the kernel clears its marks)
+        hit = _local.hit = np.zeros(len(order), np.bool_)
+    return _kernels()["cells"](order, first, last, k, xyz, rgb, hit)
 
 
 _local = threading.local()

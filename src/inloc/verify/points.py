@@ -28,6 +28,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .. import kernels
 from ..config import PVConfig
 from ..datasets.model import Dataset, DatabaseImage, Scan
 from ..errors import InLocError
@@ -178,6 +179,10 @@ def culled(points: Points, cells: Cells, visible: np.ndarray, k: int) -> Points:
     lens = b - a
     if lens.sum() > CULL_MAX_FRACTION * len(cells.order):
         return points[0][:k], points[1][:k]
+    xyz, rgb = points
+    if (kernels.enabled() and len(xyz) == len(cells.order) and xyz.dtype == np.float32 and rgb.dtype == np.uint8
+            and xyz.flags.c_contiguous and rgb.flags.c_contiguous):  # the same points, one compiled pass
+        return kernels.cells_in_order(cells.order, a, b, k, xyz, rgb)
     # positions a_i .. b_i - 1 of every visible cell's group, concatenated
     pos = np.arange(int(lens.sum())) + np.repeat(a - np.concatenate([[0], np.cumsum(lens)[:-1]]), lens)
     sel = cells.order[pos]
