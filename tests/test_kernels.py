@@ -72,3 +72,22 @@ def test_render_compiled_bit_identical(paths):
 def test_kernel_choice_is_checked():
     with pytest.raises(ValueError, match="numba"):
         kernels.use("cuda")
+
+
+def test_masked_mutual_best_compiled_bit_identical(paths):
+    """Many ties (values on a coarse lattice, -0 and +0 among them), invalid rows and columns, empty
+    batches: the same pairs, in the same order, with the same values (the sign of a zero included)."""
+    from inloc.matching.coarse_to_fine import masked_mutual_best
+
+    rng = np.random.default_rng(2)
+    for _ in range(150):
+        b, na, nb = rng.integers(1, 5), rng.integers(1, 30), rng.integers(1, 30)
+        S = rng.integers(-2, 3, (b, na, nb)).astype(np.float32) / 2
+        S[rng.random(S.shape) < 0.1] = -0.0
+        vq, vd = rng.random((b, na)) < 0.8, rng.random((b, nb)) < 0.8
+        for mutual in (True, False):
+            old, new = paths(lambda: masked_mutual_best(S.copy(), vq, vd, mutual))
+            assert all(_same(x, y) for x, y in zip(old, new))
+    S = rng.random((3, 144, 144), dtype=np.float32)
+    old, new = paths(lambda: masked_mutual_best(S.copy(), np.ones((3, 144), bool), np.ones((3, 144), bool)))
+    assert all(_same(x, y) for x, y in zip(old, new)) and len(new[0]) > 0

@@ -1,4 +1,4 @@
-"""Compiled inner loops (numba) of two per-pixel / per-point passes, bit for bit the numpy code they replace.
+"""Compiled inner loops (numba) of a few per-pixel / per-point passes, bit for bit the numpy code they replace.
 
 numpy runs these passes as a chain of whole-array operations, each a fresh temporary that is written and read
 back (for DensePV's renderings: 1.3 M points, ~15 passes). One compiled loop does the same float32 operations
@@ -9,7 +9,9 @@ per element in one pass:
 - :func:`zbuffer`: the point renderer's projection, nearest-point depth test and colour write, the last
   of equal-depth points winning (``inloc.verify.render.render_points``);
 - :func:`cells_in_order`: DensePV's frustum culling, the points of the visible cells in their stored order
-  (``inloc.verify.points.culled``).
+  (``inloc.verify.points.culled``);
+- :func:`mutual_best`: the mutual nearest neighbours of the coarse level and of the fine windows, with the
+  invalid cells' masking (``inloc.matching.coarse_to_fine.mutual_best``).
 
 Both give the same arrays as the numpy path (tests compare them on random and real-like inputs): the same
 IEEE float32 operations in the same order (no fast-math, so no fused multiply-adds or reassociation), and the
@@ -147,7 +149,47 @@ def _compile() -> dict[str, Callable]:
                 hit[i] = False
         return out_xyz, out_rgb
 
-    return {"shares": shares, "zbuffer": zbuf, "cells": cells_in_order}
+    @jit
+    def mutual(S, vq, vd, want_mutual, neg_half):
+        """``mutual_best`` of ``S`` with rows ``~vq`` and columns ``~vd`` treated as invalid (as the numpy path
+        after masking them with _NEG): each valid row's first best column, kept when it is also the
+        column's best and the column's first such row; the value of the first best entry itself."""
+        nb, na, nd = S.shape
+        ob, oi, oj = np.empty(nb * na, np.int64), np.empty(nb * na, np.int64), np.empty(nb * na, np.int64)
+        osim = np.empty(nb * na, S.dtype)
+        colmax, taken, row = np.empty(nd, S.dtype), np.zeros(nd, np.bool_), np.empty(nd, S.dtype)
+        ninf = np.float32(-np.inf)
+        n = 0
+        for b in range(nb):
+            for j in range(nd):
+                colmax[j] = ninf
+                taken[j] = False
+            if want_mutual:  # branch-free max over the valid entries: the loop vectorises
+                for i in range(na):
+                    if vq[b, i]:
+                        for j in range(nd):
+                            colmax[j] = max(colmax[j], S[b, i, j] if vd[b, j] else ninf)
+            for i in range(na):
+                if not vq[b, i]:
+                    continue
+                best = ninf
+                for j in range(nd):
+                    row[j] = S[b, i, j] if vd[b, j] else ninf
+                    best = max(best, row[j])
+                if not best > neg_half:
+                    continue
+                j = 0
+                while row[j] != best:  # the first best column (as argmax)
+                    j += 1
+                if want_mutual:
+                    if row[j] < colmax[j] or taken[j]:
+                        continue
+                    taken[j] = True
+                ob[n], oi[n], oj[n], osim[n] = b, i, j, row[j]
+                n += 1
+        return ob[:n], oi[:n], oj[:n], osim[:n]
+
+    return {"shares": shares, "zbuffer": zbuf, "cells": cells_in_order, "mutual": mutual}
 
 
 def orientation_shares(t: np.ndarray, gx: np.ndarray, gy: np.ndarray, planes: np.ndarray) -> None:
@@ -171,6 +213,14 @@ def cells_in_order(order: np.ndarray, first: np.ndarray, last: np.ndarray, k: in
     if hit is None or len(hit) != len(order):  # all False between calls (the kernel clears its marks)
         hit = _local.hit = np.zeros(len(order), np.bool_)
     return _kernels()["cells"](order, first, last, k, xyz, rgb, hit)
+
+
+def mutual_best(S: np.ndarray, valid_rows: np.ndarray, valid_cols: np.ndarray, mutual: bool, neg: float
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``inloc.matching.coarse_to_fine.mutual_best`` of ``S`` (B, Na, Nb) float32 whose invalid rows
+    (``valid_rows`` (B, Na) False) and columns (``valid_cols`` (B, Nb)) are set to ``neg``, without writing
+    them: (b, i, j, sim)."""
+    return _kernels()["mutual"](S, valid_rows, valid_cols, mutual, np.float32(neg / 2))
 
 
 _local = threading.local()

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .. import kernels
 from ..config import MatchingConfig
 from ..errors import InLocError
 from ..features.binarize import hamming_distances
@@ -134,9 +135,8 @@ def coarse_mutual_nn_many(q: CoarseCells, dbs: Sequence[CoarseCells], batch: int
             S = torch.matmul(A, torch.from_numpy(B).transpose(1, 2)).numpy()   # (b, Na, n)
         else:
             S = np.matmul(A, B.transpose(0, 2, 1))
-        for k, c in enumerate(chunk):
-            S[k, :, len(c.idx):] = _NEG
-        b, i, j, sim = mutual_best(S)
+        cols = np.arange(n)[None, :] < np.array([len(c.idx) for c in chunk])[:, None]  # padding: invalid
+        b, i, j, sim = masked_mutual_best(S, np.ones(S.shape[:2], bool), cols)
         bounds = np.searchsorted(b, np.arange(len(chunk) + 1))
         for k, c in enumerate(chunk):
             r = slice(bounds[k], bounds[k + 1])
@@ -243,7 +243,8 @@ def _gather(f: np.ndarray, W: np.ndarray) -> np.ndarray:
 
 def _window_sims(q: DenseGrids, db: DenseGrids, Wq: np.ndarray, Wd: np.ndarray,
                  fq: np.ndarray | None = None, fd: np.ndarray | None = None, gemm: str = "numpy") -> np.ndarray:
-    """(M, Kq, Kd) similarities between the fine cells of paired windows; invalid = _NEG. ``fq`` / ``fd``:
+    """(M, Kq, Kd) similarities between the fine cells of paired windows (-1 cells read as row 0: the
+    caller masks them, ``masked_mutual_best``). ``fq`` / ``fd``:
     the grids' ``_fine_f32`` rows when already computed. ``gemm`` (``matching.fine_gemm``): numpy's BLAS or
     torch's ``bmm`` (before); the sums are rounded differently."""
     # Hamming similarity 1 - h/bits = (1 + <a, b>/bits) / 2 for +-1 vectors: unpacking the bits lets the
@@ -260,13 +261,22 @@ def _window_sims(q: DenseGrids, db: DenseGrids, Wq: np.ndarray, Wd: np.ndarray,
         raise InLocError(f"matching.fine_gemm must be 'numpy' or 'torch', got {gemm!r}")
     if q.binary:
         S = np.float32(0.5) + S * np.float32(0.5 / (q.fine.shape[1] * 8))
-    S[Wq < 0] = _NEG                                    # invalid query cells (rows)...
-    np.copyto(S, _NEG, where=(Wd < 0)[:, None, :])      # ...and database cells (columns), in place
     return S
 
 
-def _fine_mutual(S: np.ndarray, Wq: np.ndarray, Wd: np.ndarray, mutual: bool):
-    m, i, j, best = mutual_best(S, mutual)
+def masked_mutual_best(S: np.ndarray, valid_rows: np.ndarray, valid_cols: np.ndarray, mutual: bool = True
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``mutual_best`` of ``S`` (B, Na, Nb) with its invalid rows / columns (``valid_*`` False) set to _NEG
+    (in place), or the same result from ``inloc.kernels`` without writing them."""
+    if kernels.enabled():
+        return kernels.mutual_best(S, valid_rows, valid_cols, mutual, _NEG)
+    S[~valid_rows] = _NEG                                        # invalid query cells (rows)...
+    np.copyto(S, np.float32(_NEG), where=~valid_cols[:, None, :])  # ...and database cells (columns)
+    return mutual_best(S, mutual)
+
+
+def _fine_mutual(S: np.ndarray, Wq: np.ndarray, Wd: np.ndarray, vq: np.ndarray, vd: np.ndarray, mutual: bool):
+    m, i, j, best = masked_mutual_best(S, vq, vd, mutual)
     return Wq[m, i], Wd[m, j], best
 
 
@@ -376,7 +386,7 @@ def _windowed_matches(q: DenseGrids, db: DenseGrids, Wq_all: np.ndarray, Wd_all:
     out_q, out_d, out_s = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)], [np.zeros(0, np.float32)]
     for Wq, Wd in batches:
         S = _window_sims(q, db, Wq if lq is None else lq[Wq], Wd if ld is None else ld[Wd], fq, fd, cfg.fine_gemm)
-        a, b, sim = _fine_mutual(S, Wq, Wd, cfg.mutual)
+        a, b, sim = _fine_mutual(S, Wq, Wd, Wq >= 0, Wd >= 0, cfg.mutual)
         out_q.append(a)
         out_d.append(b)
         out_s.append(sim)
