@@ -43,8 +43,11 @@ def test_orientation_planes_compiled_bit_identical(paths):
             # two non-negative shares per pixel that sum to its gradient magnitude
             assert np.all(new >= 0) and np.all((new > 0).sum(0) <= 2)
             assert np.allclose(new.sum(0), np.hypot(*np.gradient(g)), rtol=1e-5, atol=1e-6)
-    old, new = paths(dense_sift, smooth, 4, 2, 4 / 6, 0.005, True, "mass")
+    old, new = paths(dense_sift, smooth, 4, 2, 4 / 6, 0.005, True, "mass")  # the histograms' grid path...
     assert _same(old.desc, new.desc) and _same(old.norm, new.norm)
+    where = rng.random(new.grid_shape) < 0.4                                 # ...and the masked one
+    old, new = paths(lambda: dense_sift(smooth, 4, 2, 4 / 6, 0.005, True, "mass", where=where))
+    assert _same(old.desc, new.desc) and _same(old.norm, new.norm) and not new.desc[~where].any()
 
 
 def test_render_compiled_bit_identical(paths):

@@ -10,6 +10,8 @@ per element in one pass:
   of equal-depth points winning (``inloc.verify.render.render_points``);
 - :func:`cells_in_order`: DensePV's frustum culling, the points of the visible cells in their stored order
   (``inloc.verify.points.culled``);
+- :func:`sift_histograms`: dense SIFT's 4 x 4 spatial bins sampled from the filtered planes into the
+  descriptor layout (``inloc.features.dense_sift.dense_sift``);
 - :func:`mutual_best`: the mutual nearest neighbours of the coarse level and of the fine windows, with the
   invalid cells' masking (``inloc.matching.coarse_to_fine.mutual_best``).
 
@@ -189,7 +191,20 @@ def _compile() -> dict[str, Callable]:
                 n += 1
         return ob[:n], oi[:n], oj[:n], osim[:n]
 
-    return {"shares": shares, "zbuffer": zbuf, "cells": cells_in_order, "mutual": mutual}
+    @jit
+    def histograms(planes, ys, xs, bin_size, wprod, out):
+        """out[i, (by * 4 + bx) * 8 + o] = planes[o, ys[i] + by * bin, xs[i] + bx * bin] * wprod[by, bx]."""
+        n_ori, nbins = planes.shape[0], wprod.shape[0]
+        for i in range(len(ys)):
+            for by in range(nbins):
+                y = ys[i] + by * bin_size
+                for bx in range(nbins):
+                    x, wt, d = xs[i] + bx * bin_size, wprod[by, bx], (by * nbins + bx) * n_ori
+                    for o in range(n_ori):
+                        out[i, d + o] = planes[o, y, x] * wt
+
+    return {"shares": shares, "zbuffer": zbuf, "cells": cells_in_order, "mutual": mutual,
+            "histograms": histograms}
 
 
 def orientation_shares(t: np.ndarray, gx: np.ndarray, gy: np.ndarray, planes: np.ndarray) -> None:
@@ -213,6 +228,17 @@ def cells_in_order(order: np.ndarray, first: np.ndarray, last: np.ndarray, k: in
     if hit is None or len(hit) != len(order):  # all False between calls (the kernel clears its marks)
         hit = _local.hit = np.zeros(len(order), np.bool_)
     return _kernels()["cells"](order, first, last, k, xyz, rgb, hit)
+
+
+def sift_histograms(planes: np.ndarray, ys: np.ndarray, xs: np.ndarray, bin_size: int, wprod: np.ndarray
+                    ) -> np.ndarray:
+    """(n, 128) raw dense SIFT histograms whose first bin sits at pixel (ys[i], xs[i]) of the filtered
+    orientation ``planes`` (8, H, W), bin (by, bx) weighted by ``wprod[by, bx]`` (float32 4 x 4), in the
+    descriptor layout (by, bx, orientation): written in that order, with no transposing copy."""
+    out = np.empty((len(ys), wprod.size * planes.shape[0]), np.float32)
+    _kernels()["histograms"](planes, np.asarray(ys, np.int64), np.asarray(xs, np.int64), int(bin_size),
+                             np.ascontiguousarray(wprod, np.float32), out)
+    return out
 
 
 def mutual_best(S: np.ndarray, valid_rows: np.ndarray, valid_cols: np.ndarray, mutual: bool, neg: float

@@ -181,6 +181,12 @@ def dense_sift(gray: np.ndarray, bin_size: int, step: int, smooth_sigma: float |
         desc[iy, ix], norm[iy, ix] = sub
         half = (N_BINS - 1) / 2 * bin_size
         return DenseDescriptors(desc, x0 + half, y0 + half, norm)
+    if kernels.enabled() and ny and nx:  # the same products, written in the descriptor layout in one pass
+        yy, xx = np.repeat(y0, nx), np.tile(x0, ny)
+        raw = kernels.sift_histograms(planes, yy, xx, bin_size, w[:, None] * w[None, :]).reshape(ny, nx, -1)
+        desc, norm = _normalize(raw, bin_size, contrast_threshold, root, contrast)
+        half = (N_BINS - 1) / 2 * bin_size
+        return DenseDescriptors(desc, x0 + half, y0 + half, norm)
     # bin (by, bx) of every descriptor sits on one strided sub-grid of the planes: 16 slices, no gather;
     # written plane-major (contiguous writes), then one transpose to (ny, nx, by, bx, o)
     raw = np.empty((N_BINS, N_BINS, N_ORI, ny, nx), np.float32)
@@ -212,6 +218,9 @@ def _dense_sift_at(planes: np.ndarray, ys: np.ndarray, xs: np.ndarray, bin_size:
                    contrast_threshold: float, root: bool, contrast: str) -> tuple[np.ndarray, np.ndarray]:
     """Descriptors whose first bin sits at pixel (ys[i], xs[i]) of the filtered ``planes``: the grid path's
     values (the same products, gathered instead of sliced)."""
+    if kernels.enabled():
+        raw = kernels.sift_histograms(planes, ys, xs, bin_size, w[:, None] * w[None, :])
+        return _normalize(raw, bin_size, contrast_threshold, root, contrast)
     # as the grid path: written plane-major (flat ``take`` gathers, contiguous writes), then one transpose
     n, width = len(ys), planes.shape[2]
     flat = planes.reshape(N_ORI, -1)
