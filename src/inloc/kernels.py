@@ -18,9 +18,9 @@ per element in one pass:
 Both give the same arrays as the numpy path (tests compare them on random and real-like inputs): the same
 IEEE float32 operations in the same order (no fast-math, so no fused multiply-adds or reassociation), and the
 magnitude as ``float32(sqrt(double(x)^2 + double(y)^2))``, which is glibc's float hypot (the numpy path's
-``np.hypot``). So choosing a path changes the speed, never a result. numba is imported on first use (it
-costs ~0.3 s); ``INLOC_KERNELS=numpy`` (or :func:`use`) selects the numpy path, and it is used when numba is
-missing.
+``np.hypot``). So choosing a path changes the speed, never a result. numba is imported on first use; compiling
+the loops takes ~1.5 s once per machine (cached in ``__pycache__``). ``INLOC_KERNELS=numpy`` (or :func:`use`)
+selects the numpy path, and it is used when numba is missing.
 """
 from __future__ import annotations
 
@@ -227,7 +227,11 @@ def cells_in_order(order: np.ndarray, first: np.ndarray, last: np.ndarray, k: in
     hit = getattr(_local, "hit", None)
     if hit is None or len(hit) != len(order):  # all False between calls (the kernel clears its marks)
         hit = _local.hit = np.zeros(len(order), np.bool_)
-    return _kernels()["cells"](order, first, last, k, xyz, rgb, hit)
+    try:
+        return _kernels()["cells"](order, first, last, k, xyz, rgb, hit)
+    except BaseException:  # (e.g. no memory for the output): marks may be left, start from a clean array
+        _local.hit = None
+        raise
 
 
 def sift_histograms(planes: np.ndarray, ys: np.ndarray, xs: np.ndarray, bin_size: int, wprod: np.ndarray
