@@ -16,48 +16,36 @@ per-query answers as JSON.
 """
 from __future__ import annotations
 
-import argparse
-import importlib.util
 import json
 import time
 from pathlib import Path
 
 import numpy as np
 
-from inloc.config import get_config
+from common import (KITCHEN, Localizer, add_data, add_preset, get_config, parse_value, parser, query_centres,
+                    real_queries, split_source, synth_subset)
 from inloc.geometry import pose_error
-from inloc.localizer import Localizer
-
-HERE = Path(__file__).resolve().parent
-
-
-def _module(name: str):
-    spec = importlib.util.spec_from_file_location(name, HERE / f"{name}.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = parser(__doc__)
     p.add_argument("variants", nargs="*", default=[""])
     p.add_argument("--db", required=True)
     p.add_argument("--building", help="synthetic InLoc-layout building (else real frames)")
     p.add_argument("--db-limit", type=int, default=None)
-    p.add_argument("--rgbd", default="/work/shared/data/7scenes-redkitchen")
+    add_data(p, "--rgbd", default=KITCHEN)
     p.add_argument("--real-split", default="wide0.75")
-    p.add_argument("--preset", default="default")
+    add_preset(p)
     p.add_argument("--out", default=None)
     a = p.parse_args()
     if a.building:
-        src, qs = _module("profile").synth_data(a.building, a.db_limit, None)
+        src, qs = synth_subset(a.building, a.db_limit, None)
     else:
-        rf = _module("real_frames")
-        qs = rf.read_frames(a.rgbd, "300:450:5", as_queries=True).queries
-        src, _ = rf.split_source(a.real_split, a.rgbd, "600:1000", np.array([q.pose.center for q in qs]), 2)
+        qs = real_queries(a.data)
+        src, _ = split_source(a.real_split, a.data, centres=query_centres(qs))
     ref = {q.name: q.pose for q in qs}
     for spec in a.variants:
-        over = dict((kv.split("=", 1)[0], json.loads(kv.split("=", 1)[1])) for kv in spec.split(",") if kv)
+        over = {k: parse_value(v) for k, v in (kv.split("=", 1) for kv in spec.split(",") if kv)}
         loc = Localizer(a.db, get_config(a.preset).replace(**over), dataset=src)
         loc.localize(qs[0])  # warm the caches
         res, cpu = [], []

@@ -31,52 +31,20 @@ runs it: on a shared box they are noisy; medians are printed.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from pathlib import Path
 
 import numpy as np
 
-from inloc.config import get_config
-from inloc.datasets.model import Dataset
-from inloc.datasets.rgbd_frames import SEVEN_SCENES_KINECT as KINECT
-from inloc.datasets.rgbd_frames import parse_frame_range, read_rgbd_frames
-from inloc.datasets.source import SourceSpec
+from common import (DB_FRAMES, QUERY_FRAMES, SPLITS, WIDE_STEP, Dataset, Localizer, add_data, add_json,
+                    add_max_queries, add_presets, add_set, add_work, ensure_database, get_config, parse_sets,
+                    parser, read_frames, split_source, spread)
 from inloc.evaluation.metrics import evaluate
 from inloc.geometry import pose_error
-from inloc.localizer import Localizer, build_database
-from inloc.store import Store
 
 THRESHOLDS = ((0.05, 5.0), (0.25, 10.0), (0.5, 10.0), (1.0, 10.0))
 STAGES = ("load", "features", "retrieval", "matching", "homography", "pnp", "pv", "total")
-
-
-def read_frames(root: str, frames: str, as_queries: bool = False) -> Dataset:
-    return read_rgbd_frames(root, parse_frame_range(frames), KINECT.color_camera, KINECT.depth_camera,
-                            KINECT.depth_to_color, as_queries=as_queries)
-
-
-def split_source(split: str, root: str, db_frames: str, query_centres: np.ndarray, wide_step: int):
-    """(SourceSpec | Dataset, description) of one database split."""
-    sl = parse_frame_range(db_frames)
-    start, stop = sl.start, sl.stop
-    if split == "dense" or split.startswith("sparse"):
-        step = 2 if split == "dense" else int(split[len("sparse"):])
-        frames = f"{start}:{stop}:{step}"
-        return SourceSpec(kind="rgbd", root=str(Path(root).resolve()), frames=frames), f"frames {frames}"
-    if split.startswith("wide"):
-        d_min = float(split[len("wide"):])
-        ds = read_frames(root, f"{start}:{stop}:{wide_step}")
-        C = np.array([d.pose.center for d in ds.database])
-        dist = np.linalg.norm(C[:, None] - query_centres[None], axis=2).min(axis=1)
-        keep = [d for d, di in zip(ds.database, dist) if di >= d_min]
-        if not keep:
-            raise SystemExit(f"{split}: no database frame is >= {d_min} m from every query")
-        scans = {d.scan: ds.scans[d.scan] for d in keep}
-        return (Dataset(ds.name, keep, [], scans, ds.query_floors),
-                f"frames {start}:{stop}:{wide_step} >= {d_min} m from every query ({len(keep)} of {len(C)})")
-    raise SystemExit(f"unknown split {split!r}")
 
 
 def nearest_db_distance(loc: Localizer, query_centres: np.ndarray) -> float:
@@ -129,45 +97,28 @@ HEADER = ("| split | preset | db | nearest db (m, median) | recall 5cm5° / .25m
           "|---|---|---|---|---|---|---|---|---|---|")
 
 
-def parse_sets(items: list[str]) -> dict:
-    """``["a.b=1", "c.d=x"]`` -> ``{"a.b": 1, "c.d": "x"}`` (JSON values, else strings)."""
-    out = {}
-    for item in items:
-        key, sep, val = item.partition("=")
-        if not sep:
-            raise SystemExit(f"--set expects KEY=VALUE, got {item!r}")
-        try:
-            out[key] = json.loads(val)
-        except json.JSONDecodeError:
-            out[key] = val
-    return out
-
-
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--data", required=True, help="7-Scenes-style RGB-D frames folder")
-    p.add_argument("--splits", default="dense,sparse10,sparse20,wide0.75,wide1.0")
-    p.add_argument("--presets", default="default,fast")
-    p.add_argument("--db-frames", default="600:1000", help="database stretch START:STOP")
-    p.add_argument("--query-frames", default="300:450:5", help="query frames START:STOP:STEP")
-    p.add_argument("--max-queries", type=int, default=None, help="evenly spread subset of the queries")
-    p.add_argument("--wide-step", type=int, default=2, help="wide splits: every n-th database frame first")
+    p = parser(__doc__)
+    add_data(p, required=True)
+    p.add_argument("--splits", default=SPLITS)
+    add_presets(p)
+    p.add_argument("--db-frames", default=DB_FRAMES, help="database stretch START:STOP")
+    p.add_argument("--query-frames", default=QUERY_FRAMES, help="query frames START:STOP:STEP")
+    add_max_queries(p)
+    p.add_argument("--wide-step", type=int, default=WIDE_STEP, help="wide splits: every n-th database frame first")
     p.add_argument("--correct", default="0.5,10", help="'metres,degrees' a returned pose must be within")
     p.add_argument("--baselines", default="", help="also run these inloc.baselines.ablation rows (comma list)")
-    p.add_argument("--work", default="/tmp/inloc_real_frames", help="databases and logs (cached, resumable)")
-    p.add_argument("--json", default=None, help="write every summary here")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                   help="config override on every preset (repeatable; VALUE parsed as JSON, else a string), "
-                        "e.g. pnp.input=homography_inliers; query-time keys reuse the cached databases")
+    add_work(p, "/tmp/inloc_real_frames")
+    add_json(p)
+    add_set(p, help="config override on every preset (repeatable; VALUE parsed as JSON, else a string), "
+                    "e.g. pnp.input=homography_inliers; query-time keys reuse the cached databases")
     a = p.parse_args()
     overrides = parse_sets(a.set)
     tag = "".join(f"_{k}={v}" for k, v in overrides.items()).replace("/", "-")  # logs of other settings apart
     correct = tuple(float(v) for v in a.correct.split(","))
 
     qds = read_frames(a.data, a.query_frames, as_queries=True)
-    queries = qds.queries
-    if a.max_queries and a.max_queries < len(queries):
-        queries = [queries[i] for i in np.linspace(0, len(queries) - 1, a.max_queries).round().astype(int)]
+    queries = spread(qds.queries, a.max_queries)
     qc = np.array([q.pose.center for q in queries])
     print(f"{len(queries)} queries ({a.query_frames}); database stretch {a.db_frames}; correct = {correct}")
     work = Path(a.work)
@@ -179,11 +130,8 @@ def main() -> None:
         for preset in a.presets.split(","):
             cfg = get_config(preset).replace(**overrides)
             db_dir = work / f"{split}_{preset}"
-            t = time.perf_counter()
-            built_now = not Store(db_dir).is_complete
-            if built_now:
-                build_database(src, cfg, db_dir, progress=False)
-            build_s = time.perf_counter() - t
+            build_s = ensure_database(src, cfg, db_dir)
+            built_now = build_s is not None
             loc = Localizer(db_dir, cfg, dataset=dataset)
             t = time.perf_counter()
             res = loc.localize_batch(queries, db_dir / f"results_{len(queries)}q{tag}.txt", progress=False)

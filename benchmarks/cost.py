@@ -1,28 +1,35 @@
-"""Per-stage time per query and peak memory of the Localizer, per preset and dataset (issue 9, part 2).
+"""What does a query cost? Per-stage time, CPU and memory of the Localizer, batch throughput, huge query
+photos, synthetic-building generation. One script, one subcommand per measurement:
 
-    python benchmarks/profile.py --building /tmp/demo [--db-default /tmp/demo_db] \
-        --rgbd /work/shared/data/7scenes-redkitchen [--presets default,fast,paper] [--queries 5] \
+    python benchmarks/cost.py profile --building /tmp/demo [--db-default /tmp/demo_db] \
+        --data /work/shared/data/7scenes-redkitchen [--presets default,fast,paper] [--queries 5] \
         [--db-limit 72] [--paper-db-limit 4] [--paper-queries 1] [--work /tmp/inloc_profile] \
-        [--real-split wide0.75 --real-db /tmp/inloc_real_frames/wide0.75_{preset}] [--old-tree /tmp/old]
+        [--real-split wide0.75 --real-db /tmp/inloc_real_frames/wide0.75_{preset}] [--old-tree /tmp/old] [--repeat N]
+    python benchmarks/cost.py cpu --building /tmp/demo --db /tmp/demo_db --queries 10 --out new.json
+    python benchmarks/cost.py cpu --data /work/shared/data/7scenes-redkitchen --real-split wide0.75 \
+        --db /tmp/rf/wide0.75_default --queries 10 --out new.json [--compare old.json]
+    python benchmarks/cost.py throughput --db /tmp/demo_db --building /tmp/demo [--workers 1,2] [--queries 40]
+    python benchmarks/cost.py huge-image [--size 12000x9000] [--max-side 1600]
+    python benchmarks/cost.py generate --preset demo --out /tmp/demo          # synthetic building, full
+    python benchmarks/cost.py generate --preset large --scans 4 --queries 8   # a fraction, extrapolated
 
+``profile`` (issue 9, part 2): per-stage wall time per query and peak memory, per preset and dataset.
 ``--old-tree DIR``: a git worktree of an earlier commit (``git worktree add /tmp/old <commit>``); every
 (dataset, preset) then also runs with that tree's ``src`` (same databases, same queries, one run on the same
 machine, old and new alternating) and the table shows both, per stage. ``--real-split``: the queries and
-database of one ``benchmarks/real_frames.py`` split (e.g. ``wide0.75``: database frames >= 0.75 m from
-every query) instead of every n-th frame.
-
+database of one real-frame split (common.py; e.g. ``wide0.75``: database frames >= 0.75 m from every query)
+instead of every n-th frame.
 ``--building``: an InLoc-layout synthetic building (``inloc synth --preset demo --out DIR``, ~3-8 min here).
 Each (dataset, preset) runs in its own child process, so the peak resident memory (``ru_maxrss``) is that
 run's own: "build" = after building the database, "peak" = after the queries too.
 Database subsets: ``--db-limit N`` keeps the first whole scans of the building (or
 the first N views of the first scan when N is smaller than a scan) (real frames: every
-(400 // N)-th of 600-999, default every 10th = 40 frames) so a build fits here; ``--db-default DIR`` reuses an already built default database of
-the full building for ``default``. Note that ``matching`` cost per query grows with min(top_k, database
-size) and stops growing once the database exceeds top_k (default 100, fast 30).
+(400 // N)-th of 600-999, default every 10th = 40 frames) so a build fits here; ``--db-default DIR`` reuses an
+already built default database of the full building for ``default``. Note that ``matching`` cost per query
+grows with min(top_k, database size) and stops growing once the database exceeds top_k (default 100, fast 30).
 ``paper`` needs NetVLAD weights: RANDOM weights in the published pytorch-NetVlad checkpoint layout (VGG16 +
 NetVLAD 64 x 512, no WPCA) are written to ``--work`` and ``retrieval.netvlad_weights`` points at them: the
 TIMING is the paper network's, its accuracy is meaningless. VGG16 runs on the CPU at dense.max_side 1600.
-
 Stages: the Localizer's own timings (load, features, retrieval, matching, homography, pnp, pv, total) plus
 a split measured by wrapping functions (benchmark-only instrumentation, no library change):
 ``dense_grids`` (extract_grids: DenseRootSIFT coarse/fine, inside features), ``grid_io`` (reading database
@@ -31,36 +38,74 @@ grids from the store, inside matching), ``points`` (loading/fusing DensePV point
 seconds of the whole query (all threads; the stable figure on a loaded machine).
 Wall times on a shared box are noisy: medians over the queries are printed. ``box`` = ms of a fixed
 single-thread workload (numpy GEMM, OpenCV filters, a sort; not inloc code) before / after a run's queries:
-the machine's speed at that moment; ``steal`` = the share of the whole machine's CPU time that the VM's host took
-away during the run's queries (``/proc/stat``; one busy thread can read fine while two get ~1.3 cores).
+the machine's speed at that moment; ``steal`` = the share of the whole machine's CPU time that the VM's host
+took away during the run's queries (``/proc/stat``; one busy thread can read fine while two get ~1.3 cores).
 ``--repeat N`` runs old and new alternately N times and adds a summary: medians over the runs, and every run's
 old / new ratio (the figure that survives a drifting machine).
+
+``cpu`` (issue 13): CPU seconds per query per stage, one thread, and the answers, to compare two source trees.
+Run it once per tree (``PYTHONPATH=<tree>/src``) on the same database and queries. CPU time
+(``time.process_time``, the whole process at ``num_threads`` = 1) is the figure that stays comparable on a
+shared machine; wall time is not printed. Stages are measured by wrapping the Localizer's stage methods
+(benchmark-only instrumentation): ``features``, ``verify_shortlist`` (coarse matching + homographies of the
+shortlist), ``fine_matches`` (coarse-to-fine matching of the candidates, database grid reads included),
+``pnp``, ``pv``; inside them ``c2f`` (``match_coarse_to_fine``) and ``grid_io`` (``Store.read_grids``: every
+database grid read, coarse-only ones of the shortlist too). The first query runs once untimed (page cache,
+caches). ``--compare``: whether every answer (status, database image, pose bit for bit, every candidate's
+counts, PV score and position, the shortlist) equals that of an earlier ``--out`` file.
+
+``throughput`` (issue 13, part 2): batch throughput of ``Localizer.localize_batch`` (= ``inloc localize``) in
+one process vs on worker processes, and that both give the same answers. Prints queries per second (wall,
+whole batch including the workers' start-up) and CPU seconds per query (all processes) per setting, and
+whether every query's status, database image and pose agree with the first setting's. Wall times on a shared
+machine are noisy: run it on an idle one.
+
+``huge-image`` (issue 16): peak memory and time of reading a huge query photo (datasets/imageio.read_rgb),
+shrunk on load to ``image.max_side`` (JPEG reduced-scale decode + INTER_AREA) vs decoded at full size. Each
+read runs in a fresh process (peak RSS = its own ``VmHWM``); the import baseline is printed too.
+
+``generate``: time synthetic-building generation. With --scans/--queries only that many scans (36 cutouts
+each, written through InLocWriter into a scratch folder that is deleted) and queries are produced; the
+per-item medians are extrapolated to the whole preset. Timings are wall-clock on whatever the machine has free
+(noisy when shared).
 """
 from __future__ import annotations
 
 import argparse
 import functools
 import json
-import resource
+import os
+import shutil
+import statistics
 import subprocess
 import sys
+import tempfile
 import time
 from collections import defaultdict
 from pathlib import Path
 
 import numpy as np
 
-if sys.path and Path(sys.path[0]).resolve() == Path(__file__).resolve().parent:
-    sys.path.pop(0)  # this file is named like the stdlib ``profile`` module: do not shadow it
+from common import (Localizer, Query, Store, add_data, add_json, add_preset, add_presets, add_work, cpu_s,
+                    ensure_database, get_config, maxrss_mib, parser, read_frames, real_queries, split_dataset,
+                    spread, synth_subset)
 
 STAGES = ("load", "features", "dense_grids", "retrieval", "matching", "grid_io", "homography", "pnp", "pv",
           "points", "render", "pv_sift", "total", "cpu")
 ACC: dict[str, float] = defaultdict(float)
 
 
+def _localizer_module():
+    """The module that defines ``Localizer`` (its globals, e.g. ``extract_grids``, are what the queries call)."""
+    return sys.modules[Localizer.__module__]
+
+
 def _wrap(owner, name: str, key: str, clock=time.perf_counter, acc: dict | None = None) -> None:
     """Replace ``owner.name`` by a version adding its ``clock`` seconds to ``acc[key]`` (default ``ACC``)."""
-    fn = getattr(owner, name)
+    fn = getattr(owner, name, None)
+    if fn is None:  # this tree has no such hook: the stage reads 0
+        print(f"cost.py: no {getattr(owner, '__name__', owner)}.{name} to time ({key} reads 0)", file=sys.stderr)
+        return
     acc = ACC if acc is None else acc
 
     @functools.wraps(fn)
@@ -75,10 +120,9 @@ def _wrap(owner, name: str, key: str, clock=time.perf_counter, acc: dict | None 
 
 
 def instrument() -> None:
-    import inloc.localizer as L
     import inloc.verify.pv as PV
-    from inloc.store import Store
 
+    L = _localizer_module()
     _wrap(L, "extract_grids", "dense_grids")
     _wrap(Store, "read_grids", "grid_io")
     _wrap(L.Localizer, "points_for", "points")
@@ -129,64 +173,22 @@ def steal_pct(before: tuple[int, int] | None, after: tuple[int, int] | None) -> 
         return None
     return 100.0 * (after[0] - before[0]) / (after[1] - before[1])
 
-
-def maxrss_mib() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024  # Linux: KiB
-
-
-def _spread(items: list, n: int | None) -> list:
-    if not n or n >= len(items):
-        return list(items)
-    return [items[i] for i in np.linspace(0, len(items) - 1, n).round().astype(int)]
-
-
-def synth_data(building: str, db_limit: int | None, n_queries: int):
-    """(Dataset subset, queries): the first whole scans of the building up to ``db_limit`` cutouts."""
-    from inloc.datasets.inloc_layout import read_inloc_layout
-    from inloc.datasets.model import Dataset
-
-    ds = read_inloc_layout(building)
-    if db_limit and db_limit < len(ds.database):
-        keep_scans: list[str] = []
-        count: dict[str, int] = defaultdict(int)
-        for d in ds.database:
-            count[d.scan] += 1
-        for s in dict.fromkeys(d.scan for d in ds.database):  # scans in order
-            if sum(count[k] for k in keep_scans) + count[s] > db_limit and keep_scans:
-                break
-            keep_scans.append(s)
-        db = [d for d in ds.database if d.scan in keep_scans][:db_limit]  # < one scan: its first views
-        floors = {d.floor for d in db}
-        qs = [q for q in ds.queries if q.floor in floors]
-        ds = Dataset(ds.name, db, qs, {s: ds.scans[s] for s in keep_scans if s in ds.scans},
-                     tuple(f for f in ds.query_floors if f in floors))
-    return ds, _spread(ds.queries, n_queries)
+# -------------------------------------------------------------------------------------------- profile
+PROFILE_STAGES = STAGES
 
 
 def real_data(root: str, db_limit: int | None, n_queries: int, split: str | None = None):
-    import importlib.util
-
-    spec = importlib.util.spec_from_file_location("real_frames", Path(__file__).parent / "real_frames.py")
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    read_frames = mod.read_frames
-
-    qs = read_frames(root, "300:450:5", as_queries=True).queries
+    """(Dataset, queries) of the real frames: a split's database, or every (400 // db_limit)-th frame of 600-999
+    (default every 10th); the split's queries, ``n_queries`` evenly spread."""
+    qs = real_queries(root)
     if split:
-        src, _ = mod.split_source(split, root, "600:1000", np.array([q.pose.center for q in qs]), 2)
-        ds = src if not isinstance(src, mod.SourceSpec) else mod.read_frames(root, src.frames)
-        return ds, _spread(qs, n_queries)
+        return split_dataset(split, root, qs), spread(qs, n_queries)
     step = 10 if not db_limit else max(1, 400 // db_limit)
-    ds = read_frames(root, f"600:1000:{step}")
-    return ds, _spread(qs, n_queries)
+    return read_frames(root, f"600:1000:{step}"), spread(qs, n_queries)
 
 
 def run_one(a) -> dict:
     """Child process: build (or reuse) one database, localize the queries, return the profile."""
-    from inloc.config import get_config
-    from inloc.localizer import Localizer, build_database
-    from inloc.store import Store
-
     cfg = get_config(a.preset)
     note = ""
     if a.preset == "paper":
@@ -201,19 +203,15 @@ def run_one(a) -> dict:
     limit = a.paper_db_limit if paper else a.db_limit
     nq = a.paper_queries if paper else a.queries
     if a.dataset == "synth":
-        ds, queries = synth_data(a.building, limit, nq)
+        ds, queries = synth_subset(a.building, limit, nq)
     else:
-        ds, queries = real_data(a.rgbd, limit, nq, a.real_split)
+        ds, queries = real_data(a.data, limit, nq, a.real_split)
     db_dir = Path(a.work) / f"{a.dataset}{'_' + a.real_split if a.dataset == 'real' and a.real_split else ''}_{a.preset}_{len(ds.database)}"
     if a.dataset == "synth" and a.preset == "default" and a.db_default:
-        db_dir, ds, queries = Path(a.db_default), *synth_data(a.building, None, nq)
+        db_dir, ds, queries = Path(a.db_default), *synth_subset(a.building, None, nq)
     if a.dataset == "real" and a.real_db and Store(a.real_db.format(preset=a.preset)).is_complete:
         db_dir = Path(a.real_db.format(preset=a.preset))  # e.g. a real_frames.py database of the same frames
-    build_s = None
-    if not Store(db_dir).is_complete:
-        t = time.perf_counter()
-        build_database(ds, cfg, db_dir, progress=False)
-        build_s = time.perf_counter() - t
+    build_s = ensure_database(ds, cfg, db_dir)
     rss_build = maxrss_mib()
     loc = Localizer(db_dir, cfg, dataset=ds)
     instrument()
@@ -239,35 +237,15 @@ def run_one(a) -> dict:
             "steal_pct": steal}
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--building", help="synthetic building (InLoc layout)")
-    p.add_argument("--db-default", help="an already built default-preset database of --building (reused)")
-    p.add_argument("--rgbd", help="7-Scenes-style RGB-D frames folder")
-    p.add_argument("--real-db", help="reuse built databases of the real frames: a path with {preset}, e.g. "
-                   "/tmp/inloc_real_frames/sparse20_{preset} (their frames must match --db-limit's)")
-    p.add_argument("--presets", default="default,fast,paper")
-    p.add_argument("--queries", type=int, default=5)
-    p.add_argument("--db-limit", type=int, default=None, help="database subset size (whole scans)")
-    p.add_argument("--paper-db-limit", type=int, default=4)
-    p.add_argument("--paper-queries", type=int, default=1)
-    p.add_argument("--work", default="/tmp/inloc_profile")
-    p.add_argument("--json", default=None)
-    p.add_argument("--real-split", default=None, help="a benchmarks/real_frames.py split, e.g. wide0.75")
-    p.add_argument("--old-tree", default=None, help="worktree of an earlier commit: run its src too (old vs new)")
-    p.add_argument("--repeat", type=int, default=1, help="run every (dataset, preset, code) this many times, "
-                   "old and new alternating: medians over the runs and the per-run old / new ratios are printed")
-    p.add_argument("--one", nargs=2, metavar=("DATASET", "PRESET"), help=argparse.SUPPRESS)
-    a = p.parse_args()
+def cmd_profile(a) -> None:
     Path(a.work).mkdir(parents=True, exist_ok=True)
     if a.one:
         a.dataset, a.preset = a.one
         print("RESULT " + json.dumps(run_one(a)), flush=True)
         return
-    datasets = [d for d, v in (("synth", a.building), ("real", a.rgbd)) if v]
+    datasets = [d for d, v in (("synth", a.building), ("real", a.data)) if v]
     if not datasets:
-        raise SystemExit("give --building and/or --rgbd")
-    import os
+        raise SystemExit("give --building and/or --data")
 
     trees = [("new", str(Path(__file__).resolve().parents[1] / "src"))]
     if a.old_tree:  # old first: a database it builds is read by the new code too (not always the reverse)
@@ -277,9 +255,9 @@ def main() -> None:
         for preset in a.presets.split(","):
             for run in range(max(1, a.repeat)):
                 for code, src in trees:  # old and new back to back: the same machine state for both
-                    cmd = [sys.executable, __file__, "--one", ds, preset] + [
+                    cmd = [sys.executable, __file__, "profile", "--one", ds, preset] + [
                         x for k, v in vars(a).items()
-                        if k not in ("one", "presets", "json", "old_tree", "repeat") and v is not None
+                        if k not in ("cmd", "func", "one", "presets", "json", "old_tree", "repeat") and v is not None
                         for x in (f"--{k.replace('_', '-')}", str(v))]
                     env = {**os.environ, "PYTHONPATH": src + os.pathsep + os.environ.get("PYTHONPATH", "")}
                     t = time.perf_counter()
@@ -334,6 +312,241 @@ def _summary(rows: list[dict]) -> None:
             rat = ", ".join(f"{x:.2f}" for x in ratios) + f" (median {np.median(ratios):.2f})" if ratios and code == "new" else ""
             print(f"| {key[0]} | {key[1]} | {code} | {len(runs)} | {np.median(tot):.2f} ({min(tot):.2f}-{max(tot):.2f}) | "
                   f"{np.median(cpu):.2f} | {rat} |")
+
+
+# ------------------------------------------------------------------------------------------------ cpu
+CPU_STAGES = ("features", "verify_shortlist", "fine_matches", "c2f", "grid_io", "pnp", "pv", "total")
+
+
+def _answer(q, r) -> dict:
+    arr = lambda p, f: None if p is None else np.asarray(getattr(p, f)).tolist()  # noqa: E731
+    return dict(name=q.name, status=r.status, db=r.db_name, R=arr(r.pose, "R"), t=arr(r.pose, "t"),
+                cands=[(c.db_name, c.n_tentatives, c.n_homography_inliers, c.n_inliers, c.pv_score,
+                        arr(c.pose, "t")) for c in r.candidates],
+                shortlist=[s[0] for s in r.shortlist])
+
+
+def cmd_cpu(a) -> None:
+    import inloc
+
+    L = _localizer_module()
+    acc: dict[str, float] = defaultdict(float)
+    for owner, name, key in ((Localizer, "_features", "features"), (Localizer, "_verify_shortlist",
+                             "verify_shortlist"), (Localizer, "_fine_matches", "fine_matches"),
+                             (Localizer, "_poses", "pnp"), (Localizer, "_densepv", "pv"),
+                             (Store, "read_grids", "grid_io"), (L, "match_coarse_to_fine", "c2f")):
+        _wrap(owner, name, key, clock=time.process_time, acc=acc)  # CPU seconds
+    if a.building:
+        ds, qs = synth_subset(a.building, None, a.queries)
+    elif a.data:
+        ds, qs = real_data(a.data, None, a.queries, a.real_split)
+    else:
+        raise SystemExit("give --building or --data")
+    loc = Localizer(a.db, get_config(a.preset).replace(num_threads=1), dataset=ds)
+    print("inloc from", Path(inloc.__file__).parent, flush=True)
+    loc.localize(qs[0])
+    rows, answers = [], []
+    for q in qs:
+        acc.clear()
+        c = time.process_time()
+        r = loc.localize(q)
+        acc["total"] = time.process_time() - c
+        rows.append(dict(acc))
+        answers.append(_answer(q, r))
+        print(q.name, r.status, {k: round(v, 3) for k, v in acc.items()}, flush=True)
+    med = {k: float(np.median([r.get(k, 0.0) for r in rows])) for k in CPU_STAGES}
+    print("median CPU s/query:", " ".join(f"{k} {v:.3f}" for k, v in med.items()))
+    if a.out:
+        Path(a.out).write_text(json.dumps(dict(rows=rows, median=med, answers=answers), indent=1))
+    if a.compare:
+        old = json.loads(Path(a.compare).read_text())["answers"]
+        same = sum(x == y for x, y in zip(old, json.loads(json.dumps(answers))))
+        print(f"answers identical to {a.compare}: {same}/{len(answers)}")
+
+
+# ----------------------------------------------------------------------------------------- throughput
+def cmd_throughput(a) -> None:
+    from inloc.datasets.inloc_layout import read_inloc_layout
+    from inloc.geometry import pose_error
+
+    ds = read_inloc_layout(a.building)
+    queries = [Query(q.name, q.image_path, q.camera) for q in ds.queries][: a.queries]
+    loc = Localizer(a.db, dataset=ds)
+    first = None
+    for w in (int(x) for x in a.workers.split(",")):
+        with tempfile.TemporaryDirectory() as tmp:
+            # CPU of this process and its finished children (the workers, once their pool is shut down):
+            # steadier than wall time on a box whose speed drifts, though it also grows when the box is slow
+            t, cpu = time.perf_counter(), cpu_s(children=True)
+            res = loc.localize_batch(queries, Path(tmp) / "r.txt", progress=False, workers=w)
+            wall, cpu = time.perf_counter() - t, cpu_s(children=True) - cpu
+        same = ""
+        if first is None:
+            first = res
+        else:
+            agree = sum((x.status, x.db_name) == (y.status, y.db_name) and
+                        (x.pose is None or pose_error(x.pose, y.pose)[0] < 1e-6) for x, y in zip(res, first))
+            same = f"; {agree}/{len(res)} answers identical to workers={a.workers.split(',')[0]}"
+        med = np.median([r.timings.get("total", np.nan) for r in res])
+        print(f"workers {w}: {len(res)} queries in {wall:.1f} s = {len(res) / wall:.2f} queries/s "
+              f"(median per-query latency {med:.2f} s; {cpu / len(res):.2f} CPU s per query, all processes){same}",
+              flush=True)
+
+
+# ----------------------------------------------------------------------------------------- huge-image
+SRC = str(Path(__file__).resolve().parents[1] / "src")
+# VmHWM, not ru_maxrss: Linux carries the parent's ru_maxrss over fork + exec
+PEAK = "[int(l.split()[1]) // 1024 for l in open('/proc/self/status') if l.startswith('VmHWM')][0]"
+READ = ("import sys, time; sys.path.insert(0, {src!r}); from inloc.datasets.imageio import read_rgb; "
+        "t = time.perf_counter(); img = read_rgb({path!r}, {max_side}); "
+        "print(img.shape[1], img.shape[0], round(time.perf_counter() - t, 2), " + PEAK + ")")
+BASE = "import sys; sys.path.insert(0, {src!r}); import numpy, cv2, PIL.Image, inloc.datasets.imageio; print(" + PEAK + ")"
+
+
+def cmd_huge_image(a) -> None:
+    import cv2
+
+    w, h = (int(v) for v in a.size.split("x"))
+    with tempfile.TemporaryDirectory() as d:
+        path = str(Path(d) / "huge.jpg")
+        rng = np.random.default_rng(0)
+        img = cv2.resize(rng.integers(0, 255, (h // 16, w // 16), dtype=np.uint8), (w, h))  # textured, 1 channel
+        cv2.imwrite(path, cv2.merge([img, img[::-1], img[:, ::-1]]))
+        del img
+        base = int(subprocess.check_output([sys.executable, "-c", BASE.format(src=SRC)], text=True))
+        print(f"{w}x{h} JPEG; import baseline peak RSS {base} MB")
+        for ms in (a.max_side, None):
+            out = subprocess.check_output([sys.executable, "-c", READ.format(src=SRC, path=path, max_side=ms)],
+                                          text=True).split()
+            print(f"max_side={ms}: decoded {out[0]}x{out[1]} in {out[2]} s, peak RSS {out[3]} MB "
+                  f"(+{int(out[3]) - base} MB)")
+
+
+# ------------------------------------------------------------------------------------------- generate
+def cmd_generate(a) -> None:
+    from inloc.datasets.inloc_layout import InLocWriter
+    from inloc.datasets.panorama import cutout_camera, panorama_to_cutouts
+    from inloc.datasets.synthetic import (build_building, generate, get_preset, make_query_specs, render_query,
+                                          scan_pano)
+    from inloc.datasets.synthetic.generate import encode_jpeg, pano_xyz, scan_cloud
+    from inloc.geometry import Pose
+
+    cfg = get_preset(a.preset)
+    if a.out and not a.scans:
+        t, c = time.perf_counter(), time.process_time()
+        generate(cfg, a.seed, a.out, overwrite=True, progress=False)
+        dt, dc = time.perf_counter() - t, time.process_time() - c
+        n_db = sum(1 for _ in Path(a.out, "database/cutouts").rglob("*.jpg"))
+        size = sum(p.stat().st_size for p in Path(a.out).rglob("*") if p.is_file()) / 2 ** 20
+        print(f"{a.preset}: {n_db} cutouts + {cfg.n_queries} queries in {dt:.1f} s wall, {dc:.1f} s CPU "
+              f"(all threads), {size:.0f} MiB")
+        return
+    if not a.scans:
+        raise SystemExit("give --out (full generation) or --scans N (a fraction, extrapolated)")
+    t = time.perf_counter()
+    b = build_building(cfg, a.seed)
+    t_build = time.perf_counter() - t
+    scans = [(f, s) for f in b.floors for s in f.scans]
+    cam = cutout_camera(*cfg.cutout_size, cfg.cutout_fov_deg)
+    scratch = Path(tempfile.mkdtemp())
+    per_scan, per_render, cpu_scan = [], [], []
+    try:
+        with InLocWriter(scratch / "out") as w:
+            for f, s in scans[:: max(1, len(scans) // a.scans)][: a.scans]:
+                t0, c0 = time.perf_counter(), time.process_time()
+                rgb, rng = scan_pano(b, f.name, s.scan_id)
+                per_render.append(time.perf_counter() - t0)
+                P = s.P_after
+                xyz = pano_xyz(rng)
+                w.add_scan(f.name, f.name, s.scan_id, P, *scan_cloud(rgb, xyz, cfg.cloud_stride))
+                f2s = Pose(P[:3, :3], P[:3, 3]).inverse()
+                for c in panorama_to_cutouts(rgb, xyz, cam):
+                    w.add_cutout(f.name, f.name, s.scan_id, c.yaw, c.pitch, c.rgb, c.xyz, cam, c.pose_in_scan @ f2s)
+                per_scan.append(time.perf_counter() - t0)
+                cpu_scan.append(time.process_time() - c0)
+        t0 = time.perf_counter()
+        specs = make_query_specs(b.__class__(b.config.replace(n_queries=a.queries), b.seed, b.materials,
+                                             b.mat_index, b.floors, b.query_furniture))
+        t_place = (time.perf_counter() - t0) / a.queries
+        per_q = []
+        for s in specs:
+            t0 = time.perf_counter()
+            encode_jpeg(render_query(b, s).rgb, s.jpeg_quality)
+            per_q.append(time.perf_counter() - t0)
+    finally:
+        shutil.rmtree(scratch, ignore_errors=True)
+    ms, mr, mq = statistics.median(per_scan), statistics.median(per_render), statistics.median(per_q)
+    mc = statistics.median(cpu_scan)
+    total = t_build + len(scans) * ms + cfg.n_queries * (mq + t_place)
+    print(f"{a.preset}: {len(b.floors)} floors, {len(scans)} scans = {36 * len(scans)} cutouts, "
+          f"{cfg.n_queries} queries; geometry {t_build:.1f} s")
+    print(f"  per scan (median of {len(per_scan)}): {ms:.2f} s total, {mr:.2f} s panorama render "
+          f"({cfg.pano_width}x{cfg.pano_width // 2}), rest = cutouts + .mat/.jpg writes (1 thread); "
+          f"{mc:.2f} s CPU")
+    print(f"  per query (median of {len(per_q)}): {mq:.2f} s render + {t_place:.2f} s placement")
+    print(f"  extrapolated single-threaded total: {total / 60:.1f} min wall here; scans alone "
+          f"{len(scans) * mc / 60:.1f} min of CPU")
+
+
+
+# ----------------------------------------------------------------------------------------------- main
+def main() -> None:
+    p = parser(__doc__)
+    sub = p.add_subparsers(dest="cmd", required=True, metavar="{profile,cpu,throughput,huge-image,generate}")
+
+    s = sub.add_parser("profile", help="per-stage time and peak memory per preset and dataset (old vs new tree)")
+    s.add_argument("--building", help="synthetic building (InLoc layout)")
+    s.add_argument("--db-default", help="an already built default-preset database of --building (reused)")
+    add_data(s, "--rgbd")
+    s.add_argument("--real-db", help="reuse built databases of the real frames: a path with {preset}, e.g. "
+                   "/tmp/inloc_real_frames/sparse20_{preset} (their frames must match --db-limit's)")
+    add_presets(s, "default,fast,paper")
+    s.add_argument("--queries", type=int, default=5)
+    s.add_argument("--db-limit", type=int, default=None, help="database subset size (whole scans)")
+    s.add_argument("--paper-db-limit", type=int, default=4)
+    s.add_argument("--paper-queries", type=int, default=1)
+    add_work(s, "/tmp/inloc_profile")
+    add_json(s)
+    s.add_argument("--real-split", default=None, help="a real-frame split (common.py), e.g. wide0.75")
+    s.add_argument("--old-tree", default=None, help="worktree of an earlier commit: run its src too (old vs new)")
+    s.add_argument("--repeat", type=int, default=1, help="run every (dataset, preset, code) this many times, "
+                   "old and new alternating: medians over the runs and the per-run old / new ratios are printed")
+    s.add_argument("--one", nargs=2, metavar=("DATASET", "PRESET"), help=argparse.SUPPRESS)
+    s.set_defaults(func=cmd_profile)
+
+    s = sub.add_parser("cpu", help="single-thread CPU seconds per stage, and the answers (compare two trees)")
+    s.add_argument("--db", required=True)
+    s.add_argument("--building", help="InLoc-layout synthetic building (the demo)")
+    add_data(s, "--rgbd", help="RGB-D recording root (real frames, queries 300:450:5)")
+    s.add_argument("--real-split", default="wide0.75")
+    s.add_argument("--queries", type=int, default=10)
+    add_preset(s)
+    s.add_argument("--out", help="JSON: per-query stage CPU seconds, medians, answers")
+    s.add_argument("--compare", help="an earlier --out file: are the answers identical?")
+    s.set_defaults(func=cmd_cpu)
+
+    s = sub.add_parser("throughput", help="batch queries/s in one process vs on worker processes")
+    s.add_argument("--db", required=True)
+    s.add_argument("--building", required=True, help="InLoc-layout folder whose query/ images are localized")
+    s.add_argument("--workers", default="1,2")
+    s.add_argument("--queries", type=int, default=None)
+    s.set_defaults(func=cmd_throughput)
+
+    s = sub.add_parser("huge-image", help="peak memory / time of reading a huge query photo")
+    s.add_argument("--size", default="12000x9000")
+    s.add_argument("--max-side", type=int, default=1600)
+    s.set_defaults(func=cmd_huge_image)
+
+    s = sub.add_parser("generate", help="time synthetic-building generation (full, or a fraction extrapolated)")
+    s.add_argument("--preset", default="demo")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--out", help="full generation into this folder (overwritten)")
+    s.add_argument("--scans", type=int, help="time only this many scans and extrapolate")
+    s.add_argument("--queries", type=int, default=8)
+    s.set_defaults(func=cmd_generate)
+
+    a = p.parse_args()
+    a.func(a)
 
 
 if __name__ == "__main__":
