@@ -9,26 +9,15 @@ Prints the table (also OUT/table.md) and the per-row wall time per query.
 """
 from __future__ import annotations
 
-import argparse
-import json
 import time
 
+from common import add_preset, add_set, apply_sets, ensure_database, get_config, parser
 from inloc.baselines.ablation import ROWS, run_ablation
-from inloc.config import get_config
 from inloc.datasets.source import load_source, make_spec
-from inloc.localizer import build_database
-from inloc.store import Store
-
-
-def _value(v: str):
-    try:
-        return json.loads(v)
-    except json.JSONDecodeError:
-        return v
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = parser(__doc__)
     src = p.add_mutually_exclusive_group(required=True)
     src.add_argument("--inloc", help="InLoc-layout folder with query/ and query/reference_poses.txt")
     src.add_argument("--rgbd", help="RGB-D frames folder (7-Scenes style)")
@@ -36,15 +25,13 @@ def main() -> None:
     p.add_argument("--query-frames", default="700:1000:15", help="rgbd: query frames START:STOP:STEP")
     p.add_argument("--db", required=True, help="database folder (built here if not complete)")
     p.add_argument("--out", required=True)
-    p.add_argument("--preset", default="default")
-    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
+    add_preset(p)
+    add_set(p)
     p.add_argument("--rows", nargs="+", choices=ROWS)
     p.add_argument("--limit", type=int)
     a = p.parse_args()
 
-    cfg = get_config(a.preset)
-    if a.set:
-        cfg = cfg.replace(**{k: _value(v) for k, v in (kv.split("=", 1) for kv in a.set)})
+    cfg = apply_sets(get_config(a.preset), a.set)
     if a.inloc:
         spec = make_spec(a.inloc)
         ds = load_source(spec)
@@ -56,10 +43,7 @@ def main() -> None:
     queries = [q for q in queries if q.pose is not None][: a.limit]
     ref = {q.name: q.pose for q in queries}
     floors = {q.name: q.floor for q in queries if q.floor}
-    t = time.perf_counter()
-    if not Store(a.db).is_complete:
-        build_database(spec, cfg, a.db, progress=False)
-    t_build = time.perf_counter() - t
+    t_build = ensure_database(spec, cfg, a.db) or 0.0
     t = time.perf_counter()
     res = run_ablation(a.db, queries, ref, a.out, cfg, floors, a.rows, dataset=ds, progress=False)
     print(res.table)

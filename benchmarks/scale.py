@@ -31,27 +31,10 @@ from pathlib import Path
 
 import numpy as np
 
+from common import (Config, Dataset, Localizer, Store, add_json, add_work, build_database, dir_bytes,
+                    ensure_building, ensure_database, growing_subset, parser)
+
 STAGES = ("features", "retrieval", "matching", "homography", "pnp", "pv", "total", "cpu")  # cpu: process CPU s
-
-
-def dir_bytes(p: Path) -> int:
-    return sum(f.stat().st_size for f in Path(p).rglob("*") if f.is_file())
-
-
-def growing_subset(ds, n: int):
-    """The first whole scans of ``ds`` (in order) totalling <= n cutouts (at least one scan)."""
-    from inloc.datasets.model import Dataset
-
-    scans = list(dict.fromkeys(d.scan for d in ds.database))
-    count = {s: sum(1 for d in ds.database if d.scan == s) for s in scans}
-    keep, tot = [], 0
-    for s in scans:
-        if keep and tot + count[s] > n:
-            break
-        keep.append(s)
-        tot += count[s]
-    db = [d for d in ds.database if d.scan in set(keep)]
-    return Dataset(ds.name, db, ds.queries, {s: ds.scans[s] for s in keep if s in ds.scans}, ds.query_floors)
 
 
 def reuse_mapper(full_store, full_index: dict[str, int], shard_size: int, binarize_to=None):
@@ -114,12 +97,8 @@ def measure(loc, queries, recall_queries=()) -> dict:
 
 
 def sweep_reuse(a) -> list[dict]:
-    from inloc.config import Config
     from inloc.datasets.inloc_layout import read_inloc_layout
-    from inloc.localizer import Localizer, build_database
-    from inloc.datasets.model import Dataset
     from inloc.retrieval.evaluate import CovisibilityGT
-    from inloc.store import Store
 
     full = Store(a.full_db)
     full.require_complete()
@@ -194,27 +173,16 @@ def sweep_reuse(a) -> list[dict]:
 
 def sweep_generate(a) -> list[dict]:
     """One building per floor count, generated and built here (small presets only)."""
-    from inloc.datasets.synthetic.config import get_preset
-    from inloc.datasets.synthetic.generate import generate
-
     rows = []
     for nf in [int(v) for v in a.floors.split(",")]:
-        bdir = Path(a.work) / f"{a.generate}_{nf}f"
-        if not (bdir / "query").is_dir():
-            generate(get_preset(a.generate).replace(n_query_floors=nf), seed=0, out=bdir, progress=False)
+        bdir = ensure_building(Path(a.work) / f"{a.generate}_{nf}f", a.generate, seed=0, n_query_floors=nf)
         full = Path(a.work) / f"{a.generate}_{nf}f_db"
-        from inloc.localizer import build_database
-        from inloc.store import Store
-
-        t = time.perf_counter()
-        if not Store(full).is_complete:
-            build_database(bdir, "default", full, progress=False)
-        bs = time.perf_counter() - t
+        bs = ensure_database(bdir, "default", full)  # None: reused (no build time)
         sub = argparse.Namespace(**{**vars(a), "building": str(bdir), "full_db": str(full),
                                     "sizes": "100000000", "fresh_build": None,
                                     "work": str(Path(a.work) / f"sweep_{nf}f")})
         r = sweep_reuse(sub)[0]
-        r["build_s_per_image"] = bs / r["n_db"]
+        r["build_s_per_image"] = None if bs is None else bs / r["n_db"]
         rows.append(r)
     return rows
 
@@ -251,7 +219,7 @@ def plot(rows: list[dict], path: str) -> None:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = parser(__doc__)
     p.add_argument("--building", help="synthetic building (InLoc layout) whose scans are added in order")
     p.add_argument("--full-db", help="a complete database of --building (per-image features are reused)")
     p.add_argument("--sizes", default="36,72,144,288,432", help="database sizes (cutouts; whole scans)")
@@ -263,9 +231,9 @@ def main() -> None:
     p.add_argument("--recall-all", action="store_true", help="retrieval recall over ALL queries of the first "
                    "floor (retrieval only for those not timed)")
     p.add_argument("--fresh-build", type=int, default=None, help="time one real build of this many images")
-    p.add_argument("--work", default="/tmp/inloc_scale")
+    add_work(p, "/tmp/inloc_scale")
     p.add_argument("--plot", default=str(Path(__file__).parent / "scale.png"))
-    p.add_argument("--json", default=None)
+    add_json(p)
     p.add_argument("--replot", help="only redraw --plot from a --json file of an earlier run")
     a = p.parse_args()
     if a.replot:

@@ -1,6 +1,6 @@
 """Per-image build cost at InLoc's cutout size (1600x1200), for extrapolating to the real 9,972 cutouts.
 
-    python benchmarks/inloc_scale.py --out /tmp/inloc_scale [--images 4] [--presets default,paper]
+    python benchmarks/scale_inloc.py --out /tmp/inloc_scale [--images 4] [--presets default,paper]
 
 Renders ``--images`` cutouts of 1600x1200 (60 deg FoV) from one scan of the synthetic ``tiny`` building
 (panorama ``--pano-width`` wide), writes them in the authors' layout (jpg + ``.jpg.mat`` RGBcut / XYZcut
@@ -18,7 +18,6 @@ DensePV per pose candidate), from which a top-100 -> 10 query at full scale is e
 """
 from __future__ import annotations
 
-import argparse
 import resource
 import shutil
 import time
@@ -28,13 +27,12 @@ import cv2
 import numpy as np
 import scipy.io
 
-from inloc.config import get_config
-from inloc.datasets.inloc_layout import write_scan_mat
+from common import Localizer, build_database, dir_bytes, get_config, parser
+from common import cpu_s as cpu
+from inloc.datasets.inloc_layout import read_inloc_layout, write_scan_mat
 from inloc.datasets.panorama import cutout_camera, panorama_to_cutouts
 from inloc.datasets.synthetic import build_building, get_preset, scan_pano
 from inloc.datasets.synthetic.generate import pano_xyz, scan_cloud
-from inloc.datasets.inloc_layout import read_inloc_layout
-from inloc.localizer import Localizer, build_database
 
 N_CUTOUTS, N_SCANS = 9972, 277
 
@@ -65,17 +63,8 @@ def write_layout(root: Path, n: int, pano_width: int) -> None:
     cv2.imwrite(str(q / "IMG_0731.JPG"), big, [cv2.IMWRITE_JPEG_QUALITY, 92])
 
 
-def du(path: Path, pattern: str = "**/*") -> int:
-    return sum(p.stat().st_size for p in path.glob(pattern) if p.is_file())
-
-
-def cpu() -> float:
-    r = resource.getrusage(resource.RUSAGE_SELF)
-    return r.ru_utime + r.ru_stime
-
-
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = parser(__doc__)
     ap.add_argument("--out", required=True)
     ap.add_argument("--images", type=int, default=4)
     ap.add_argument("--pano-width", type=int, default=2048)
@@ -85,7 +74,7 @@ def main() -> None:
     shutil.rmtree(out, ignore_errors=True)
     data = out / "InLoc"
     write_layout(data, a.images, a.pano_width)
-    src_bytes = du(data / "database/cutouts") / a.images
+    src_bytes = dir_bytes(data / "database/cutouts") / a.images
     print(f"{a.images} cutouts 1600x1200 in the authors' format: {src_bytes / 2**20:.1f} MiB per cutout on disk "
           f"(jpg + .jpg.mat with double XYZcut, uncompressed)")
     for preset in a.presets.split(","):
@@ -103,8 +92,8 @@ def main() -> None:
         c0, t0 = cpu(), time.perf_counter()
         build_database(data, cfg, db, shard_size=1, progress=False)
         c_img, t_img = (cpu() - c0) / a.images, (time.perf_counter() - t0) / a.images
-        feat = du(db / "features") / a.images
-        pts = du(db / "points")
+        feat = dir_bytes(db / "features") / a.images
+        pts = dir_bytes(db / "points")
         rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB -> GiB (Linux)
         print(f"[{preset}] per 1600x1200 cutout: {c_img:.2f} CPU s, {t_img:.2f} wall s (shared machine); "
               f"features {feat / 2**20:.1f} MiB; one-off (vocabulary etc.) {c_once:.1f} CPU s; "

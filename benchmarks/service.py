@@ -11,14 +11,12 @@ import argparse
 import statistics
 import threading
 import time
-from pathlib import Path
 
 import httpx
 
+from common import Localizer, Query, median_time
 from inloc.client import localize as http_localize
 from inloc.datasets.inloc_layout import read_inloc_layout
-from inloc.datasets.model import Query
-from inloc.localizer import Localizer
 from inloc.service import create_app, running_server
 
 
@@ -38,9 +36,9 @@ def main() -> None:
     scfg.max_waiting = max(scfg.max_waiting, max(a.clients))  # no 503 in the throughput runs
     with running_server(create_app(loc), scfg) as url, httpx.Client(timeout=600) as c:
         # pure HTTP cost: /health, and an upload refused at decoding (multipart + header parse, no queue)
-        t_health = _median_time(lambda: c.get(url + "/health"), 20)
+        t_health = median_time(lambda: c.get(url + "/health"), 20)
         bad = b"\xff\xd8\xff" + b"\0" * len(qs[0].image_path.read_bytes())
-        t_reject = _median_time(lambda: c.post(url + "/localize", files={"image": ("bad.jpg", bad)}), 10)
+        t_reject = median_time(lambda: c.post(url + "/localize", files={"image": ("bad.jpg", bad)}), 10)
         loc.localize(qs[0])  # warm-up (untimed): first-query caches (scan points, shards) for both paths
         rows = []
         for i, q in enumerate(qs):
@@ -93,16 +91,6 @@ def main() -> None:
             wall = time.perf_counter() - t0
             print(f"| {k} | {len(codes)} | {wall:.1f} | {len(codes) / wall:.3f} | {statistics.mean(lat):.2f} | "
                   f"{sum(x == 503 for x in codes)} |")
-
-
-def _median_time(fn, n: int) -> float:
-    ts = []
-    for _ in range(n):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return statistics.median(ts)
-
 
 if __name__ == "__main__":
     main()

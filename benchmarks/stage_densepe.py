@@ -1,9 +1,9 @@
 """DensePE benchmarks: speed / memory, and pose accuracy of DensePE alone on real frames.
 
-  python benchmarks/densepe.py timing  KITCHEN_DIR [--pairs 100 --pnps 10]
-  python benchmarks/densepe.py kitchen KITCHEN_DIR [--settings 16/8,16/8+parabola,...] [--out runs/x.json]
-  python benchmarks/densepe.py rerank  KITCHEN_DIR [--every 3]
-  python benchmarks/densepe.py layout  INLOC_LAYOUT_DIR [--settings ...] [--max-queries 40]
+  python benchmarks/stage_densepe.py timing  KITCHEN_DIR [--pairs 100 --pnps 10]
+  python benchmarks/stage_densepe.py kitchen KITCHEN_DIR [--settings 16/8,16/8+parabola,...] [--out runs/x.json]
+  python benchmarks/stage_densepe.py rerank  KITCHEN_DIR [--every 3]
+  python benchmarks/stage_densepe.py layout  INLOC_LAYOUT_DIR [--settings ...] [--max-queries 40]
 
 ``timing``: one query against ``--pairs`` database frames (640x480, grids precomputed as at build time):
 coarse-to-fine matching + homography verification per pair, then ``--pnps`` PnPs; float vs binary;
@@ -21,7 +21,6 @@ Timings on a shared 2-core CPU are noisy: medians are printed.
 """
 from __future__ import annotations
 
-import argparse
 import json
 import time
 from pathlib import Path
@@ -29,7 +28,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from inloc.config import get_config
+from common import get_config, parser, read_frames, wide_database
 from inloc.features.grids import extract_grids
 from inloc.geometry import pose_error
 from inloc.matching import match_coarse_to_fine, rerank, verify
@@ -62,10 +61,14 @@ def make_config(name: str):
 
 
 def kitchen(root: str, frames: range):
-    from inloc.datasets.rgbd_frames import SEVEN_SCENES_KINECT as K
-    from inloc.datasets.rgbd_frames import read_rgbd_frames
+    """Frames as database images (pose, depth): the queries' depth gives their GT co-visibility."""
+    return read_frames(root, frames).database
 
-    return read_rgbd_frames(root, frames, K.color_camera, K.depth_camera, K.depth_to_color).database
+
+def wide_split(root: str, min_dist: float) -> list:
+    """The wide split's database (common.py): frames 600-999 every 2nd, >= ``min_dist`` m from every query."""
+    qc = np.stack([q.pose.center for q in kitchen(root, range(300, 450, 5))])
+    return wide_database(root, qc, min_dist)
 
 
 # ------------------------------------------------------------------------------------------ timing
@@ -122,10 +125,8 @@ def covisibility(q_xyz: np.ndarray, db) -> np.ndarray:
 
 def cmd_kitchen(a) -> None:
     queries = kitchen(a.root, range(300, 450, 5))
-    db_all = kitchen(a.root, range(600, 1000, 2))
-    qc = np.stack([q.pose.center for q in queries])
-    db = [d for d in db_all if np.linalg.norm(qc - d.pose.center, axis=1).min() >= a.min_dist]
-    print(f"{len(queries)} queries, {len(db)}/{len(db_all)} database frames >= {a.min_dist} m from every query")
+    ds_all, db = wide_split(a.root, a.min_dist)
+    print(f"{len(queries)} queries, {len(db)}/{len(ds_all.database)} database frames >= {a.min_dist} m from every query")
     shortlist = {}
     for q in queries:
         cov = covisibility(q.load_xyz(), db)
@@ -172,10 +173,7 @@ def cmd_kitchen(a) -> None:
 def cmd_rerank(a) -> None:
     """Homography re-ranking: all wide-split database frames -> top 10 by inliers, vs the GT top 10."""
     queries = kitchen(a.root, range(300, 450, 5 * a.every))
-    qall = kitchen(a.root, range(300, 450, 5))
-    db_all = kitchen(a.root, range(600, 1000, 2))
-    qc = np.stack([q.pose.center for q in qall])
-    db = [d for d in db_all if np.linalg.norm(qc - d.pose.center, axis=1).min() >= a.min_dist]
+    _, db = wide_split(a.root, a.min_dist)
     cfg = make_config("16/8")   # (the setting the measurement below was made with)
     gdb = [extract_grids(d.load_image(), cfg.dense) for d in db]
     xyz: dict[int, np.ndarray] = {}
@@ -255,7 +253,7 @@ def cmd_layout(a) -> None:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = parser(__doc__)
     p.add_argument("--threads", type=int, default=2)
     sub = p.add_subparsers(dest="cmd", required=True)
     t = sub.add_parser("timing")

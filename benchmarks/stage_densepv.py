@@ -1,11 +1,11 @@
 """DensePV benchmarks: timing, DensePE alone vs DensePE + DensePV, acceptance trade-off.
 
-  python benchmarks/densepv.py timing  KITCHEN_DIR [--repeats 5]
-  python benchmarks/densepv.py kitchen KITCHEN_DIR --split near|wide --out runs/kitchen_near.json
-  python benchmarks/densepv.py layout  INLOC_LAYOUT_DIR --out runs/demo.json [--top-k 30]
-  python benchmarks/densepv.py rescore KITCHEN_DIR|LAYOUT_DIR runs/kitchen_near.json --out runs/x.json \
+  python benchmarks/stage_densepv.py timing  KITCHEN_DIR [--repeats 5]
+  python benchmarks/stage_densepv.py kitchen KITCHEN_DIR --split near|wide --out runs/kitchen_near.json
+  python benchmarks/stage_densepv.py layout  INLOC_LAYOUT_DIR --out runs/demo.json [--top-k 30]
+  python benchmarks/stage_densepv.py rescore KITCHEN_DIR|LAYOUT_DIR runs/kitchen_near.json --out runs/x.json \
       [--set pv.splat=2 ...]        (DensePV again on the stored candidate poses, other PV settings)
-  python benchmarks/densepv.py analyse runs/*.json
+  python benchmarks/stage_densepv.py analyse runs/*.json
 
 ``kitchen``/``layout`` run a self-contained DensePE (dense RootSIFT grids -> coarse-to-fine matches ->
 homography re-ranking -> one P3P-LO-RANSAC per top-10 candidate; shortlist: all database images for the
@@ -16,7 +16,6 @@ Timings on a shared 2-core CPU are noisy: medians are printed.
 """
 from __future__ import annotations
 
-import argparse
 import dataclasses
 import json
 import time
@@ -25,7 +24,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from inloc.config import AcceptanceConfig, Config, get_config
+from common import Config, apply_sets, get_config, parser, read_frames
+from inloc.config import AcceptanceConfig
 from inloc.datasets.model import DatabaseImage, Dataset, Query
 from inloc.geometry import Camera, Pose, pose_error
 from inloc.verify import CandidateEvidence, decide, verify_candidates
@@ -37,10 +37,7 @@ KITCHEN_FRAMES = range(300, 1000)
 
 # ------------------------------------------------------------------------------------------ data
 def kitchen_dataset(root: str) -> Dataset:
-    from inloc.datasets.rgbd_frames import SEVEN_SCENES_KINECT as K
-    from inloc.datasets.rgbd_frames import read_rgbd_frames
-
-    return read_rgbd_frames(root, KITCHEN_FRAMES, K.color_camera, K.depth_camera, K.depth_to_color)
+    return read_frames(root, KITCHEN_FRAMES)
 
 
 def kitchen_split(ds: Dataset, split: str, min_dist: float = 0.75) -> tuple[list[DatabaseImage], list[Query]]:
@@ -302,7 +299,7 @@ def timing(root: str, repeats: int) -> None:
 
 # ------------------------------------------------------------------------------------------ main
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = parser(__doc__)
     ap.add_argument("mode", choices=["timing", "kitchen", "layout", "analyse", "rescore"])
     ap.add_argument("paths", nargs="+")
     ap.add_argument("--split", default="near", choices=["near", "wide"])
@@ -312,11 +309,10 @@ def main() -> None:
     ap.add_argument("--max-queries", type=int, default=None)
     ap.add_argument("--store", default=None, help="layout: reuse the DenseVLAD of this built database")
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--set", nargs="*", default=[], help="config overrides key=value (JSON value)")
+    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
+                    help="config overrides key=value (JSON value), several after one --set")
     a = ap.parse_args()
-    cfg = get_config(a.config)
-    if a.set:
-        cfg = cfg.replace(**{k: json.loads(v) for k, v in (kv.split("=", 1) for kv in a.set)})
+    cfg = apply_sets(get_config(a.config), a.set)
     if a.mode == "timing":
         timing(a.paths[0], a.repeats)
     elif a.mode == "analyse":

@@ -2,7 +2,7 @@
 
     inloc synth ... --out DIR  (or generate(get_preset("tiny").replace(n_queries=30), 0, DIR))
     inloc build DIR --out DB
-    python benchmarks/p3p_input.py DIR DB [--queries 12] [--work /tmp/p3p]
+    python benchmarks/stage_p3p_input.py DIR DB [--queries 12] [--work /tmp/p3p]
 
 Localizes the first ``--queries`` queries with ``pnp.input`` = tentatives and = homography_inliers (same
 database: a query-time switch) and prints, per setting, how many localized answers and how many best poses
@@ -11,24 +11,21 @@ Logs go to ``--work`` (a rerun resumes).
 """
 from __future__ import annotations
 
-import argparse
 from pathlib import Path
 
-from inloc.config import get_config
+from common import Localizer, Query, add_work, get_config, parser
 from inloc.datasets.inloc_layout import read_inloc_layout
-from inloc.datasets.model import Query
 from inloc.geometry import pose_error
-from inloc.localizer import Localizer
 
 BOUNDS = ((0.05, 5.0), (0.25, 10.0), (0.5, 10.0))
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = parser(__doc__)
     ap.add_argument("building")
     ap.add_argument("db")
     ap.add_argument("--queries", type=int, default=12)
-    ap.add_argument("--work", default="/tmp/inloc_p3p_input")
+    add_work(ap, "/tmp/inloc_p3p_input")
     a = ap.parse_args()
     ds = read_inloc_layout(a.building)
     qs = ds.queries[: a.queries]

@@ -1,10 +1,10 @@
 """Retrieval benchmarks (issue 4): descriptor speed, search speed, recall@N on real and synthetic data.
 
-  python benchmarks/retrieval.py speed [--sizes 640x480,1600x1200] [--threads 2] [--frames DIR]
-  python benchmarks/retrieval.py search [--n-db 10000] [--n-q 100] [--dim 4096]
-  python benchmarks/retrieval.py rgbd /path/7scenes-redkitchen [--db 600:1000:2] [--q 300:450:5]
+  python benchmarks/stage_retrieval.py speed [--sizes 640x480,1600x1200] [--threads 2] [--frames DIR]
+  python benchmarks/stage_retrieval.py search [--n-db 10000] [--n-q 100] [--dim 4096]
+  python benchmarks/stage_retrieval.py rgbd /path/7scenes-redkitchen [--db 600:1000:2] [--q 300:450:5]
                                      [--variants default,no-whitening|all]
-  python benchmarks/retrieval.py inloc /path/to/InLoc-layout [--variants default,no-whitening|all]
+  python benchmarks/stage_retrieval.py inloc /path/to/InLoc-layout [--variants default,no-whitening|all]
 
 NetVLAD timings use RANDOM weights (no weights can be downloaded here): the speed is that of the real
 network, the descriptors are not; the bf16 ranking check therefore only shows whether bf16 perturbs the
@@ -12,20 +12,12 @@ ranking of a VGG16-NetVLAD, not the recall of the trained model. Timings are med
 """
 from __future__ import annotations
 
-import argparse
 import os
 import time
 
 import numpy as np
 
-
-def _median_time(fn, reps: int) -> float:
-    ts = []
-    for _ in range(reps):
-        t = time.perf_counter()
-        fn()
-        ts.append(time.perf_counter() - t)
-    return float(np.median(ts))
+from common import Dataset, get_config, median_time, parser, read_frames
 
 
 def _set_threads(n: int) -> None:
@@ -74,7 +66,7 @@ def cmd_speed(a) -> None:
         img = _frames(a.frames, 1, (w, h))[0]
         for name, m in variants.items():
             m.forward_all(img)  # warm-up
-            print(f"NetVLAD {name:20s} {w}x{h}: {_median_time(lambda: m.forward_all(img), a.reps):7.2f} s/image")
+            print(f"NetVLAD {name:20s} {w}x{h}: {median_time(lambda: m.forward_all(img), a.reps):7.2f} s/image")
     # bf16 / channels_last ranking check on real frames (random weights, see the module docstring)
     imgs = _frames(a.frames, a.rank_images, (640, 480))
     G = {n: np.stack([m.describe(im) for im in imgs]) for n, m in variants.items()}
@@ -93,7 +85,7 @@ def cmd_speed(a) -> None:
         for nt in sorted({1, a.threads}):
             _set_threads(nt)
             print(f"DenseVLAD default {w}x{h} ({nt} thread{'s' if nt > 1 else ''}): "
-                  f"{_median_time(lambda: dv.describe(img), a.reps):6.3f} s/image")
+                  f"{median_time(lambda: dv.describe(img), a.reps):6.3f} s/image")
     _set_threads(a.threads)
 
 
@@ -108,9 +100,9 @@ def cmd_search(a) -> None:
         idx = GlobalIndex(a.dim, binary)
         idx.add(pack_signs(db) if binary else db)
         qq = pack_signs(q) if binary else q
-        t = _median_time(lambda: idx.search(qq, 100), 5)
+        t = median_time(lambda: idx.search(qq, 100), 5)
         allowed = rng.random(a.n_db) < 0.2
-        tr = _median_time(lambda: idx.search(qq, 100, allowed), 5)
+        tr = median_time(lambda: idx.search(qq, 100, allowed), 5)
         kind = "binary (Hamming)" if binary else "float (inner product)"
         print(f"search {kind:22s} {a.n_q} queries x {a.n_db} x {a.dim}-D, top-100: {t * 1000:7.1f} ms "
               f"({t / a.n_q * 1000:.2f} ms/query); restricted to 20 %: {tr * 1000:7.1f} ms")
@@ -127,7 +119,6 @@ VARIANTS = {  # name: DenseVLADConfig overrides
 
 
 def _run_recall(ds, variants: list[str], threads: int, restrict: bool = False) -> None:
-    from inloc.config import get_config
     from inloc.retrieval.evaluate import CovisibilityGT, retrieval_recall, shortlist_dataset
 
     _set_threads(threads)
@@ -157,15 +148,12 @@ def _variants(spec: str | None) -> list[str]:
 
 
 def cmd_rgbd(a) -> None:
-    from inloc.datasets.model import Dataset
-    from inloc.datasets.rgbd_frames import SEVEN_SCENES_KINECT as K, read_rgbd_frames
-
     def rng_(s):
         b, e, st = (int(v) for v in s.split(":"))
         return range(b, e, st)
 
-    db = read_rgbd_frames(a.root, rng_(a.db), K.color_camera, K.depth_camera, K.depth_to_color)
-    q = read_rgbd_frames(a.root, rng_(a.q), K.color_camera, K.depth_camera, K.depth_to_color, as_queries=True)
+    db = read_frames(a.root, rng_(a.db))
+    q = read_frames(a.root, rng_(a.q), as_queries=True)
     ds = Dataset("rgbd", db.database, q.queries, {}, q.query_floors)
     _run_recall(ds, _variants(a.variants), a.threads)
 
@@ -178,7 +166,7 @@ def cmd_inloc(a) -> None:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = parser(__doc__)
     sub = p.add_subparsers(dest="cmd", required=True)
     s = sub.add_parser("speed")
     s.add_argument("--sizes", default="640x480,1600x1200")

@@ -8,11 +8,10 @@ Variants: 'same-pixel-585' (colour treated as the depth camera, 3D read at the s
   * photo: median |grey_i - grey_j| (0-255) when frame i's world XYZ is projected into frame i+gap with the
     colour camera and pose (lower = intrinsics, extrinsic and poses agree);
   * valid: fraction of colour pixels with 3D; ms: load_xyz time.
-Usage: python benchmarks/rgbd_registration.py /work/shared/data/7scenes-redkitchen --frames 300:1000:35 --gap 5
+Usage: python benchmarks/stage_rgbd_registration.py /work/shared/data/7scenes-redkitchen --frames 300:1000:35 --gap 5
 """
 from __future__ import annotations
 
-import argparse
 import time
 from pathlib import Path
 
@@ -20,6 +19,7 @@ import cv2
 import numpy as np
 from scipy.ndimage import map_coordinates
 
+from common import parser
 from inloc.datasets import rgbd_frames as rf
 from inloc.geometry import Pose, project_points
 
@@ -39,7 +39,7 @@ def edge_distance(xyz_cam_z: np.ndarray, rgb: np.ndarray) -> float:
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser()
+    ap = parser(__doc__)
     ap.add_argument("root", type=Path)
     ap.add_argument("--frames", default="300:1000:35")
     ap.add_argument("--gap", type=int, default=5, help="frame number offset of the photometric partner")

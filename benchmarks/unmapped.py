@@ -13,7 +13,7 @@ Cases (``CASES``; database x queries; "unmapped" = no query's place is in the da
 answer is wrong):
   real, report:  kitchen databases from frames 600-999 (``s20`` every 20th = 20 frames, ``s10`` = 40, ``w0.75``
                  = of every 2nd frame those >= 0.75 m from every mapped query = the wide split of
-                 benchmarks/real_frames.py, 127) x (mapped) real_frames' 30 queries 300-449 every 5th and
+                 benchmarks/accuracy_real.py, 127) x (mapped) its 30 queries 300-449 every 5th and
                  x (unmapped) all 50 SUN3D study-room frames (they span 0.55 m of camera path: neighbours are
                  near-duplicates); the SUN3D database (50 frames) x the 30 kitchen queries (unmapped).
   real, tune:    kitchen frames 300-599 every 6th (50) x (mapped) frames 600-999 every 16th (25), x (unmapped)
@@ -32,28 +32,21 @@ Correct = within 0.5 m / 10 deg of the reference (mapped queries); unmapped answ
 """
 from __future__ import annotations
 
-import argparse
 import json
-import sys
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parent))  # real_frames (its database splits)
+from common import (KITCHEN, QUERY_FRAMES, SUN3D, Config, Dataset, LocalizationResult, Localizer, SourceSpec,
+                    Store, add_max_queries, add_preset, add_work, apply_sets, ensure_building, ensure_database,
+                    get_config, parser, query_centres, read_frames, read_log, split_source)
+from inloc.datasets.source import load_source, make_spec
+from inloc.geometry import Pose, pose_error
+from inloc.verify.acceptance import decide
 
-from inloc.config import Config, get_config  # noqa: E402
-from inloc.datasets.model import Dataset  # noqa: E402
-from inloc.datasets.source import SourceSpec, load_source, make_spec  # noqa: E402
-from inloc.geometry import Pose, pose_error  # noqa: E402
-from inloc.localizer import Localizer, LocalizationResult, build_database, read_log  # noqa: E402
-from inloc.store import Store  # noqa: E402
-from inloc.verify.acceptance import decide  # noqa: E402
-
-KITCHEN = "/work/shared/data/7scenes-redkitchen"
-SUN3D = "/work/shared/data/sun3d-studyroom-a"
-RF_QUERIES = "300:450:5"          # benchmarks/real_frames.py's queries (mapped, report)
+RF_QUERIES = QUERY_FRAMES        # the real-frame splits' queries (common.py; mapped, report)
 TUNE_DB, TUNE_QUERIES = "300:600:6", "600:1000:16"
 CORRECT = (0.5, 10.0)
 
@@ -108,14 +101,8 @@ BUILDINGS = {"tiny": ("tiny", {}), "demo": ("demo", {}), "demoU": ("demo", {"dec
 
 
 def synthetic_building(work: Path, key: str) -> Path:
-    from inloc.datasets.synthetic import generate
-    from inloc.datasets.synthetic.config import get_preset
-
-    out = work / f"building_{key}"
-    if not (out / "synthetic" / "building.json").is_file():
-        preset, over = BUILDINGS[key]
-        generate(get_preset(preset).replace(**over), seed=0, out=out, progress=False)
-    return out
+    preset, over = BUILDINGS[key]
+    return ensure_building(work / f"building_{key}", preset, seed=0, **over)
 
 
 def without_floor(ds: Dataset, floor: str) -> Dataset:
@@ -125,12 +112,10 @@ def without_floor(ds: Dataset, floor: str) -> Dataset:
 
 
 def query_set(key: str, a) -> list:
-    import real_frames
-
     if key == "kitchen_rf":
-        return real_frames.read_frames(a.kitchen, RF_QUERIES, as_queries=True).queries
+        return read_frames(a.kitchen, RF_QUERIES, as_queries=True).queries
     if key == "kitchen_tune":
-        return real_frames.read_frames(a.kitchen, TUNE_QUERIES, as_queries=True).queries
+        return read_frames(a.kitchen, TUNE_QUERIES, as_queries=True).queries
     if key.startswith("sun3d"):  # "sun3d2": every 2nd frame (consecutive frames are near-duplicates)
         qs = load_source(sun3d_spec(a.sun3d), as_queries=True).queries
         return qs[:: int(key[5:] or 1)]
@@ -143,16 +128,13 @@ def query_set(key: str, a) -> list:
 
 def database_source(key: str, a):
     """(source for build_database, in-memory Dataset to give the Localizer or None)."""
-    import real_frames
-
     if key == "sun3d":
         return sun3d_spec(a.sun3d), None
     if key == "kitchen_tune":
         return SourceSpec(kind="rgbd", root=str(Path(a.kitchen).resolve()), frames=TUNE_DB), None
     if key.startswith("kitchen_"):
         split = {"s20": "sparse20", "s10": "sparse10", "d2": "dense"}.get(key[8:], "wide" + key[9:])
-        qc = np.array([q.pose.center for q in query_set("kitchen_rf", a)])
-        src, _ = real_frames.split_source(split, a.kitchen, "600:1000", qc, 2)
+        src, _ = split_source(split, a.kitchen, centres=query_centres(query_set("kitchen_rf", a)))
         return src, (src if isinstance(src, Dataset) else None)
     from inloc.datasets.inloc_layout import read_inloc_layout
 
@@ -175,7 +157,7 @@ def run(a) -> None:
         db_dir = work / "db" / c.db
         if not Store(db_dir).is_complete:
             print(f"[{time.strftime('%H:%M:%S')}] building {c.db}", flush=True)
-            build_database(src, get_config(a.preset), db_dir, progress=False)
+            ensure_database(src, get_config(a.preset), db_dir)
         queries = query_set(c.queries, a)
         limit = min(x for x in (a.max_queries, c.limit, len(queries)) if x)
         if limit < len(queries):
@@ -385,7 +367,7 @@ EXPLAINED_DIST = 0.5  # ``evidence``: a DensePV descriptor distance below this "
 
 
 def import_log(a) -> None:
-    """Import a log written before issue 17 (e.g. benchmarks/real_frames.py's) as case ``--case``: each
+    """Import a log written before issue 17 (e.g. benchmarks/accuracy_real.py's) as case ``--case``: each
     candidate's database view (pose, floor, scan) is looked up by name in the case's database, and the
     best candidate's inlier coverage / hull computed from the logged inliers (``inlier_q_xy``). Other
     candidates' coverage stays 0: the rule only reads the best one's, so the replay is exact when
@@ -418,15 +400,7 @@ def import_log(a) -> None:
 
 
 def config_from(a) -> Config:
-    cfg = get_config(a.preset)
-    for kv in a.set or []:
-        k, v = kv.split("=", 1)
-        try:
-            val = float(v) if v in ("inf", "-inf") else json.loads(v)
-        except json.JSONDecodeError:
-            val = v  # a plain string, e.g. distinct_views=image
-        cfg = cfg.replace(**{k: val})
-    return cfg
+    return apply_sets(get_config(a.preset), a.set)
 
 
 def table(a) -> None:
@@ -454,16 +428,16 @@ def table(a) -> None:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = parser(__doc__)
     p.add_argument("command", choices=("run", "table", "sweep", "dump", "import", "lookalike", "evidence"))
     p.add_argument("--log", help="import: a LocalizationResult JSON-lines log written before issue 17")
     p.add_argument("--case", help="import: the case it is a run of")
-    p.add_argument("--work", default="/tmp/inloc_unmapped")
-    p.add_argument("--kitchen", default=KITCHEN)
-    p.add_argument("--sun3d", default=SUN3D)
+    add_work(p, "/tmp/inloc_unmapped")
+    p.add_argument("--kitchen", "--data", dest="kitchen", default=KITCHEN, help="7-Scenes redkitchen frames folder")
+    p.add_argument("--sun3d", default=SUN3D, help="SUN3D study-room frames folder")
     p.add_argument("--cases", default=None, help="';'-separated case names (default: all, in order)")
-    p.add_argument("--preset", default="default")
-    p.add_argument("--max-queries", type=int, default=None)
+    add_preset(p)
+    add_max_queries(p)
     p.add_argument("--set", action="append", help="replay with acceptance.KEY=VALUE (JSON value)")
     p.add_argument("--plot", default=None)
     p.add_argument("--role", default="report", choices=("tune", "report"), help="sweep: which cases")
