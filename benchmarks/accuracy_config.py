@@ -1,15 +1,16 @@
-"""Accuracy and cost of config variants on one database, every query, one process (issue 13's ablations).
+"""How accurate (and how costly) is a config variant? Every query on one database, one process (issue 13's
+ablations).
 
-    python benchmarks/config_accuracy.py --db /tmp/rf/wide0.75_default --real-split wide0.75 \
-        [--rgbd /work/shared/data/7scenes-redkitchen] "" "homography.early_top=10" ...
-    python benchmarks/config_accuracy.py --db /tmp/wt15_demo/db --building /tmp/wt15_demo/building "" ...
-    python benchmarks/config_accuracy.py --db DB72 --building B --db-limit 72 --preset fast "" ...
+    python benchmarks/accuracy_config.py --db /tmp/rf/wide0.75_default --real-split wide0.75 \
+        [--data /work/shared/data/7scenes-redkitchen] "" "homography.early_top=10" ...
+    python benchmarks/accuracy_config.py --db /tmp/wt15_demo/db --building /tmp/wt15_demo/building "" ...
+    python benchmarks/accuracy_config.py --db DB72 --building B --db-limit 72 --preset fast "" ...
 
 Each positional argument is one variant: comma-separated KEY=JSON overrides of ``--preset`` (the current
 defaults, not the database's build-time config; "" = the preset itself). Real: the 30 queries of
-benchmarks/real_frames.py (frames 300-449 every 5th) against a database of its ``--real-split`` (build it with
-real_frames.py); synthetic: the building's queries (``--db-limit``: those of the floors of its first N
-cutouts, as benchmarks/profile.py). Prints per variant: queries within (5 cm, 5 deg), (0.25 m, 10 deg), (0.5 m,
+the real-frame splits (common.py; frames 300-449 every 5th) against a database of its ``--real-split`` (build it
+with accuracy_real.py); synthetic: the building's queries (``--db-limit``: those of the floors of its first N
+cutouts, as ``cost.py profile``). Prints per variant: queries within (5 cm, 5 deg), (0.25 m, 10 deg), (0.5 m,
 10 deg) among the LOCALIZED ones, how many are localized, how many of those are wrong (outside 0.5 m / 10 deg),
 median wall / CPU seconds per query and median shortlisted images verified. ``--out DIR`` keeps each variant's
 per-query answers as JSON.

@@ -1,11 +1,11 @@
-"""Real-frames benchmark: the whole Localizer on 7-Scenes redkitchen RGB-D frames (issue 9, part 1).
+"""How accurate is the whole Localizer on real frames? 7-Scenes redkitchen RGB-D frames (issue 9, part 1).
 
-    python benchmarks/real_frames.py --data /work/shared/data/7scenes-redkitchen \
+    python benchmarks/accuracy_real.py --data /work/shared/data/7scenes-redkitchen \
         [--splits dense,sparse10,sparse20,wide0.75,wide1.0] [--presets default,fast] \
         [--db-frames 600:1000] [--query-frames 300:450:5] [--max-queries N] [--work /tmp/rf] \
         [--baselines global_sparse,global_sparse_pv] [--set pnp.input=homography_inliers] [--json out.json]
 
-Split (default): database = frames 600-999, queries = frames 300-449 every 5th (30). Why: the two stretches
+Splits (defined once in common.py; the default): database = frames 600-999, queries = frames 300-449 every 5th (30). Why: the two stretches
 are disjoint in time (>= 150 frames apart: no neighbouring, near-identical frames), yet the camera revisits
 the same kitchen, so every query has database views of its surface; the query cameras are 0.3-1.0 m from
 the nearest database camera (median 0.75 m), i.e. a relocalisation, not a tracking test.

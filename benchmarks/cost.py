@@ -210,7 +210,7 @@ def run_one(a) -> dict:
     if a.dataset == "synth" and a.preset == "default" and a.db_default:
         db_dir, ds, queries = Path(a.db_default), *synth_subset(a.building, None, nq)
     if a.dataset == "real" and a.real_db and Store(a.real_db.format(preset=a.preset)).is_complete:
-        db_dir = Path(a.real_db.format(preset=a.preset))  # e.g. a real_frames.py database of the same frames
+        db_dir = Path(a.real_db.format(preset=a.preset))  # e.g. an accuracy_real.py database of the same frames
     build_s = ensure_database(ds, cfg, db_dir)
     rss_build = maxrss_mib()
     loc = Localizer(db_dir, cfg, dataset=ds)
