@@ -1,25 +1,28 @@
-"""Bit-for-bit comparison of two localization logs (JSON lines, ``LocalizationResult.to_json``).
+"""Do two localization logs hold the same outputs? Bit-for-bit comparison of JSON-lines logs
+(``LocalizationResult.to_json``, the ``.log.jsonl`` beside an ``inloc localize --out`` file).
 
-    python benchmarks/compare_logs.py OLD.log.jsonl NEW.log.jsonl [--issue17]
+    python tools/compare_logs.py OLD.log.jsonl NEW.log.jsonl [--show 6]
 
 Every field of every OLD record must be equal (exactly: floats as written, i.e. repr round trip) in the NEW
-record of the same query; ``timings`` are skipped, and fields only NEW has are listed (additions, not changes).
-``--issue17``: compare the decision's ``agreeing`` views as a set and the lone-pose ``reason`` by its kind
-(issue 17 lists the answer's view first and words that reason differently; the decision is the same).
-Used for issue 16's "same outputs, bit for bit" check of the staged pipeline (RESULTS.md "Query cost").
+record of the same query; ``timings`` are skipped. Fields only NEW has are listed (additions, not changes).
+A query in only one of the logs is a difference. Prints one line per differing query and a summary line
+(``40/40 records identical``); exits 0 when every record is identical, 1 otherwise (2: unreadable input).
+Used by tools/refactor_check.sh.
 """
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 
 def records(path: str) -> dict[str, dict]:
-    return {r["query"]: r for r in map(json.loads, open(path))}
+    with open(path) as f:
+        return {r["query"]: r for r in map(json.loads, filter(str.strip, f))}
 
 
 def diff(a, b, path: str = "") -> list[str]:
-    """Paths where ``b`` differs from ``a`` (keys only ``b`` has are ignored)."""
+    """Paths where ``b`` differs from ``a`` (keys only ``b`` has are ignored; so are ``timings``)."""
     if isinstance(a, dict):
         if not isinstance(b, dict):
             return [path]
@@ -29,44 +32,48 @@ def diff(a, b, path: str = "") -> list[str]:
         if not isinstance(b, list) or len(a) != len(b):
             return [f"{path} (length)"]
         return [d for i, (x, y) in enumerate(zip(a, b)) for d in diff(x, y, f"{path}[{i}]")]
-    return [] if a == b or (a != a and b != b) else [path]
+    return [] if a == b or (a != a and b != b) else [path]  # NaN == NaN here
 
 
-def issue17_view(r: dict) -> dict:
-    r = json.loads(json.dumps(r))
-    ev = r.get("evidence") or {}
-    if "agreeing" in ev:
-        ev["agreeing"] = sorted(ev["agreeing"])
-    if (r.get("reason") or "").startswith("lone pose:"):
-        r["reason"] = "lone pose"
-    return r
-
-
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("old")
-    p.add_argument("new")
-    p.add_argument("--issue17", action="store_true")
-    a = p.parse_args()
-    old, new = records(a.old), records(a.new)
-    view = issue17_view if a.issue17 else (lambda r: r)
-    same, extra = 0, set()
+def compare(old: dict[str, dict], new: dict[str, dict], show: int = 6) -> tuple[int, int, list[str], set[str]]:
+    """(identical records, records compared in all, one line per difference, fields only the new log has)."""
+    same, lines, extra = 0, [], set()
     for q, o in old.items():
         if q not in new:
-            print(f"{q}: missing in {a.new}")
+            lines.append(f"{q}: only in the old log")
             continue
         n = new[q]
         extra |= set(n) - set(o)
-        for co, cn in zip(o.get("candidates", []), n.get("candidates", [])):
+        for co, cn in zip(o.get("candidates") or [], n.get("candidates") or []):
             extra |= {"candidates/" + k for k in set(cn) - set(co)}
-        d = diff(view(o), view(n))
+        d = diff(o, n)
         if d:
-            print(f"{q}: {o['status']} -> {n['status']}, {len(d)} fields differ: {', '.join(d[:6])}")
+            lines.append(f"{q}: {o.get('status')} -> {n.get('status')}, {len(d)} fields differ: {', '.join(d[:show])}")
         else:
             same += 1
-    print(f"{same}/{len(old)} records identical in every field of the old log (timings excluded); "
+    only_new = [q for q in new if q not in old]
+    lines += [f"{q}: only in the new log" for q in only_new]
+    return same, len(old) + len(only_new), lines, extra
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("old")
+    p.add_argument("new")
+    p.add_argument("--show", type=int, default=6, help="differing field paths printed per query")
+    a = p.parse_args()
+    try:
+        old, new = records(a.old), records(a.new)
+    except (OSError, ValueError, KeyError) as e:
+        print(f"cannot read the logs: {e}", file=sys.stderr)
+        return 2
+    same, total, lines, extra = compare(old, new, a.show)
+    for line in lines:
+        print(line)
+    print(f"{same}/{total} records identical (every field of the old log, timings excluded); "
           f"fields only in the new log: {sorted(extra) or 'none'}")
+    return 0 if same == total and total > 0 else 1
 
 
 if __name__ == "__main__":
-    main()
+    sys.exit(main())
