@@ -87,8 +87,8 @@ from pathlib import Path
 import numpy as np
 
 from common import (Localizer, Query, Store, add_data, add_json, add_preset, add_presets, add_work, cpu_s,
-                    ensure_database, get_config, maxrss_mib, parser, read_frames, real_queries, split_dataset,
-                    spread, synth_subset)
+                    ensure_database, get_config, maxrss_mib, md_header, parser, read_frames, real_queries,
+                    split_dataset, spread, synth_subset)
 
 STAGES = ("load", "features", "dense_grids", "retrieval", "matching", "grid_io", "homography", "pnp", "pv",
           "points", "render", "pv_sift", "total", "cpu")
@@ -276,9 +276,8 @@ def cmd_profile(a) -> None:
                           f"peak {r['rss_peak_mib']:.0f} MiB; " +
                           ", ".join(f"{s} {m[s]:.2f}" for s in STAGES) + (f" [{r['note']}]" if r["note"] else ""),
                           flush=True)
-    print("\n| dataset | preset | code | db / queries | " + " | ".join(STAGES) +
-          " | top cost | build s/img | RSS after build / peak (MiB) | box ms | steal |")
-    print("|" + "---|" * (len(STAGES) + 9))
+    print("\n" + md_header("dataset", "preset", "code", "db / queries", *STAGES, "top cost", "build s/img",
+                           "RSS after build / peak (MiB)", "box ms", "steal"))
     for r in rows:
         b = "reused" if r["build_s_per_image"] is None else f"{r['build_s_per_image']:.2f}"
         print(f"| {r['dataset']} | {r['preset']} | {r['code']} | {r['n_db']} / {r['n_queries']} | " +
@@ -297,8 +296,8 @@ def _pct(v: float | None) -> str:
 
 def _summary(rows: list[dict]) -> None:
     """Per (dataset, preset): median total / cpu over the runs per code, and each run's old / new ratio."""
-    print("\n| dataset | preset | code | runs | total: median (min-max) | cpu: median | old / new total per run |")
-    print("|---|---|---|---|---|---|---|")
+    print("\n" + md_header("dataset", "preset", "code", "runs", "total: median (min-max)", "cpu: median",
+                           "old / new total per run"))
     for key in dict.fromkeys((r["dataset"], r["preset"]) for r in rows):
         mine = [r for r in rows if (r["dataset"], r["preset"]) == key]
         by = {c: {r["run"]: r for r in mine if r["code"] == c} for c in ("old", "new")}

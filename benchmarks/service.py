@@ -14,7 +14,7 @@ import time
 
 import httpx
 
-from common import Localizer, Query, median_time
+from common import Localizer, Query, md_header, median_time
 from inloc.client import localize as http_localize
 from inloc.datasets.inloc_layout import read_inloc_layout
 from inloc.service import create_app, running_server
@@ -56,8 +56,7 @@ def main() -> None:
             same = r1.status == r2["status"] and r1.db_name == r2["database_image"]
             rows.append((q.name, t1, t2, r2["timings"]["server_total"], same))
         print(f"database {a.db}: {len(loc.db)} images; preset {loc.config.name}; {len(qs)} queries\n")
-        print("| query | in-process s | HTTP s | server-side s | HTTP - in-process s | same answer |")
-        print("|---|---|---|---|---|---|")
+        print(md_header("query", "in-process s", "HTTP s", "server-side s", "HTTP - in-process s", "same answer"))
         for n, t1, t2, ts, same in rows:
             print(f"| {n} | {t1:.2f} | {t2:.2f} | {ts:.2f} | {t2 - t1:+.2f} | {same} |")
         d = [t2 - t1 for _, t1, t2, _, _ in rows]
@@ -66,8 +65,7 @@ def main() -> None:
               f"included); median client - server-side time {statistics.median(o) * 1e3:.1f} ms; "
               f"GET /health {t_health * 1e3:.1f} ms; refused upload of {len(bad) // 1024} KiB {t_reject * 1e3:.1f} ms\n")
 
-        print("| clients | requests | wall s | requests/s | mean latency s | 503s |")
-        print("|---|---|---|---|---|---|")
+        print(md_header("clients", "requests", "wall s", "requests/s", "mean latency s", "503s"))
         for k in a.clients:
             lat, codes, lock = [], [], threading.Lock()
 
