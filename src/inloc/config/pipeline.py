@@ -17,9 +17,9 @@ from dataclasses import dataclass, field, is_dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from . import configcheck
-from .configcheck import Fraction, NonNegFloat, NonNegInt, PosFloat, PosInt
-from .errors import InLocError
+from .. import configcheck
+from ..configcheck import Fraction, NonNegFloat, NonNegInt, PosFloat, PosInt
+from ..errors import InLocError
 
 
 @dataclass
@@ -402,7 +402,7 @@ class Config:
         return configcheck.from_dict(cls, d)
 
     def save(self, path: str | Path) -> None:
-        from .datasets.imageio import write_text
+        from ..datasets.imageio import write_text
 
         write_text(path, json.dumps(self.to_dict(), indent=2) + "\n")
 
