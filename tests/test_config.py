@@ -120,3 +120,28 @@ def test_localizer_and_ablation_do_not_mutate_the_callers_config(tiny_db, tiny_b
     q = ds.queries[:1]
     run_ablation(tiny_db, q, {q[0].name: q[0].pose}, None, cfg, rows=["global_dense"], progress=False)
     assert cfg.to_dict() == before
+
+
+def test_config_files_with_removed_options_still_load(tmp_path):
+    """A config.json written before issue 25 (a database's, a run's) loads when its removed options hold the
+    behaviour that was kept; any other value names the removal; the caller's dict is not modified."""
+    old = get_config().to_dict()
+    old["matching"].update(fine_gemm="numpy", compact_windows=True, chunk=1024, fine_subsample=1)
+    old["pv"].update(shared_query_grid=False, contrast_measure="mass")
+    old["retrieval"]["netvlad_bf16"] = False
+    snapshot = json.dumps(old, sort_keys=True)
+    assert Config.from_dict(old) == get_config()
+    assert json.dumps(old, sort_keys=True) == snapshot
+    (tmp_path / "c.json").write_text(json.dumps(old))
+    assert Config.load(tmp_path / "c.json") == get_config()
+    for key, value in (("matching.fine_gemm", "torch"), ("matching.fine_subsample", 2),
+                       ("pv.shared_query_grid", True), ("retrieval.netvlad_bf16", True)):
+        section, leaf = key.split(".")
+        bad = get_config().to_dict()
+        bad[section][leaf] = value
+        with pytest.raises(InLocError, match=f"{key}.*removed"):
+            Config.from_dict(bad)
+    with pytest.raises(InLocError, match="parabola"):  # a removed choice: the choices left are named
+        get_config().replace(**{"matching.refine": "parabola2"})
+    with pytest.raises(InLocError, match="unknown config key"):  # removed keys are not settable
+        get_config().replace(**{"matching.fine_gemm": "numpy"})

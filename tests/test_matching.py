@@ -113,8 +113,6 @@ def test_float16_storage_halves_disk_and_keeps_matches(tmp_path, pair):
     assert len(m32) > 100 and len(pairs(m32) & pairs(m16)) > 0.99 * len(m32)  # (measured: 3429 of 3430)
     binary = _grids(pair[0], True)
     assert for_storage(binary, "float16") is binary
-    with pytest.raises(InLocError, match="storage_dtype"):
-        for_storage(g, "int8")
 
 
 def test_grids_from_cnn_maps():
@@ -174,7 +172,7 @@ def test_default_grids_follow_known_homography(pair):
     assert len(m) > 5000 and (err < 12).mean() > 0.9 and np.median(err) < 2.5
 
 
-@pytest.mark.parametrize("refine", ["none", "parabola", "parabola2"])
+@pytest.mark.parametrize("refine", ["none", "parabola"])
 def test_coarse_to_fine_follows_known_homography(pair, refine):
     cfg = get_config().matching
     cfg.refine = refine
@@ -188,19 +186,6 @@ def test_coarse_to_fine_follows_known_homography(pair, refine):
     pairs = m.q_idx * len(g1.fine) + m.db_idx
     assert len(np.unique(pairs)) == len(pairs)              # duplicates removed
     assert g0.fine_valid[m.q_idx].all() and g1.fine_valid[m.db_idx].all()
-
-
-def test_finer_last_level_around_matches(pair):
-    cfg = get_config().matching
-    cfg.fine_subsample = 2                       # match at stride 8, then at stride 4 around each match
-    g0, g1 = _grids(pair[0], fine_stride=4), _grids(pair[1], fine_stride=4)
-    m = match_coarse_to_fine(g0, g1, cfg)
-    err = np.linalg.norm(_transfer(H_GT, m.q_xy) - m.db_xy, axis=1)
-    assert len(m) > 6000 and (err < 12).mean() > 0.9      # ~4x the stride-8 matches
-    assert np.median(err) < 2.5                           # quantised to 4 px cells: ~1.8 px measured
-    gh, gw = g0.fine_shape
-    odd = ((m.q_idx // gw) % 2 == 1) | ((m.q_idx % gw) % 2 == 1)
-    assert odd.mean() > 0.5                               # the full-resolution cells are used
 
 
 def test_binary_matching_keeps_most_float_matches(pair):

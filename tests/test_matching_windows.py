@@ -12,7 +12,6 @@ import numpy as np
 import pytest
 
 from inloc.config import MatchingConfig
-from inloc.errors import InLocError
 from inloc.features.grids import DenseGrids, read_grids, write_grids
 from inloc.matching.coarse_to_fine import (_windowed_matches, compact_windows, fine_windows,
                                            match_coarse_to_fine)
@@ -89,15 +88,10 @@ def test_compacted_windows_equal_reference(binary, valid_frac):
     for mutual in (True, False):
         ref = _reference(q, db, Wq, Wd, mutual)
         assert len(ref[0]) > 100                                 # many matches, many ties among them
-        for compact, batch, gemm in ((False, 16, "numpy"), (True, 16, "numpy"), (True, 5, "numpy"),
-                                     (True, 1024, "numpy"), (True, 16, "torch")):  # both BLAS backends
-            cfg = MatchingConfig(mutual=mutual, compact_windows=compact, compact_batch=batch, chunk=37,
-                                 fine_gemm=gemm)
-            got = _windowed_matches(q, db, Wq, Wd, cfg)
+        for batch in (1, 5, 16, 1024):  # any batching of the compacted windows: the same matches
+            got = _windowed_matches(q, db, Wq, Wd, MatchingConfig(mutual=mutual, compact_batch=batch))
             for a, b in zip(got, ref):
                 np.testing.assert_array_equal(a, b)
-    with pytest.raises(InLocError, match="fine_gemm"):
-        _windowed_matches(q, db, Wq, Wd, MatchingConfig(fine_gemm="mkl"))
 
 
 def test_default_matching_runs_without_torch():
@@ -139,8 +133,7 @@ def test_float16_fine_level_gives_the_float32_matches(refine, tmp_path):
         conv = read_grids(f["g"])
     assert kept.fine.dtype == np.float16 and conv.fine.dtype == np.float32 and kept.coarse.dtype == np.float32
     np.testing.assert_array_equal(conv.fine, db.fine)
-    for cfg in (MatchingConfig(refine=refine), MatchingConfig(refine=refine, compact_windows=False),
-                MatchingConfig(refine=refine, fine_subsample=2)):
+    for cfg in (MatchingConfig(refine=refine), MatchingConfig(refine=refine, compact_batch=3)):
         a, b = match_coarse_to_fine(q, db, cfg), match_coarse_to_fine(q, kept, cfg)
         assert len(a) > 50
         for x, y in ((a.q_idx, b.q_idx), (a.db_idx, b.db_idx), (a.sim, b.sim), (a.q_xy, b.q_xy),

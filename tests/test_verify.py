@@ -180,9 +180,6 @@ def test_gt_pose_scores_higher_than_perturbed(room):
     # scoring candidates on 2 threads gives exactly the same results
     par = verify_candidates(img, cam, cands, [(xyz, rgb)] * len(cands), cfg, threads=2)
     assert [r.score for r in par] == scores and [r.reason for r in par] == [r.reason for r in res]
-    # the shared-query-grid approximation keeps the ranking
-    shared = verify_candidates(img, cam, cands[:4], [(xyz, rgb)] * 4, PVConfig(shared_query_grid=True))
-    assert select_best(shared) == 0
 
 
 def test_pose_facing_away_scores_zero(room):
@@ -451,8 +448,8 @@ def test_near_duplicate_views_are_one_vote():
     by_scan = AcceptanceConfig(**{**cfg.__dict__, "distinct_views": "scan"})
     ev5 = [_ev(poses[0], scan="s1", db_pose=far), _ev(poses[1], scan="s1", db_pose=db0), _ev(poses[2], scan="s2")]
     assert decide(ev5, by_scan).evidence["n_agreeing_views"] == 2
-    with pytest.raises(InLocError, match="distinct_views"):
-        decide(ev5, AcceptanceConfig(distinct_views="scans"))
+    with pytest.raises(InLocError, match="distinct_views"):  # a bad choice is stopped by the config check
+        get_config().replace(**{"acceptance.distinct_views": "scans"})
 
 
 def test_cutouts_of_one_scan_are_one_view():
@@ -539,8 +536,8 @@ def test_candidate_points_nearby_scans_of_the_same_floor():
     xyz, _ = pts(db[0], db[0].pose)                               # a + b (c is 4 m away, d another floor)
     assert len(xyz) == 200 and set(np.unique(xyz[:, 0] // 1000)) == {0, 1}
     assert len(CandidatePoints(scans, db, PVConfig(point_source="scan"))(db[0], db[0].pose)[0]) == 100
-    with pytest.raises(InLocError, match="point_source"):
-        CandidatePoints(scans, db, PVConfig(point_source="bogus"))(db[0], db[0].pose)
+    with pytest.raises(InLocError, match="point_source"):  # a bad choice is stopped by the config check
+        get_config().replace(**{"pv.point_source": "bogus"})
 
 
 def test_frustum_culling_renders_the_same_image(room):

@@ -110,11 +110,11 @@ def test_pytorch_k_major_flattening(tmp_path):
     np.testing.assert_allclose(g, _reference("pytorch", path, IMG)["global"], atol=2e-4)
 
 
-def test_bf16_close_to_fp32(tmp_path):
+def test_channels_last_close_to_default_layout(tmp_path):
     path = random_weights("matlab", tmp_path / "w.mat", seed=3, whiten_dim=32, **SMALL)
-    g32 = load_netvlad(path).forward_all(IMG)["global"]
-    g16 = load_netvlad(path, bf16=True, channels_last=True).forward_all(IMG)["global"]
-    assert float(g32 @ g16) > 0.97
+    g = load_netvlad(path).forward_all(IMG)["global"]
+    gc = load_netvlad(path, channels_last=True).forward_all(IMG)["global"]
+    np.testing.assert_allclose(gc, g, atol=1e-5)  # the same network: only the sums' order may differ
 
 
 def test_missing_weights_say_where(tmp_path, monkeypatch):

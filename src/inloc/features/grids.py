@@ -135,12 +135,10 @@ def extract_grids(rgb: np.ndarray, cfg: DenseFeatureConfig, cnn=None, memo: Sift
         c = _sift_level(gray, cfg.coarse_bin, cfg.coarse_stride, cfg, size, memo)
         f = _sift_level(gray, cfg.fine_bin, cfg.fine_stride, cfg, size, memo)
         return _finish(DenseGrids(*c, *f, image_size=size), cfg)
-    if cfg.kind == "vgg16":
-        if cnn is None:
-            raise InLocError("dense features 'vgg16' need the VGG16 network (cnn=...)")
-        maps = cnn.forward_all(work)
-        return grids_from_cnn_maps(maps["conv3"], maps["conv5"], size, cfg)
-    raise InLocError(f"unknown dense feature kind {cfg.kind!r} (use 'rootsift' or 'vgg16')")
+    if cnn is None:  # "vgg16" (choices checked by the config)
+        raise InLocError("dense features 'vgg16' need the VGG16 network (cnn=...)")
+    maps = cnn.forward_all(work)
+    return grids_from_cnn_maps(maps["conv3"], maps["conv5"], size, cfg)
 
 
 def _map_level(fmap, size: tuple[int, int]):
@@ -176,9 +174,7 @@ _ARRAYS = ("coarse", "coarse_xy", "coarse_valid", "fine", "fine_xy", "fine_valid
 
 def for_storage(grids: DenseGrids, dtype: str) -> DenseGrids:
     """The grids as written to a database store (``DenseFeatureConfig.storage_dtype``): float descriptors
-    as float16 or float32; binary (packed uint8) ones unchanged."""
-    if dtype not in ("float16", "float32"):
-        raise InLocError(f"dense.storage_dtype must be 'float16' or 'float32', got {dtype!r}")
+    as ``dtype`` ("float16" or "float32"); binary (packed uint8) ones unchanged."""
     if grids.binary:
         return grids
     return dataclasses.replace(grids, coarse=grids.coarse.astype(dtype), fine=grids.fine.astype(dtype))

@@ -117,8 +117,7 @@ class NetVLADModel:
     mean: np.ndarray          # (3,) subtracted from the input (on the format's scale)
     std: np.ndarray           # (3,)
     scale: float              # input = rgb_uint8 * scale
-    bf16: bool = False        # CPU bf16 autocast (see benchmarks/RESULTS.md before enabling)
-    channels_last: bool = False
+    channels_last: bool = False  # channels_last memory format (CPU speed only)
     source: str = ""
 
     def __post_init__(self) -> None:
@@ -142,13 +141,8 @@ class NetVLADModel:
     @torch.inference_mode()
     def forward_all(self, rgb: np.ndarray) -> dict[str, np.ndarray]:
         """HxWx3 uint8 RGB -> conv3 (C,H/8,W/8), conv5 (D,H/16,W/16), global (dim,): float32 numpy."""
-        x = self.preprocess(rgb)
-        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=self.bf16):
-            out = self.net(x)
-        res = {k: v[0].float().contiguous().numpy() for k, v in out.items()}
-        if self.bf16:  # re-normalise after the low-precision pass
-            res["global"] /= max(float(np.linalg.norm(res["global"])), 1e-12)
-        return res
+        out = self.net(self.preprocess(rgb))
+        return {k: v[0].float().contiguous().numpy() for k, v in out.items()}
 
     def describe(self, rgb: np.ndarray) -> np.ndarray:
         return self.forward_all(rgb)["global"]
@@ -173,8 +167,7 @@ def _guess_format(path: Path) -> str:
     return "matlab" if path.suffix.lower() == ".mat" else "pytorch"
 
 
-def load_netvlad(path: str | Path | None = None, fmt: Format = "auto", bf16: bool = False,
-                 channels_last: bool = False) -> NetVLADModel:
+def load_netvlad(path: str | Path | None = None, fmt: Format = "auto", channels_last: bool = False) -> NetVLADModel:
     """Load NetVLAD weights (MATLAB struct .mat or pytorch-NetVlad checkpoint); None = torch hub cache."""
     p = Path(path) if path is not None else _find_weights()
     if not p.is_file():
@@ -183,11 +176,11 @@ def load_netvlad(path: str | Path | None = None, fmt: Format = "auto", bf16: boo
         fmt = _guess_format(p)
     if fmt == "matlab":
         net, mean = _load_matlab(p)
-        return NetVLADModel(net, "matlab", mean, np.ones(3, np.float32), 1.0, bf16, channels_last, str(p))
+        return NetVLADModel(net, "matlab", mean, np.ones(3, np.float32), 1.0, channels_last, str(p))
     if fmt == "pytorch":
         net = _load_pytorch(p)
         return NetVLADModel(net, "pytorch", np.array(IMAGENET_MEAN, np.float32),
-                            np.array(IMAGENET_STD, np.float32), 1 / 255, bf16, channels_last, str(p))
+                            np.array(IMAGENET_STD, np.float32), 1 / 255, channels_last, str(p))
     raise InLocError(f"unknown NetVLAD weight format {fmt!r} (auto | matlab | pytorch)", p)
 
 

@@ -3,13 +3,11 @@
 1. mutual nearest neighbours over all valid coarse cells of the two images;
 2. for each coarse match, mutual NN among the valid fine cells whose centres lie under the
    (2n+1)^2 coarse neighbourhood of the matched cell, on each side (3x3 coarse = 6x6 fine cells at a
-   2:1 stride ratio); the windows of all coarse matches are processed as one batched tensor;
-3. duplicate fine pairs removed; optionally (``fine_subsample``) steps 2-3 run on a subsampled fine grid
-   and once more at full fine resolution only in small windows around the matches found;
+   2:1 stride ratio); the windows, cut to their valid cells, are batched by similar length;
+3. duplicate fine pairs removed;
 4. optional sub-cell refinement ("parabola"): match positions are otherwise quantised to fine-cell
    centres; a 1-D parabola through the similarities of a cell to the matched cell's two neighbours
-   along x (and y) locates the similarity peak between cells. "parabola" moves the database point
-   only; "parabola2" refines both sides and applies half of each offset (symmetric).
+   along x (and y) locates the similarity peak between cells, and moves the database point.
 
 Float descriptors: similarity = dot product of L2-normalised vectors (same order as L2 distance).
 Binary (packed) descriptors: similarity = 1 - Hamming / bits.
@@ -198,7 +196,7 @@ def _torch():
     try:
         import torch
     except ImportError as e:
-        raise InLocError("matching.coarse_gemm / fine_gemm = 'torch' needs torch (pip install torch)") from e
+        raise InLocError("matching.coarse_gemm = 'torch' needs torch (pip install torch)") from e
     pin_this_thread()  # a pinned process pins torch's threads once it is loaded
     return torch
 
@@ -242,23 +240,16 @@ def _gather(f: np.ndarray, W: np.ndarray) -> np.ndarray:
 
 
 def _window_sims(q: DenseGrids, db: DenseGrids, Wq: np.ndarray, Wd: np.ndarray,
-                 fq: np.ndarray | None = None, fd: np.ndarray | None = None, gemm: str = "numpy") -> np.ndarray:
+                 fq: np.ndarray | None = None, fd: np.ndarray | None = None) -> np.ndarray:
     """(M, Kq, Kd) similarities between the fine cells of paired windows (-1 cells read as row 0: the
-    caller masks them, ``masked_mutual_best``). ``fq`` / ``fd``:
-    the grids' ``_fine_f32`` rows when already computed. ``gemm`` (``matching.fine_gemm``): numpy's BLAS or
-    torch's ``bmm`` (before); the sums are rounded differently."""
+    caller masks them, ``masked_mutual_best``). ``fq`` / ``fd``: the grids' ``_fine_f32`` rows when
+    already computed. One batched ``np.matmul`` (numpy's BLAS)."""
     # Hamming similarity 1 - h/bits = (1 + <a, b>/bits) / 2 for +-1 vectors: unpacking the bits lets the
     # same batched matmul as the float path do the work (numpy XOR + popcount was 2-5x slower)
     fq = _fine_f32(q) if fq is None else fq
     fd = _fine_f32(db) if fd is None else fd
     A, B = _gather(fq, Wq), _gather(fd, Wd)
-    if gemm == "torch":
-        torch = _torch()
-        S = torch.bmm(torch.from_numpy(A), torch.from_numpy(B).transpose(1, 2)).numpy()
-    elif gemm == "numpy":
-        S = np.matmul(A, B.transpose(0, 2, 1))
-    else:
-        raise InLocError(f"matching.fine_gemm must be 'numpy' or 'torch', got {gemm!r}")
+    S = np.matmul(A, B.transpose(0, 2, 1))
     if q.binary:
         S = np.float32(0.5) + S * np.float32(0.5 / (q.fine.shape[1] * 8))
     return S
@@ -325,67 +316,39 @@ def _parabola_offsets(g_other: DenseGrids, ref_feat: np.ndarray, idx: np.ndarray
 
 def refine_subcell(q: DenseGrids, db: DenseGrids, qi: np.ndarray, di: np.ndarray, s0: np.ndarray,
                    mode: str) -> tuple[np.ndarray, np.ndarray]:
-    """Refined (q_xy, db_xy) of fine matches ``qi <-> di`` (see the module docstring)."""
+    """Refined (q_xy, db_xy) of fine matches ``qi <-> di``: ``mode`` (``matching.refine``) "none" or
+    "parabola" (see the module docstring)."""
     q_xy = q.fine_xy[qi].astype(np.float64)
     db_xy = db.fine_xy[di].astype(np.float64)
     if mode == "none" or len(qi) == 0:
         return q_xy.astype(np.float32), db_xy.astype(np.float32)
     _, _, dsx, dsy = db.axes("fine")
     od = _parabola_offsets(db, q.fine[qi], di, s0, q.binary) * (dsx, dsy)
-    if mode == "parabola":
-        return q_xy.astype(np.float32), (db_xy + od).astype(np.float32)
-    if mode == "parabola2":
-        _, _, qsx, qsy = q.axes("fine")
-        oq = _parabola_offsets(q, db.fine[di], qi, s0, q.binary) * (qsx, qsy)
-        return (q_xy + 0.5 * oq).astype(np.float32), (db_xy + 0.5 * od).astype(np.float32)
-    raise InLocError(f"unknown match refinement {mode!r} (use 'none', 'parabola' or 'parabola2')")
+    return q_xy.astype(np.float32), (db_xy + od).astype(np.float32)
 
 
-# ------------------------------------------------------------------------------ finer last level
-def subsample_fine(g: DenseGrids, k: int) -> tuple[DenseGrids, np.ndarray]:
-    """The grids with every k-th fine cell along each axis, and the kept cells' full-grid indices."""
-    gh, gw = g.fine_shape
-    idx = (np.arange(0, gh, k)[:, None] * gw + np.arange(0, gw, k)[None, :])
-    shape = idx.shape
-    idx = idx.ravel()
-    return DenseGrids(g.coarse, g.coarse_xy, g.coarse_shape, g.coarse_valid, g.fine[idx], g.fine_xy[idx],
-                      shape, g.fine_valid[idx], g.image_size), idx
-
-
-def local_windows(g: DenseGrids, idx: np.ndarray, r: int) -> np.ndarray:
-    """(M, (2r+1)^2) valid fine-cell indices within +-r cells of cells ``idx``; -1 outside / invalid."""
-    gh, gw = g.fine_shape
-    o = np.arange(-r, r + 1)
-    rr = (idx // gw)[:, None, None] + o[None, :, None]
-    cc = (idx % gw)[:, None, None] + o[None, None, :]
-    W = np.where((rr >= 0) & (rr < gh) & (cc >= 0) & (cc < gw), rr * gw + cc, -1).reshape(len(idx), -1)
-    return np.where((W >= 0) & g.fine_valid[np.maximum(W, 0)], W, -1)
-
-
+# ------------------------------------------------------------------------------ fine level
 def _windowed_matches(q: DenseGrids, db: DenseGrids, Wq_all: np.ndarray, Wd_all: np.ndarray,
                       cfg: MatchingConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Mutual NN inside each pair of windows, batched; unique (query cell, db cell) pairs, by cell index.
 
-    ``cfg.compact_windows``: windows compacted to their valid cells (:func:`compact_windows`) and batched by
-    similar length (each batch cut to its longest window): same pairs and similarities (each is the same
-    float32 dot product whichever batch computes it), far fewer products where cells are invalid."""
+    The windows are compacted to their valid cells (:func:`compact_windows`) and batched
+    ``cfg.compact_batch`` pairs at a time by similar length (each batch cut to its longest window): the
+    pairs and similarities of uncompacted windows (each is the same float32 dot product whichever batch
+    computes it), with far fewer products where cells are invalid."""
     (fq, lq), (fd, ld) = _rows_f32(q, Wq_all), _rows_f32(db, Wd_all)
     if len(fq) == 0 or len(fd) == 0:                        # no valid cell in any window
         return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.float32)
-    if cfg.compact_windows and len(Wq_all):
-        (Wq_all, nq), (Wd_all, nd) = compact_windows(Wq_all), compact_windows(Wd_all)
-        keep = np.flatnonzero((nq > 0) & (nd > 0))          # a window pair without valid cells gives nothing
-        order = keep[np.argsort(nq[keep] * nd[keep], kind="stable")]
-        step = max(1, min(cfg.chunk, cfg.compact_batch))
-        batches = [order[s:s + step] for s in range(0, len(order), step)]
-        cut = [(int(nq[b].max()), int(nd[b].max())) for b in batches]
-        batches = [(Wq_all[b, :kq], Wd_all[b, :kd]) for b, (kq, kd) in zip(batches, cut)]
-    else:
-        batches = [(Wq_all[s:s + cfg.chunk], Wd_all[s:s + cfg.chunk])  # memory-bounded batches of windows
-                   for s in range(0, len(Wq_all), max(1, cfg.chunk))]
+    (Wq_all, nq), (Wd_all, nd) = compact_windows(Wq_all), compact_windows(Wd_all)
+    keep = np.flatnonzero((nq > 0) & (nd > 0))              # a window pair without valid cells gives nothing
+    order = keep[np.argsort(nq[keep] * nd[keep], kind="stable")]
+    step = cfg.compact_batch
+    batches = [order[s:s + step] for s in range(0, len(order), step)]
+    cut = [(int(nq[b].max()), int(nd[b].max())) for b in batches]
+    batches = [(Wq_all[b, :kq], Wd_all[b, :kd]) for b, (kq, kd) in zip(batches, cut)]
     out_q, out_d, out_s = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)], [np.zeros(0, np.float32)]
     for Wq, Wd in batches:
-        S = _window_sims(q, db, Wq if lq is None else lq[Wq], Wd if ld is None else ld[Wd], fq, fd, cfg.fine_gemm)
+        S = _window_sims(q, db, Wq if lq is None else lq[Wq], Wd if ld is None else ld[Wd], fq, fd)
         a, b, sim = _fine_mutual(S, Wq, Wd, Wq >= 0, Wd >= 0, cfg.mutual)
         out_q.append(a)
         out_d.append(b)
@@ -400,9 +363,6 @@ def match_coarse_to_fine(q: DenseGrids, db: DenseGrids, cfg: MatchingConfig,
                          coarse_pairs: np.ndarray | None = None) -> Matches:
     """Dense coarse-to-fine matches between query grids ``q`` and database grids ``db``.
 
-    With ``cfg.fine_subsample = k > 1`` the fine level is matched on every k-th fine cell, then once more
-    at full fine resolution inside (2k-1)^2-cell windows around each match (a finer last level only
-    where there are matches: a stride-4 grid at about the cost of a stride-8 one).
     A float16 fine level (a database grid read with ``fine_float16``) gives the same matches as its
     float32 conversion. ``coarse_pairs``: this pair's ``coarse_mutual_nn``, when already computed (the
     localizer's coarse re-ranking finds them for the whole shortlist).
@@ -414,14 +374,8 @@ def match_coarse_to_fine(q: DenseGrids, db: DenseGrids, cfg: MatchingConfig,
     cp = coarse_mutual_nn(q, db, cfg.coarse_gemm) if coarse_pairs is None else coarse_pairs
     if len(cp) == 0:
         return _empty(cp)
-    k = max(1, int(cfg.fine_subsample))
-    qs, q_map = subsample_fine(q, k) if k > 1 else (q, None)
-    ds, d_map = subsample_fine(db, k) if k > 1 else (db, None)
     n = cfg.coarse_neighbourhood
-    qi, di, sim = _windowed_matches(qs, ds, fine_windows(qs, cp[:, 0], n), fine_windows(ds, cp[:, 1], n), cfg)
-    if k > 1 and len(qi):
-        qi, di = q_map[qi], d_map[di]
-        qi, di, sim = _windowed_matches(q, db, local_windows(q, qi, k - 1), local_windows(db, di, k - 1), cfg)
+    qi, di, sim = _windowed_matches(q, db, fine_windows(q, cp[:, 0], n), fine_windows(db, cp[:, 1], n), cfg)
     if len(qi) == 0:
         return _empty(cp)
     if cfg.refine != "none":  # the sub-cell fit reads neighbouring cells' descriptors in float32

@@ -31,8 +31,6 @@ class HomographyResult:
 
 
 def _fit(src: np.ndarray, dst: np.ndarray, thr: float, cfg: HomographyConfig):
-    if cfg.method not in _METHODS:
-        raise InLocError(f"unknown homography method {cfg.method!r} (use one of {sorted(_METHODS)})")
     try:
         H, mask = cv2.findHomography(src.astype(np.float64), dst.astype(np.float64), _METHODS[cfg.method],
                                      thr, maxIters=int(cfg.ransac_iters), confidence=float(cfg.confidence))

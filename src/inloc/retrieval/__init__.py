@@ -26,7 +26,7 @@ def make_global_describer(cfg: Config, model=None):
         from .netvlad import NetVLADDescriber
 
         return NetVLADDescriber(r.netvlad_weights, r.netvlad_format, cfg.image.max_side,
-                                r.netvlad_bf16, r.netvlad_channels_last, model=model)
+                                r.netvlad_channels_last, model=model)
     raise InLocError(f"unknown retrieval method {r.method!r} (densevlad | netvlad)")
 
 

@@ -22,9 +22,8 @@ class NetVLADDescriber:
     fitted = True
 
     def __init__(self, weights: str | Path | None = None, fmt: str = "auto", max_side: int = 1600,
-                 bf16: bool = False, channels_last: bool = False, model: NetVLADModel | None = None) -> None:
-        self.model = model or load_netvlad(weights, fmt,  # type: ignore[arg-type]
-                                           bf16=bf16, channels_last=channels_last)
+                 channels_last: bool = False, model: NetVLADModel | None = None) -> None:
+        self.model = model or load_netvlad(weights, fmt, channels_last=channels_last)  # type: ignore[arg-type]
         self.max_side = int(max_side)
 
     @property
@@ -41,7 +40,7 @@ class NetVLADDescriber:
         """Record which weights were used (the weights themselves are not copied)."""
         m = self.model
         write_text(path, json.dumps({"format": "inloc.netvlad/1", "weights": m.source, "fmt": m.fmt,
-                                     "max_side": self.max_side, "bf16": m.bf16,
+                                     "max_side": self.max_side,
                                      "channels_last": m.channels_last}) + "\n")
 
     @classmethod
@@ -55,4 +54,6 @@ class NetVLADDescriber:
                 raise KeyError("format")
         except (json.JSONDecodeError, KeyError, AttributeError):
             raise InLocError("not a NetVLAD describer file", p) from None
-        return cls(d["weights"], d["fmt"], d["max_side"], d["bf16"], d["channels_last"])
+        if d.get("bf16"):  # written with retrieval.netvlad_bf16, removed in issue 25
+            raise InLocError("this NetVLAD describer used bf16, which was removed; rebuild the database", p)
+        return cls(d["weights"], d["fmt"], d["max_side"], d["channels_last"])

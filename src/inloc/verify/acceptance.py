@@ -25,7 +25,6 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from ..config import AcceptanceConfig
-from ..errors import InLocError
 from ..geometry import Pose, pose_error
 
 
@@ -113,15 +112,13 @@ def same_view(a: CandidateEvidence, b: CandidateEvidence, cfg: AcceptanceConfig)
         return same_scan
     if mode == "scan_or_pose" and same_scan:
         return True
-    if mode in ("pose", "scan_or_pose"):
-        if a.db_pose is None or b.db_pose is None or a.floor != b.floor:
-            return False
-        dt, _ = pose_error(a.db_pose, b.db_pose)
-        axis = np.clip(float(a.db_pose.R[2] @ b.db_pose.R[2]), -1.0, 1.0)  # optical axes in the world
-        return dt <= cfg.same_view_m and np.degrees(np.arccos(axis)) <= cfg.same_view_deg
-    if mode != "image":
-        raise InLocError(f"acceptance.distinct_views must be 'image', 'scan', 'pose' or 'scan_or_pose', got {mode!r}")
-    return False
+    if mode == "image":
+        return False
+    if a.db_pose is None or b.db_pose is None or a.floor != b.floor:  # "pose" / "scan_or_pose"
+        return False
+    dt, _ = pose_error(a.db_pose, b.db_pose)
+    axis = np.clip(float(a.db_pose.R[2] @ b.db_pose.R[2]), -1.0, 1.0)  # optical axes in the world
+    return dt <= cfg.same_view_m and np.degrees(np.arccos(axis)) <= cfg.same_view_deg
 
 
 def n_views(candidates: Sequence[CandidateEvidence], members: Sequence[int], cfg: AcceptanceConfig) -> int:

@@ -90,8 +90,6 @@ def select_scans(db_image: DatabaseImage, pose: Pose | None, centres: Mapping[st
         near = sorted((float(np.linalg.norm(cen - c)), s) for s, (fl, cen) in centres.items()
                       if fl == db_image.floor and s != db_image.scan)
         scans += [s for dist, s in near if dist <= cfg.nearby_radius_m][: max(0, cfg.max_scans - len(scans))]
-    elif cfg.point_source not in ("scan", "nearby"):
-        raise InLocError(f"pv.point_source must be 'scan' or 'nearby', got {cfg.point_source!r}")
     return scans
 
 

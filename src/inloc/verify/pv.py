@@ -74,7 +74,7 @@ def pv_descriptors(gray_norm: np.ndarray, cfg: PVConfig, mask: np.ndarray | None
         inside = mask[np.rint(ys).astype(np.int64)[:, None], np.rint(xs).astype(np.int64)[None, :]]
         where = inside if inside.mean() < SPARSE_BELOW else None
     return dense_sift(gray_norm, cfg.sift_bin, cfg.sift_step, cfg.sift_smooth, cfg.contrast_threshold, root=True,
-                      contrast=cfg.contrast_measure, where=where)
+                      contrast="mass", where=where)  # VLFeat's dsift norm, as vl_phow in the paper
 
 
 def _resize_to(rgb: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -111,14 +111,13 @@ def _prepare(rendering: Rendering, cfg: PVConfig) -> Rendering | PVResult:
     return rendering
 
 
-def _score_gray(query_gray: np.ndarray, rendering: Rendering, cfg: PVConfig,
-                query_desc: DenseDescriptors | None = None) -> PVResult:
+def _score_gray(query_gray: np.ndarray, rendering: Rendering, cfg: PVConfig) -> PVResult:
     prep = _prepare(rendering, cfg)
     if isinstance(prep, PVResult):
         return prep
     mask = prep.mask
     dr = pv_descriptors(normalize_masked(to_gray(prep.rgb), mask), cfg, mask)
-    dq = query_desc if query_desc is not None else pv_descriptors(normalize_masked(query_gray, mask), cfg, mask)
+    dq = pv_descriptors(normalize_masked(query_gray, mask), cfg, mask)  # the query normalised per mask (paper)
     return compare(dq, dr, mask)
 
 
@@ -137,9 +136,8 @@ def verify_candidates(query_rgb: np.ndarray, query_camera: Camera, poses: Sequen
     """DensePV scores of candidate poses (one result per pose, ``None`` pose -> score 0, reason "no pose").
 
     ``points[i]`` (or ``points(i)``, called only for candidates with a pose, so scans load lazily) gives
-    the coloured world points to render for candidate i. The query is resized and converted to gray once;
-    with ``cfg.shared_query_grid`` its DenseRootSIFT grid is also computed once (normalised over the
-    whole image) instead of per candidate mask. ``threads`` > 1 scores candidates in parallel (same scores).
+    the coloured world points to render for candidate i. The query is resized and converted to gray once.
+    ``threads`` > 1 scores candidates in parallel (same scores).
     """
     q = np.asarray(query_rgb)
     if q.ndim != 3 or q.shape[2] != 3:
@@ -151,13 +149,11 @@ def verify_candidates(query_rgb: np.ndarray, query_camera: Camera, poses: Sequen
         raise InLocError(f"DensePV: {len(poses)} poses but {len(points)} point sets")
     cam = render_camera(query_camera, cfg)
     gray = to_gray(_resize_to(q, cam.width, cam.height))
-    shared = (pv_descriptors(normalize_masked(gray, np.ones(gray.shape, bool)), cfg)
-              if cfg.shared_query_grid else None)
     todo = [i for i, pose in enumerate(poses) if pose is not None]
 
     def score(i: int) -> PVResult:
         xyz, rgb = points(i) if callable(points) else points[i]  # a callable must be thread-safe
-        return _score_gray(gray, render_points(xyz, rgb, poses[i], cam, cfg.splat), cfg, shared)
+        return _score_gray(gray, render_points(xyz, rgb, poses[i], cam, cfg.splat), cfg)
 
     scored = dict(zip(todo, thread_map(score, todo, threads)))
     return [scored[i] if i in scored else failed("no pose") for i in range(len(poses))]

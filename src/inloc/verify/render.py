@@ -46,8 +46,6 @@ def render_scale(camera: Camera, cfg: PVConfig) -> float:
         if not 0 < cfg.render_scale <= 1:
             raise InLocError(f"pv.render_scale must be in (0, 1], got {cfg.render_scale}")
         return float(cfg.render_scale)
-    if cfg.render_target_pixels <= 0:
-        raise InLocError(f"pv.render_target_pixels must be > 0, got {cfg.render_target_pixels}")
     return float(min(1.0, np.sqrt(cfg.render_target_pixels / (camera.width * camera.height))))
 
 
