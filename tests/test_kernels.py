@@ -94,3 +94,40 @@ def test_masked_mutual_best_compiled_bit_identical(paths):
     S = rng.random((3, 144, 144), dtype=np.float32)
     old, new = paths(lambda: masked_mutual_best(S.copy(), np.ones((3, 144), bool), np.ones((3, 144), bool)))
     assert all(_same(x, y) for x, y in zip(old, new)) and len(new[0]) > 0
+
+
+def test_without_numba_the_numpy_path_runs():
+    """numba missing: ``enabled()`` is False and the stages run their numpy twins (no kernel is compiled)."""
+    import subprocess
+    import sys
+
+    code = ("import sys; sys.modules['numba'] = None\n"
+            "import numpy as np\n"
+            "from inloc import kernels\n"
+            "from inloc.features.dense_sift import dense_sift\n"
+            "from inloc.matching.mutual import masked_mutual_best\n"
+            "assert not kernels.enabled()\n"
+            "d = dense_sift(np.random.default_rng(0).random((40, 50), dtype=np.float32), 4, 2)\n"
+            "S = np.random.default_rng(1).random((2, 5, 6), dtype=np.float32)\n"
+            "b, i, j, s = masked_mutual_best(S, np.ones((2, 5), bool), np.ones((2, 6), bool))\n"
+            "assert d.desc.shape[-1] == 128 and len(b) > 0\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+
+
+def test_kernels_sit_next_to_their_numpy_twins():
+    """Each compiled kernel is a module-level function of the module holding its numpy twin, compiled with
+    numba's njit(cache=True, nogil=True) on first use; its plain Python source stays available (py_func)."""
+    from inloc.features import dense_sift
+    from inloc.matching import mutual
+    from inloc.verify import points, render
+
+    for mod, name in ((dense_sift, "_shares_kernel"), (dense_sift, "_histograms_kernel"),
+                      (render, "_zbuffer_kernel"), (points, "_cells_kernel"), (mutual, "_mutual_kernel")):
+        k = getattr(mod, name)
+        assert k.py_func.__module__ == mod.__name__ and callable(k.py_func)
+    S = np.random.default_rng(2).random((1, 4, 4), dtype=np.float32)
+    ones = np.ones((1, 4), bool)
+    compiled = mutual._mutual_kernel(S, ones, ones, True, np.float32(-5e8))
+    plain = mutual._mutual_kernel.py_func(S, ones, ones, True, np.float32(-5e8))  # the same loop in Python
+    assert all(_same(a, b) for a, b in zip(compiled, plain))

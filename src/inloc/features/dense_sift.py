@@ -89,7 +89,7 @@ def orientation_planes(gray: np.ndarray, smooth_sigma: float | None = None) -> n
     t = np.arctan2(gy, gx)
     if kernels.enabled():  # the same planes, the steps below in one compiled pass
         planes = np.zeros((N_ORI,) + g.shape, np.float32)
-        kernels.orientation_shares(t, gx, gy, planes)
+        _shares_kernel(t, gx, gy, planes)
         return planes
     np.add(t, np.float32(2 * np.pi), out=t, where=t < 0)
     t += np.float32(0)
@@ -112,6 +112,57 @@ def orientation_planes(gray: np.ndarray, smooth_sigma: float | None = None) -> n
         np.multiply(upper, onehot[o - 1], out=tmp)
         planes[o] += tmp
     return planes
+
+
+_TWO_PI = np.float32(2 * np.pi)
+_BIN_SCALE = np.float32(N_ORI / (2 * np.pi))
+
+
+@kernels.jit
+def _shares_kernel(t, gx, gy, planes):
+    """Compiled twin of ``orientation_planes``' numpy steps: write into ``planes`` (8, H, W), zeros, each
+    pixel's two bilinear shares of its gradient magnitude (``t`` = ``np.arctan2(gy, gx)``, float32 H x W)."""
+    zero, one = np.float32(0.0), np.float32(1.0)
+    h, w = t.shape
+    for i in range(h):
+        for j in range(w):
+            a, b = np.float64(gx[i, j]), np.float64(gy[i, j])
+            mag = np.float32(np.sqrt(a * a + b * b))  # glibc's float hypot, as np.hypot
+            v = t[i, j]
+            if v < zero:
+                v = v + _TWO_PI
+            v = (v + zero) * _BIN_SCALE  # + 0 turns -0 into +0, as the numpy path
+            f = np.floor(v)
+            w1 = v - f
+            b0 = np.int64(f)
+            if b0 == N_ORI:
+                b0 = 0
+            planes[b0, i, j] = (one - w1) * mag
+            planes[b0 + 1 if b0 + 1 < N_ORI else 0, i, j] = mag * w1
+
+
+@kernels.jit
+def _histograms_kernel(planes, ys, xs, bin_size, wprod, out):
+    """out[i, (by * 4 + bx) * 8 + o] = planes[o, ys[i] + by * bin, xs[i] + bx * bin] * wprod[by, bx]."""
+    n_ori, nbins = planes.shape[0], wprod.shape[0]
+    for i in range(len(ys)):
+        for by in range(nbins):
+            y = ys[i] + by * bin_size
+            for bx in range(nbins):
+                x, wt, d = xs[i] + bx * bin_size, wprod[by, bx], (by * nbins + bx) * n_ori
+                for o in range(n_ori):
+                    out[i, d + o] = planes[o, y, x] * wt
+
+
+def sift_histograms(planes: np.ndarray, ys: np.ndarray, xs: np.ndarray, bin_size: int, wprod: np.ndarray
+                    ) -> np.ndarray:
+    """(n, 128) raw dense SIFT histograms whose first bin sits at pixel (ys[i], xs[i]) of the filtered
+    orientation ``planes`` (8, H, W), bin (by, bx) weighted by ``wprod[by, bx]`` (float32 4 x 4), in the
+    descriptor layout (by, bx, orientation), by the compiled kernel: written in that order, no transpose."""
+    out = np.empty((len(ys), wprod.size * planes.shape[0]), np.float32)
+    _histograms_kernel(planes, np.asarray(ys, np.int64), np.asarray(xs, np.int64), int(bin_size),
+                       np.ascontiguousarray(wprod, np.float32), out)
+    return out
 
 
 def triangular_kernel(bin_size: int) -> np.ndarray:
@@ -183,7 +234,7 @@ def dense_sift(gray: np.ndarray, bin_size: int, step: int, smooth_sigma: float |
         return DenseDescriptors(desc, x0 + half, y0 + half, norm)
     if kernels.enabled() and ny and nx:  # the same products, written in the descriptor layout in one pass
         yy, xx = np.repeat(y0, nx), np.tile(x0, ny)
-        raw = kernels.sift_histograms(planes, yy, xx, bin_size, w[:, None] * w[None, :]).reshape(ny, nx, -1)
+        raw = sift_histograms(planes, yy, xx, bin_size, w[:, None] * w[None, :]).reshape(ny, nx, -1)
         desc, norm = _normalize(raw, bin_size, contrast_threshold, root, contrast)
         half = (N_BINS - 1) / 2 * bin_size
         return DenseDescriptors(desc, x0 + half, y0 + half, norm)
@@ -219,7 +270,7 @@ def _dense_sift_at(planes: np.ndarray, ys: np.ndarray, xs: np.ndarray, bin_size:
     """Descriptors whose first bin sits at pixel (ys[i], xs[i]) of the filtered ``planes``: the grid path's
     values (the same products, gathered instead of sliced)."""
     if kernels.enabled():
-        raw = kernels.sift_histograms(planes, ys, xs, bin_size, w[:, None] * w[None, :])
+        raw = sift_histograms(planes, ys, xs, bin_size, w[:, None] * w[None, :])
         return _normalize(raw, bin_size, contrast_threshold, root, contrast)
     # as the grid path: written plane-major (flat ``take`` gathers, contiguous writes), then one transpose
     n, width = len(ys), planes.shape[2]

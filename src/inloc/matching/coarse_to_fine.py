@@ -20,14 +20,13 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .. import kernels
 from ..config import MatchingConfig
 from ..errors import InLocError
 from ..features.binarize import hamming_distances
 from ..features.grids import DenseGrids
 from ..threads import pin_this_thread
+from .mutual import _NEG, masked_mutual_best, mutual_best  # noqa: F401 (mutual_best: re-exported)
 
-_NEG = -1e9
 
 
 @dataclass
@@ -55,29 +54,6 @@ def _empty(coarse_pairs: np.ndarray | None = None) -> Matches:
     e = np.zeros(0, np.int64)
     cp = np.zeros((0, 2), np.int64) if coarse_pairs is None else coarse_pairs
     return Matches(z, z.copy(), np.zeros(0, np.float32), cp, e, e.copy())
-
-
-# ------------------------------------------------------------------------------ mutual NN kernel
-def mutual_best(S: np.ndarray, mutual: bool = True) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Nearest neighbours in a stack of similarity matrices ``S`` (B, Na, Nb); entries <= _NEG / 2 are
-    invalid (padding, masked cells). Returns (b, i, j, sim): row i of matrix b pairs with its best column j
-    (first on ties) when the pair is mutual (i is column j's best row, the first on ties), rows in order.
-
-    numpy, not torch: torch's CPU argmax measured ~5x slower than numpy's along the last axis, and an
-    argmax along the strided middle axis is replaced by a max + comparison (same pairs)."""
-    ab = S.argmax(axis=2)                                       # (B, Na) best column per row
-    best = np.take_along_axis(S, ab[..., None], 2)[..., 0]
-    ok = best > _NEG / 2
-    if mutual:
-        ok &= best >= np.take_along_axis(S.max(axis=1), ab, 1)  # the row holds its column's maximum
-    b, i = np.nonzero(ok)
-    j = ab[b, i]
-    if mutual and len(b):  # equal maxima in one column: only the first row is that column's best
-        _, first = np.unique(b * S.shape[2] + j, return_index=True)
-        if len(first) < len(b):
-            first.sort()
-            b, i, j = b[first], i[first], j[first]
-    return b, i, j, best[b, i]
 
 
 # ------------------------------------------------------------------------------ coarse level
@@ -253,17 +229,6 @@ def _window_sims(q: DenseGrids, db: DenseGrids, Wq: np.ndarray, Wd: np.ndarray,
     if q.binary:
         S = np.float32(0.5) + S * np.float32(0.5 / (q.fine.shape[1] * 8))
     return S
-
-
-def masked_mutual_best(S: np.ndarray, valid_rows: np.ndarray, valid_cols: np.ndarray, mutual: bool = True
-                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """``mutual_best`` of ``S`` (B, Na, Nb) with its invalid rows / columns (``valid_*`` False) set to _NEG
-    (in place), or the same result from ``inloc.kernels`` without writing them."""
-    if kernels.enabled():
-        return kernels.mutual_best(S, valid_rows, valid_cols, mutual, _NEG)
-    S[~valid_rows] = _NEG                                        # invalid query cells (rows)...
-    np.copyto(S, np.float32(_NEG), where=~valid_cols[:, None, :])  # ...and database cells (columns)
-    return mutual_best(S, mutual)
 
 
 def _fine_mutual(S: np.ndarray, Wq: np.ndarray, Wd: np.ndarray, vq: np.ndarray, vd: np.ndarray, mutual: bool):

@@ -168,6 +168,46 @@ def bin_points(xyz: np.ndarray, grid: int) -> Cells:
                  lo, size, np.flatnonzero(counts[:-1]), grid)
 
 
+@kernels.jit
+def _cells_kernel(order, first, last, k, xyz, rgb, hit):
+    """Compiled twin of ``culled``'s numpy path: the points of the cells ``first[c]:last[c]`` (ranges of
+    ``order``) among the first ``k``, in their stored order: a mark per point, then one scan of the marks
+    that copies and clears them."""
+    for c in range(len(first)):
+        for j in range(first[c], last[c]):
+            hit[order[j]] = True
+    n = 0
+    for i in range(k):
+        n += hit[i]
+    out_xyz, out_rgb = np.empty((n, 3), np.float32), np.empty((n, 3), np.uint8)
+    m = 0
+    for i in range(len(hit)):
+        if hit[i]:
+            if i < k:
+                out_xyz[m, 0], out_xyz[m, 1], out_xyz[m, 2] = xyz[i, 0], xyz[i, 1], xyz[i, 2]
+                out_rgb[m, 0], out_rgb[m, 1], out_rgb[m, 2] = rgb[i, 0], rgb[i, 1], rgb[i, 2]
+                m += 1
+            hit[i] = False
+    return out_xyz, out_rgb
+
+
+_local = threading.local()
+
+
+def _cells_in_order(order: np.ndarray, first: np.ndarray, last: np.ndarray, k: int, xyz: np.ndarray,
+                    rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(xyz, rgb) of the points at positions ``order[first[c]:last[c]]`` (every c) that are below ``k``, in
+    ascending position, by the compiled kernel: ``xyz`` (N, 3) float32 and ``rgb`` (N, 3) uint8, C-contiguous."""
+    hit = getattr(_local, "hit", None)
+    if hit is None or len(hit) != len(order):  # all False between calls (the kernel clears its marks)
+        hit = _local.hit = np.zeros(len(order), np.bool_)
+    try:
+        return _cells_kernel(order, first, last, k, xyz, rgb, hit)
+    except BaseException:  # (e.g. no memory for the output): marks may be left, start from a clean array
+        _local.hit = None
+        raise
+
+
 def culled(points: Points, cells: Cells, visible: np.ndarray, k: int) -> Points:
     """The points of the ``visible`` cells among the first ``k`` of ``points`` (their stored order), in
     that order: exactly what the renderer would keep of the prefix, ties between equal depths included.
@@ -180,7 +220,7 @@ def culled(points: Points, cells: Cells, visible: np.ndarray, k: int) -> Points:
     xyz, rgb = points
     if (kernels.enabled() and len(xyz) == len(cells.order) and xyz.dtype == np.float32 and rgb.dtype == np.uint8
             and xyz.flags.c_contiguous and rgb.flags.c_contiguous):  # the same points, one compiled pass
-        return kernels.cells_in_order(cells.order, a, b, k, xyz, rgb)
+        return _cells_in_order(cells.order, a, b, k, xyz, rgb)
     # positions a_i .. b_i - 1 of every visible cell's group, concatenated
     pos = np.arange(int(lens.sum())) + np.repeat(a - np.concatenate([[0], np.cumsum(lens)[:-1]]), lens)
     sel = cells.order[pos]

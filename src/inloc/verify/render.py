@@ -6,6 +6,7 @@ depth equals the buffer value write their colour (ties are broken arbitrarily, t
 """
 from __future__ import annotations
 
+import threading
 from dataclasses import dataclass
 
 import cv2
@@ -55,6 +56,65 @@ def render_camera(camera: Camera, cfg: PVConfig) -> Camera:
     return camera if s == 1.0 else camera.scaled_by(s)
 
 
+_local = threading.local()
+
+
+def _scratch(n: int) -> np.ndarray:
+    """An int64 work array of ``n`` items, kept per thread across calls: a fresh one of ~10 MB a rendering
+    would cost a page fault per 4 KB page."""
+    buf = getattr(_local, "buf", None)
+    if buf is None or len(buf) < n:
+        buf = _local.buf = np.empty(max(n, 1), np.int64)
+    return buf[:n]
+
+
+@kernels.jit
+def _zbuffer_kernel(p, rgb, w, h, splat, near, depth, img, where):
+    """Compiled twin of ``render_points``' numpy path: projected points ``p`` (N, 3) float32 (u z, v z, z)
+    with colours ``rgb`` (N, 3) uint8 into ``depth`` (H*W,) float32, inf, and ``img`` (H*W, 3) uint8, zeros;
+    points with z <= ``near`` are dropped. ``where``: scratch, each drawn point's pixel, v * w + u (splat 1)
+    or (v0 + r) << 32 | (u0 + r) in the splat-padded image; -1 = not drawn."""
+    r = splat // 2
+    one = np.float32(1.0)
+    lo_u, hi_u = np.float32(-r - 0.5), np.float32(w + r - 0.5)
+    lo_v, hi_v = np.float32(-r - 0.5), np.float32(h + r - 0.5)
+    for i in range(p.shape[0]):  # 1: the nearest depth per pixel
+        z = p[i, 2]
+        inv = one / z
+        x, y = p[i, 0] * inv, p[i, 1] * inv
+        if not (z > near and x >= lo_u and x < hi_u and y >= lo_v and y < hi_v):
+            where[i] = -1
+            continue
+        u0 = min(max(np.int64(np.rint(x)), -r), w - 1 + r)
+        v0 = min(max(np.int64(np.rint(y)), -r), h - 1 + r)
+        if splat == 1:  # (the general loops below run ~2x slower for one pixel)
+            k = v0 * w + u0
+            where[i] = k
+            if z < depth[k]:
+                depth[k] = z
+            continue
+        where[i] = ((v0 + r) << 32) | (u0 + r)  # (no division to decode it: ~25 cycles each)
+        for v in range(max(v0 - r, 0), min(v0 - r + splat, h)):
+            for u in range(max(u0 - r, 0), min(u0 - r + splat, w)):
+                if z < depth[v * w + u]:
+                    depth[v * w + u] = z
+    for i in range(p.shape[0]):  # 2: the colours of the points at that depth, in order (the last wins)
+        c = where[i]
+        if c < 0:
+            continue
+        z = p[i, 2]
+        if splat == 1:
+            if z == depth[c]:
+                img[c, 0], img[c, 1], img[c, 2] = rgb[i, 0], rgb[i, 1], rgb[i, 2]
+            continue
+        v0, u0 = (c >> 32) - r, (c & 0xFFFFFFFF) - r
+        for v in range(max(v0 - r, 0), min(v0 - r + splat, h)):
+            for u in range(max(u0 - r, 0), min(u0 - r + splat, w)):
+                k = v * w + u
+                if z == depth[k]:
+                    img[k, 0], img[k, 1], img[k, 2] = rgb[i, 0], rgb[i, 1], rgb[i, 2]
+
+
 def render_points(xyz: np.ndarray, rgb: np.ndarray, pose: Pose, camera: Camera, splat: int = 1) -> Rendering:
     """Render world points (N,3) with colours (N,3 uint8) seen by ``camera`` at ``pose`` (world -> camera).
 
@@ -75,7 +135,8 @@ def render_points(xyz: np.ndarray, rgb: np.ndarray, pose: Pose, camera: Camera, 
     if kernels.enabled():  # the same rendering in one compiled pass over the points
         depth = np.full(h * w, np.inf, np.float32)
         img = np.zeros((h * w, 3), np.uint8)
-        kernels.zbuffer(p, np.ascontiguousarray(rgb, np.uint8), w, h, splat, NEAR, depth, img)
+        _zbuffer_kernel(p, np.ascontiguousarray(rgb, np.uint8), w, h, splat, np.float32(NEAR), depth, img,
+                        _scratch(len(p)))
         return Rendering(img.reshape(h, w, 3), depth.reshape(h, w), np.isfinite(depth).reshape(h, w))
     p = p.T.copy()
     x, y, z = p  # contiguous rows: the element-wise passes below are memory-bound
