@@ -173,58 +173,15 @@ def _cmd_build(sub) -> None:
 
 
 def _load_queries(a, store):
-    """Queries from one image, a folder of images, an InLoc-layout folder or an RGB-D frames folder."""
-    from pathlib import Path
+    """``--queries`` (one image, a folder of images, an InLoc-layout, kapture or RGB-D frames folder) with the
+    command's intrinsics and RGB-D arguments: ``inloc.datasets.queries.load_queries``."""
+    from .datasets.queries import load_queries
 
-    from .datasets import inloc_layout, rgbd_frames
-    from .datasets.model import Query
-    from .datasets.source import detect_kind, load_source, make_spec
-
-    q = Path(a.queries)
-    intr = getattr(a, "intrinsics", None)
-    if intr:
-        rgbd_frames.parse_intrinsics(intr, 1, 1)  # a bad --intrinsics (e.g. NaN in the file) stops here, once
-    if q.is_file():
-        files = [q]
-    elif q.is_dir() and (q / "database" / "cutouts").is_dir():
-        ds = inloc_layout.read_inloc_layout(q)
-        qs = ds.queries
-        if intr:
-            qs = [Query(x.name, x.image_path, rgbd_frames.parse_intrinsics(intr, x.camera.width, x.camera.height))
-                  if x.camera is not None else x for x in qs]
-        # reference poses are never read here; a query without a camera carries its problem (it fails alone)
-        return [Query(x.name, x.image_path, x.camera, problem=x.problem) for x in qs]
-    elif q.is_dir():
-        try:
-            kind = detect_kind(q)
-        except InLocError:
-            kind = None
-        if kind == "kapture":
-            from .datasets.query_camera import query_camera
-
-            qs = load_source(make_spec(q), as_queries=True).queries
-            return [Query(x.name, x.image_path, query_camera(x.camera.width, x.camera.height, intr)[0] if intr
-                          else x.camera) for x in qs]
-        if kind == "rgbd":
-            spec = _spec_from_args(str(q), a)
-            if intr:
-                spec.color_intrinsics = intr
-            return [Query(x.name, x.image_path, x.camera) for x in load_source(spec, as_queries=True).queries]
-        files = sorted(p for p in q.iterdir() if p.suffix.lower() in (".jpg", ".jpeg", ".png"))
-    else:
-        raise InLocError("query path not found", q)
-    if not files:
-        raise InLocError("no query images found", q)
-    from .datasets.query_camera import camera_for_file
-
-    cam_cfg = _config_from_args(a).query_camera
-    out = []
-    for f in files:
-        try:  # an unreadable image must not stop the others: its query fails alone, with the reason
-            out.append(Query(f.name, f, camera_for_file(f, intr, cam_cfg)))
-        except InLocError as e:
-            out.append(Query(f.name, f, None, problem=str(e)))
-    return out
+    return load_queries(a.queries, getattr(a, "intrinsics", None), frames=a.frames,
+                        color_intrinsics=a.color_intrinsics, depth_intrinsics=a.depth_intrinsics,
+                        depth_to_color=a.depth_to_color, registered=a.registered,
+                        skip_bad=bool(getattr(a, "skip_bad", False)),
+                        query_camera=_config_from_args(a).query_camera)
 
 
 def _cmd_localize(sub) -> None:
