@@ -113,6 +113,8 @@ def test_float16_storage_halves_disk_and_keeps_matches(tmp_path, pair):
     assert len(m32) > 100 and len(pairs(m32) & pairs(m16)) > 0.99 * len(m32)  # (measured: 3429 of 3430)
     binary = _grids(pair[0], True)
     assert for_storage(binary, "float16") is binary
+    with pytest.raises(InLocError, match="storage_dtype"):
+        for_storage(g, "int8")
 
 
 def test_grids_from_cnn_maps():

@@ -174,7 +174,9 @@ _ARRAYS = ("coarse", "coarse_xy", "coarse_valid", "fine", "fine_xy", "fine_valid
 
 def for_storage(grids: DenseGrids, dtype: str) -> DenseGrids:
     """The grids as written to a database store (``DenseFeatureConfig.storage_dtype``): float descriptors
-    as ``dtype`` ("float16" or "float32"); binary (packed uint8) ones unchanged."""
+    as float16 or float32; binary (packed uint8) ones unchanged."""
+    if dtype not in ("float16", "float32"):
+        raise InLocError(f"dense.storage_dtype must be 'float16' or 'float32', got {dtype!r}")
     if grids.binary:
         return grids
     return dataclasses.replace(grids, coarse=grids.coarse.astype(dtype), fine=grids.fine.astype(dtype))

@@ -57,6 +57,8 @@ def lift_points(db_xy: np.ndarray, xyz: np.ndarray, mode: str = "nearest") -> tu
              + (1 - ax) * ay * xyz[y1, x0] + ax * ay * xyz[y1, x1])
         ok = np.all(np.isfinite(B), 1)
         X[ok] = B[ok]          # where a neighbour is missing keep the nearest point
+    elif mode != "nearest":
+        raise InLocError(f"unknown XYZ interpolation {mode!r} (use 'nearest' or 'bilinear')")
     valid = inside & np.all(np.isfinite(X), 1)
     return X, valid
 
