@@ -3,8 +3,9 @@ VENV ?= .venv
 PY := $(VENV)/bin/python
 PIP := $(PY) -m pip
 DEMO_OUT ?= demo_out
+LINTED := src tests benchmarks tools
 
-.PHONY: install test demo clean
+.PHONY: install lint test test-fast demo clean
 
 $(VENV)/.installed: pyproject.toml
 	python3 -m venv $(VENV)
@@ -16,8 +17,16 @@ $(VENV)/.installed: pyproject.toml
 
 install: $(VENV)/.installed
 
+lint: install
+	$(VENV)/bin/ruff check $(LINTED)
+	$(VENV)/bin/ruff format --check $(LINTED)
+
 test: install
 	$(PY) -m pytest -q tests
+
+# the quick loop: everything but the end-to-end runs marked slow
+test-fast: install
+	$(PY) -m pytest -q -m "not slow" tests
 
 demo: install
 	$(VENV)/bin/inloc demo --out $(DEMO_OUT)

@@ -35,15 +35,12 @@ from inloc.matching import match_coarse_to_fine, rerank, verify
 from inloc.pose import estimate_pose
 
 G168 = {"coarse_bin": 16, "coarse_stride": 16, "fine_bin": 8, "fine_stride": 8}
-SETTINGS = {
+SETTINGS = {  # parabola2 and fine_subsample rows: options removed in issue 25 (RESULTS.md)
     # name: (dense overrides, matching overrides, pnp overrides)
     "16/8": (dict(G168), {"refine": "none"}, {}),
     "16/8+parabola": (dict(G168), {"refine": "parabola"}, {}),
-    "16/8+parabola2": (dict(G168), {"refine": "parabola2"}, {}),
     "16/8+parabola+bilinear": (dict(G168), {"refine": "parabola"}, {"xyz_interpolation": "bilinear"}),
     "16/8+parabola binary": (dict(G168, binarize=True), {"refine": "parabola"}, {}),
-    "16/8x4 sub2": (dict(G168, fine_stride=4), {"refine": "none", "fine_subsample": 2}, {}),
-    "16/8x4 sub2+parabola": (dict(G168, fine_stride=4), {"refine": "parabola", "fine_subsample": 2}, {}),
     "16/8 binary": (dict(G168, binarize=True), {"refine": "none"}, {}),
     "24x16/6x4": ({"coarse_bin": 24, "coarse_stride": 16, "fine_bin": 6, "fine_stride": 4}, {"refine": "none"}, {}),
     "24x16/6x4+parabola": ({"coarse_bin": 24, "coarse_stride": 16, "fine_bin": 6, "fine_stride": 4},

@@ -282,15 +282,12 @@ def timing(root: str, repeats: int) -> None:
     for name, im, cam in (("640x480", img, q.camera), ("4032x3024", big, big_cam)):
         rc = render_camera(cam, cfg)
         poses = [q.pose] * 10
-        shared = cfg.__class__(**{**cfg.__dict__, "shared_query_grid": True})
-        rows = {"render": [], "1 candidate": [], "query, 10 candidates": [], "query, 10, shared_query_grid": []}
+        rows = {"render": [], "1 candidate": [], "query, 10 candidates": []}
         for _ in range(repeats):
             rows["render"].append(clock(lambda: render_points(xyz, rgb, q.pose, rc)))
             rows["1 candidate"].append(clock(lambda: verify_candidates(im, cam, poses[:1], [(xyz, rgb)], cfg)))
             rows["query, 10 candidates"].append(
                 clock(lambda: verify_candidates(im, cam, poses, [(xyz, rgb)] * 10, cfg)))
-            rows["query, 10, shared_query_grid"].append(
-                clock(lambda: verify_candidates(im, cam, poses, [(xyz, rgb)] * 10, shared)))
         print(f"query {name} -> render {rc.width}x{rc.height} (median of {repeats}; wall s / CPU s):")
         for k, v in rows.items():
             a = np.array(v)

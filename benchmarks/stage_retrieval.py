@@ -7,7 +7,7 @@
   python benchmarks/stage_retrieval.py inloc /path/to/InLoc-layout [--variants default,no-whitening|all]
 
 NetVLAD timings use RANDOM weights (no weights can be downloaded here): the speed is that of the real
-network, the descriptors are not; the bf16 ranking check therefore only shows whether bf16 perturbs the
+network, the descriptors are not; the channels_last ranking check therefore only shows whether it perturbs the
 ranking of a VGG16-NetVLAD, not the recall of the trained model. Timings are medians of a few runs.
 """
 from __future__ import annotations
@@ -58,8 +58,7 @@ def cmd_speed(a) -> None:
     net = VGG16NetVLAD()   # full size, random init (PyTorch default init), WPCA 32768 -> 4096
     mean, one = np.array([123.7, 116.8, 103.9], np.float32), np.ones(3, np.float32)
     variants = {"fp32": NetVLADModel(net, "matlab", mean, one, 1.0),
-                "fp32+channels_last": NetVLADModel(VGG16NetVLAD(), "matlab", mean, one, 1.0, channels_last=True),
-                "bf16": NetVLADModel(net, "matlab", mean, one, 1.0, bf16=True)}
+                "fp32+channels_last": NetVLADModel(VGG16NetVLAD(), "matlab", mean, one, 1.0, channels_last=True)}
     variants["fp32+channels_last"].net.load_state_dict(net.state_dict())
     print(f"threads={a.threads} (torch/faiss/cv2)")
     for w, h in sizes:
@@ -67,11 +66,11 @@ def cmd_speed(a) -> None:
         for name, m in variants.items():
             m.forward_all(img)  # warm-up
             print(f"NetVLAD {name:20s} {w}x{h}: {median_time(lambda: m.forward_all(img), a.reps):7.2f} s/image")
-    # bf16 / channels_last ranking check on real frames (random weights, see the module docstring)
+    # channels_last ranking check on real frames (random weights, see the module docstring)
     imgs = _frames(a.frames, a.rank_images, (640, 480))
     G = {n: np.stack([m.describe(im) for im in imgs]) for n, m in variants.items()}
     ref = np.argsort(-(G["fp32"] @ G["fp32"].T), axis=1)[:, 1:11]
-    for n in ("fp32+channels_last", "bf16"):
+    for n in ("fp32+channels_last",):
         S = G[n] @ G[n].T
         rk = np.argsort(-S, axis=1)[:, 1:11]
         overlap = np.mean([len(set(r1) & set(r2)) / 10 for r1, r2 in zip(ref, rk)])
