@@ -190,7 +190,11 @@ def _load_queries(a, store):
         ds = inloc_layout.read_inloc_layout(q)
         qs = ds.queries
         if intr:
-            qs = [Query(x.name, x.image_path, rgbd_frames.parse_intrinsics(intr, x.camera.width, x.camera.height))
+            from .datasets.query_camera import check_intrinsics  # issue 26: the plausibility check of serve
+
+            qcfg = _config_from_args(a).query_camera
+            qs = [Query(x.name, x.image_path, check_intrinsics(
+                      rgbd_frames.parse_intrinsics(intr, x.camera.width, x.camera.height), qcfg))
                   if x.camera is not None else x for x in qs]
         # reference poses are never read here; a query without a camera carries its problem (it fails alone)
         return [Query(x.name, x.image_path, x.camera, problem=x.problem) for x in qs]
@@ -203,7 +207,8 @@ def _load_queries(a, store):
             from .datasets.query_camera import query_camera
 
             qs = load_source(make_spec(q), as_queries=True).queries
-            return [Query(x.name, x.image_path, query_camera(x.camera.width, x.camera.height, intr)[0] if intr
+            return [Query(x.name, x.image_path, query_camera(x.camera.width, x.camera.height, intr,
+                                                             cfg=_config_from_args(a).query_camera)[0] if intr
                           else x.camera) for x in qs]
         if kind == "rgbd":
             spec = _spec_from_args(str(q), a)
@@ -279,7 +284,15 @@ def _cmd_serve(sub) -> None:
     p = sub.add_parser("serve", help="run the HTTP localization service (and its web page) on a database",
                        description="Load the database once and answer POST /localize (multipart image, optional "
                        "intrinsics fx,fy,cx,cy and floor) with the pose as JSON; GET /health, GET /map; a web "
-                       "page at /. Needs the extra inloc[serve] (FastAPI, uvicorn). Limits: config section serve.")
+                       "page at /. Needs the extra inloc[serve] (FastAPI, uvicorn). Limits (config section serve, "
+                       "--set serve.KEY=VALUE): Host header in allowed_hosts (default: localhost, 127.0.0.1, ::1 "
+                       "and --host; else 400); max_connections open connections (over it the longest-waiting "
+                       "idle one is closed); request headers within header_timeout_s (10 s) and 16 KiB; body "
+                       "max_upload_mb (20 MB, kept in memory) within body_timeout_s (60 s); max_waiting (4) "
+                       "requests queued, more get 503 at once; max_pixels per image (decoded on the worker, not "
+                       "on the event loop); intrinsics are numbers only and must be plausible (query_camera."
+                       "min_fov_deg / max_fov_deg / max_focal_aspect); recent results as previews within "
+                       "keep_results_mb. A database changed on disk while serving answers 503 (restart).")
     p.add_argument("db", help="database folder made by `inloc build`")
     p.add_argument("--host", help="bind address (default: serve.host = 127.0.0.1, this machine only)")
     p.add_argument("--port", type=int, help="port (default: serve.port = 8000)")
@@ -294,7 +307,7 @@ def _cmd_serve(sub) -> None:
         scfg = loc.config.serve
         host, port = a.host or scfg.host, a.port if a.port is not None else scfg.port
         print(f"inloc serve: {len(loc.db)} database images, preset {loc.config.name} -> http://{host}:{port}/")
-        serve(create_app(loc, example=a.example), host, port, scfg)
+        serve(create_app(loc, example=a.example, host=host), host, port, scfg)
     p.set_defaults(func=run)
 
 

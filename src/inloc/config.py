@@ -347,6 +347,12 @@ class QueryCameraConfig:
 
     use_exif_focal: bool = True   # EXIF FocalLengthIn35mmFilm -> f = f35 / 36 mm * long side (px); False or
                                   # absent: InLoc's iPhone 7 intrinsics (f = 3136 px at 4032x3024) scaled
+    # plausibility of any query camera (issue 26; ``datasets.query_camera.check_intrinsics``): the field of view
+    # across the long side (2 atan(side / 2f)) must lie in [min_fov_deg, max_fov_deg] (1 deg: a 1000 mm lens on
+    # full frame; iPhone 7: 65 deg) and fx / fy within [1 / max_focal_aspect, max_focal_aspect]
+    min_fov_deg: PosFloat = 1.0
+    max_fov_deg: PosFloat = 170.0
+    max_focal_aspect: PosFloat = 2.0
 
 
 @dataclass
@@ -363,6 +369,16 @@ class ServeConfig:
     map_points: int = 30_000      # points drawn on the top-down floor map
     map_height_band_m: float = 1.0  # ... those within this height of the database cameras (walls, furniture)
     preview_side: int = 640       # long side of the query / database / rendering images served to the page
+    # issue 26 (abuse): see ``inloc.service`` and docs/service.md "Limits and security"
+    allowed_hosts: tuple[str, ...] = ()  # Host headers accepted (others: 400, against DNS rebinding); empty:
+                                         # localhost, 127.0.0.1, ::1 and the bind address; "*" accepts any
+    keep_results_mb: PosFloat = 32.0  # recent results' previews and page images kept (LRU), in MB
+    header_timeout_s: PosFloat = 10.0  # a connection must send complete request headers within this (opened or
+                                       # since its last answer), else it is closed: slow clients cannot hold it
+    body_timeout_s: PosFloat = 60.0   # a request body must arrive within this after its headers (408)
+    keep_alive_s: PosFloat = 5.0      # idle keep-alive connections are closed after this (uvicorn)
+    checked_store_reads: bool = True  # read the store's files with checked reads, not memory maps: a shard
+                                      # truncated under the running server gives an error, not SIGBUS
 
 
 @dataclass

@@ -25,12 +25,16 @@ the read), one handle per thread (the PnP / DensePV stages read on threads, ``in
 (or ``with Store(...) as s:``) closes them all. An image's grids and fine-cell XYZ are found through h5py
 once, then read as read-only arrays over a map of the shard file (``_Layout``: no copy, no h5py call, so
 threads do not queue on h5py's global lock); datasets that are not plain contiguous ones go through h5py.
+``Store(root, mapped=False)`` (what ``inloc serve`` uses, issue 26): the same arrays and points are read with
+checked reads (``os.pread`` / ``np.load``) instead of maps, so a file truncated or rewritten in place while
+it is open gives an InLocError instead of killing the process with SIGBUS (a read past the end of a map).
 """
 from __future__ import annotations
 
 import hashlib
 import json
 import mmap
+import os
 import re
 import threading
 from contextlib import contextmanager
@@ -103,8 +107,10 @@ class _Layout:
 
 
 class Store:
-    def __init__(self, root: str | Path) -> None:
+    def __init__(self, root: str | Path, mapped: bool = True) -> None:
         self.root = Path(root)
+        self.mapped = mapped  # False: checked reads, no file maps (see the module docstring)
+        self._fds: dict[Path, int] = {}                 # shard file -> descriptor (mapped = False)
         self._handles: dict[threading.Thread, dict[int, h5py.File]] = {}  # thread -> shard index -> open file
         self._lock = threading.Lock()
         self._layouts: dict[int, _Layout | None] = {}  # image index -> where its arrays are (see read_grids)
@@ -183,7 +189,7 @@ class Store:
         if not self.has_points(scan):
             return None
         try:
-            return tuple(np.load(p, mmap_mode="r") for p in self.points_paths(scan))
+            return tuple(np.load(p, mmap_mode="r" if self.mapped else None) for p in self.points_paths(scan))
         except (OSError, ValueError) as e:
             raise InLocError(f"cannot read stored scan points ({e})", self.points_paths(scan)[0]) from None
 
@@ -310,7 +316,10 @@ class Store:
         return lay
 
     def _view(self, lay: "_Layout", name: str) -> np.ndarray:
-        """A read-only array over the mapped bytes of dataset ``name`` (no copy, no h5py call)."""
+        """A read-only array over the mapped bytes of dataset ``name`` (no copy, no h5py call); with
+        ``mapped = False`` a copy read with ``os.pread``, checked for length."""
+        if not self.mapped:
+            return self._read(lay, name)
         with self._lock:
             mm = self._maps.get(lay.path)
             if mm is None:
@@ -319,6 +328,28 @@ class Store:
         off, shape, dtype = lay.extents[name]
         n = int(np.prod(shape))
         return np.frombuffer(mm, dtype, n, off).reshape(shape) if n else np.zeros(shape, dtype)
+
+    def _read(self, lay: "_Layout", name: str) -> np.ndarray:
+        off, shape, dtype = lay.extents[name]
+        n = int(np.prod(shape))
+        if not n:
+            return np.zeros(shape, dtype)
+        with self._lock:
+            fd = self._fds.get(lay.path)
+            if fd is None:
+                try:
+                    fd = self._fds[lay.path] = os.open(lay.path, os.O_RDONLY)
+                except OSError as e:
+                    raise InLocError(f"cannot open store file ({e.strerror})", lay.path) from None
+        want = n * np.dtype(dtype).itemsize
+        try:
+            buf = os.pread(fd, want, off)
+        except OSError as e:
+            raise InLocError(f"cannot read store file ({e.strerror})", lay.path) from None
+        if len(buf) != want:
+            raise InLocError(f"store file is shorter than its datasets ({off + len(buf)} < {off + want} bytes): "
+                             "truncated or rewritten while in use?", lay.path)
+        return np.frombuffer(buf, dtype, n).reshape(shape)
 
     def _item(self, index: int, shard_size: int) -> h5py.Group:
         key = f"{index % shard_size:06d}"
@@ -360,12 +391,15 @@ class Store:
         with self._lock:
             handles, self._handles = self._handles, {}
             self._maps, self._layouts = {}, {}
+            fds, self._fds = self._fds, {}
+        for fd in fds.values():
+            os.close(fd)
         for per_thread in handles.values():
             for f in per_thread.values():
                 f.close()
 
     def __getstate__(self) -> dict:  # picklable for dask: open handles stay behind
-        return {"root": self.root}
+        return {"root": self.root, "mapped": self.mapped}
 
     def __setstate__(self, state: dict) -> None:
-        self.__init__(state["root"])
+        self.__init__(state["root"], state.get("mapped", True))

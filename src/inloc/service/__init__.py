@@ -1,4 +1,14 @@
-"""``inloc serve``: the localization service (FastAPI app, bounded worker, web page) and a way to run it."""
+"""``inloc serve``: the localization service (FastAPI app, bounded worker, web page) and a way to run it.
+
+Limits and security (issue 26; all in config section ``serve``): Host header in ``allowed_hosts`` (default:
+loopback names and the bind address; 400 otherwise); at most ``max_connections`` connections (over it, the
+longest-waiting connection without a request in progress is closed, else 503); request headers within
+``header_timeout_s`` (408), at most 16 KiB; body at most ``max_upload_mb`` (413) within ``body_timeout_s``
+(408), kept in memory; idle keep-alive ``keep_alive_s``; ``max_waiting`` requests queued behind the running one
+(503 at once beyond); images at most ``max_pixels`` (checked on the header, decoded on the worker); recent
+results as previews within ``keep_results`` / ``keep_results_mb``; the store read with checked reads and
+watched for changes (503 with the reason). Details: ``inloc.service.app`` and ``inloc.service.guard``.
+"""
 from __future__ import annotations
 
 import contextlib
@@ -12,17 +22,17 @@ from .app import create_app
 __all__ = ["create_app", "serve", "running_server"]
 
 
-def _uvicorn_config(app, scfg, **kw):
-    import uvicorn
-
-    return uvicorn.Config(app, limit_concurrency=scfg.max_connections, log_level=kw.pop("log_level", "info"),
-                          timeout_graceful_shutdown=5, **kw)
+from .guard import uvicorn_config as _uvicorn_config
 
 
 def serve(app, host: str, port: int, scfg) -> None:
-    """Run ``app`` with uvicorn until interrupted (Ctrl-C)."""
+    """Run ``app`` with uvicorn until interrupted (Ctrl-C). A fatal signal (e.g. SIGBUS from a memory-mapped
+    file truncated underneath) prints the Python traceback of every thread instead of dying silently."""
+    import faulthandler
+
     import uvicorn
 
+    faulthandler.enable()
     uvicorn.Server(_uvicorn_config(app, scfg, host=host, port=port)).run()
 
 

@@ -3,7 +3,8 @@
 The Localizer holds caches and open HDF5 handles and is not thread-safe, and one localization already
 uses the machine's cores, so jobs run one at a time on ONE thread. Admission is counted: a job that would
 exceed ``1 + max_waiting`` jobs in the system is refused at once (``QueueFull`` -> HTTP 503), so a burst
-of clients never piles up requests, memory or latency behind the worker.
+of clients never piles up requests, memory or latency behind the worker. ``reserve()`` takes the place
+first and ``Slot.submit`` uses it later: the service admits a request BEFORE it reads or decodes anything.
 """
 from __future__ import annotations
 
@@ -31,12 +32,20 @@ class BoundedRunner:
         with self._lock:
             return self._pending
 
-    def submit(self, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Future:
-        """Queue ``fn(*args, **kwargs)``; raises QueueFull instead of waiting when the runner is full."""
+    def reserve(self) -> "Slot":
+        """A place in the runner, taken now (QueueFull when there is none); ``submit`` a job through it or
+        ``release`` it."""
         with self._lock:
             if self._pending >= self.capacity:
                 raise QueueFull(f"{self._pending} requests in progress (limit {self.capacity})")
             self._pending += 1
+        return Slot(self)
+
+    def submit(self, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Future:
+        """Queue ``fn(*args, **kwargs)``; raises QueueFull instead of waiting when the runner is full."""
+        return self.reserve().submit(fn, *args, **kwargs)
+
+    def _submit_reserved(self, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Future:
         try:
             fut = self._pool.submit(fn, *args, **kwargs)
         except BaseException:
@@ -51,3 +60,21 @@ class BoundedRunner:
 
     def shutdown(self, wait: bool = True) -> None:
         self._pool.shutdown(wait=wait, cancel_futures=True)
+
+
+class Slot:
+    """A reserved place in a BoundedRunner: used once by ``submit`` or given back by ``release``."""
+
+    def __init__(self, runner: BoundedRunner) -> None:
+        self._runner, self._used = runner, False
+
+    def submit(self, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> Future:
+        if self._used:
+            raise RuntimeError("slot already used")
+        self._used = True
+        return self._runner._submit_reserved(fn, *args, **kwargs)
+
+    def release(self) -> None:
+        if not self._used:
+            self._used = True
+            self._runner._release(None)
