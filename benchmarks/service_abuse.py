@@ -80,36 +80,54 @@ def rss_mb(pid: int) -> tuple[float, float]:
     return vals.get("VmRSS", float("nan")), vals.get("VmHWM", float("nan"))
 
 
-class HealthProbe:
-    """GET /health on a fresh connection every ``period_s`` on a thread; latencies in ms (a failure counts as
-    its time to fail and is listed)."""
+PROBE = r"""
+import socket, sys, time
+host, port, period, out = sys.argv[1], int(sys.argv[2]), float(sys.argv[3]), sys.argv[4]
+req = b"GET /health HTTP/1.1\r\nHost: 127.0.0.1\r\nConnection: close\r\n\r\n"
+with open(out, "w", buffering=1) as f:
+    while True:
+        t = time.perf_counter()
+        try:
+            s = socket.create_connection((host, port), timeout=10)
+            s.sendall(req)
+            got = b""
+            while b"\r\n\r\n" not in got:
+                b = s.recv(4096)
+                if not b:
+                    break
+                got += b
+            s.close()
+            code = got.split(b" ", 2)[1].decode() if got.startswith(b"HTTP/") else "no answer"
+        except OSError as e:
+            code = type(e).__name__
+        f.write(f"{(time.perf_counter() - t) * 1000:.3f} {code}\n")
+        time.sleep(period)
+"""
 
-    def __init__(self, url: str, period_s: float = 0.025) -> None:
-        self.url, self.period_s = url, period_s
+
+class HealthProbe:
+    """GET /health on a fresh connection every ``period_s`` from a SEPARATE small process (raw socket: the
+    benchmark's own threads and GIL do not inflate the figures); latencies in ms, non-200 answers counted."""
+
+    def __init__(self, url: str, work: Path, period_s: float = 0.025) -> None:
+        host, port = url[len("http://"):].split(":")
+        self.out = work / "health-probe.txt"
+        self.args = [sys.executable, "-c", PROBE, host, port, str(period_s), str(self.out)]
         self.lat: list[float] = []
         self.failures: collections.Counter = collections.Counter()
-        self._stop = threading.Event()
-        self._th = threading.Thread(target=self._run, daemon=True)
-
-    def _run(self) -> None:
-        while not self._stop.is_set():
-            t = time.perf_counter()
-            try:
-                r = httpx.get(self.url + "/health", timeout=10)
-                if r.status_code != 200:
-                    self.failures[str(r.status_code)] += 1
-            except httpx.HTTPError as e:
-                self.failures[type(e).__name__] += 1
-            self.lat.append((time.perf_counter() - t) * 1000)
-            self._stop.wait(self.period_s)
 
     def __enter__(self) -> "HealthProbe":
-        self._th.start()
+        self.proc = subprocess.Popen(self.args)
         return self
 
     def __exit__(self, *exc) -> None:
-        self._stop.set()
-        self._th.join(15)
+        self.proc.terminate()
+        self.proc.wait(15)
+        for line in self.out.read_text().splitlines():
+            ms, _, code = line.partition(" ")
+            self.lat.append(float(ms))
+            if code != "200":
+                self.failures[code] += 1
 
     def summary(self) -> str:
         if not self.lat:
@@ -333,7 +351,7 @@ def main() -> int:
         for name in a.cases:
             before = rss_mb(proc.pid)
             t = time.perf_counter()
-            with HealthProbe(url) as probe:
+            with HealthProbe(url, work) as probe:
                 lines = cases[name]()
                 time.sleep(0.5)
             after = rss_mb(proc.pid)

@@ -369,7 +369,7 @@ class ServeConfig:
     map_points: int = 30_000      # points drawn on the top-down floor map
     map_height_band_m: float = 1.0  # ... those within this height of the database cameras (walls, furniture)
     preview_side: int = 640       # long side of the query / database / rendering images served to the page
-    # issue 26 (abuse): see ``inloc.service`` and docs/service.md "Limits and security"
+    # issue 26 (abuse): see ``inloc.service`` ("Limits and security")
     allowed_hosts: tuple[str, ...] = ()  # Host headers accepted (others: 400, against DNS rebinding); empty:
                                          # localhost, 127.0.0.1, ::1 and the bind address; "*" accepts any
     keep_results_mb: PosFloat = 32.0  # recent results' previews and page images kept (LRU), in MB
@@ -379,6 +379,9 @@ class ServeConfig:
     keep_alive_s: PosFloat = 5.0      # idle keep-alive connections are closed after this (uvicorn)
     checked_store_reads: bool = True  # read the store's files with checked reads, not memory maps: a shard
                                       # truncated under the running server gives an error, not SIGBUS
+    worker_nice: NonNegInt = 10       # the worker thread (and the threads it starts) runs this much nicer than
+                                      # the event loop (Linux, per thread): /health stays prompt on a busy box
+    switch_interval_ms: PosFloat = 1.0  # `inloc serve`'s GIL switch interval (Python's default: 5 ms)
 
 
 @dataclass

@@ -27,12 +27,16 @@ from .guard import uvicorn_config as _uvicorn_config
 
 def serve(app, host: str, port: int, scfg) -> None:
     """Run ``app`` with uvicorn until interrupted (Ctrl-C). A fatal signal (e.g. SIGBUS from a memory-mapped
-    file truncated underneath) prints the Python traceback of every thread instead of dying silently."""
+    file truncated underneath) prints the Python traceback of every thread instead of dying silently. The
+    process's GIL switch interval is set to ``serve.switch_interval_ms`` (with ``serve.worker_nice`` on the
+    worker: ``/health`` answers in milliseconds while localizations run)."""
     import faulthandler
+    import sys
 
     import uvicorn
 
     faulthandler.enable()
+    sys.setswitchinterval(scfg.switch_interval_ms / 1000)  # the event loop gets the GIL back sooner
     uvicorn.Server(_uvicorn_config(app, scfg, host=host, port=port)).run()
 
 

@@ -210,7 +210,7 @@ def create_app(localizer, config: Config | str | None = None, serve: ServeConfig
     root = str(loc.store.root)
     floors = sorted({str(f) for f in loc.floors})
     floor_of = {d.name: d.floor for d in loc.db}
-    runner = BoundedRunner(scfg.max_waiting)
+    runner = BoundedRunner(scfg.max_waiting, nice=scfg.worker_nice)
     prepare_pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="inloc-prepare")
     results = Results(scfg.keep_results, int(scfg.keep_results_mb * 2**20))
     example_bytes = Path(example).read_bytes() if example else None

@@ -145,11 +145,15 @@ class BodyTimeout(Exception):
     """The request body did not arrive in time."""
 
 
+class BodyTooLarge(Exception):
+    """A chunked request body grew over the limit while it was read."""
+
+
 class BodyLimit:
-    """ASGI middleware: answer 413 when a request body exceeds ``max_bytes``, before any of it is parsed: by
-    Content-Length at once, or for a chunked body (no length) by reading it, at most ``max_bytes``, first;
-    answer 408 when the body has not fully arrived ``timeout_s`` after the request started. Both close the
-    connection (``Connection: close``)."""
+    """ASGI middleware: answer 413 when a request body exceeds ``max_bytes``: by Content-Length before any of it
+    is read, or for a chunked body (no length) as soon as what the app has read passes the limit (nothing is
+    buffered here: the app reads the body only after admitting the request); answer 408 when the body has not
+    fully arrived ``timeout_s`` after the request started. Both close the connection (``Connection: close``)."""
 
     def __init__(self, app, max_bytes: int, timeout_s: float = 60.0) -> None:
         self.app, self.max_bytes, self.timeout_s = app, int(max_bytes), float(timeout_s)
@@ -157,13 +161,20 @@ class BodyLimit:
     async def __call__(self, scope, receive, send):
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
+        cl = dict(scope.get("headers") or []).get(b"content-length")
+        if cl is not None:
+            try:
+                n = int(cl)
+            except ValueError:
+                return await _plain(send, 400, "bad Content-Length")
+            if n > self.max_bytes:
+                return await _plain(send, 413, f"request body of {n} bytes exceeds the limit of {self.max_bytes}")
         loop = asyncio.get_running_loop()
         deadline = loop.time() + self.timeout_s
-        done = False
-        started = False
+        done, started, seen = False, False, 0
 
-        async def timed_receive():
-            nonlocal done
+        async def checked_receive():
+            nonlocal done, seen
             if done:
                 return await receive()  # after the body: the disconnect, whenever it comes
             left = deadline - loop.time()
@@ -175,6 +186,9 @@ class BodyLimit:
                 raise BodyTimeout() from None
             if msg["type"] != "http.request" or not msg.get("more_body"):
                 done = True
+            seen += len(msg.get("body", b""))
+            if seen > self.max_bytes:
+                raise BodyTooLarge()
             return msg
 
         async def tracked_send(msg):
@@ -184,46 +198,13 @@ class BodyLimit:
             await send(msg)
 
         try:
-            await self._call(scope, timed_receive, tracked_send)
+            await self.app(scope, checked_receive, tracked_send)
         except BodyTimeout:
             if not started:
                 await _plain(send, 408, f"request body not received within {self.timeout_s:g} s")
-
-    async def _call(self, scope, receive, send):
-        headers = dict(scope.get("headers") or [])
-        cl = headers.get(b"content-length")
-        if cl is not None:
-            try:
-                n = int(cl)
-            except ValueError:
-                return await _plain(send, 400, "bad Content-Length")
-            if n > self.max_bytes:
-                return await _plain(send, 413, f"request body of {n} bytes exceeds the limit of {self.max_bytes}")
-            return await self.app(scope, receive, send)
-        if scope.get("method") in ("GET", "HEAD") or b"transfer-encoding" not in headers:
-            return await self.app(scope, receive, send)
-        chunks, seen = [], 0
-        while True:  # chunked: buffer (bounded by the limit), then replay to the app
-            msg = await receive()
-            if msg["type"] != "http.request":
-                return
-            seen += len(msg.get("body", b""))
-            if seen > self.max_bytes:
-                return await _plain(send, 413, f"request body exceeds the limit of {self.max_bytes} bytes")
-            chunks.append(msg.get("body", b""))
-            if not msg.get("more_body"):
-                break
-        body = b"".join(chunks)
-        replayed = False
-
-        async def replay():
-            nonlocal replayed
-            if replayed:
-                return await receive()  # the disconnect, when it comes
-            replayed = True
-            return {"type": "http.request", "body": body, "more_body": False}
-
-        await self.app(scope, replay, send)
+        except BodyTooLarge:
+            if not started:
+                await _plain(send, 413, f"request body exceeds the limit of {self.max_bytes} bytes")
 
 
 async def _plain(send, status: int, text: str, headers: list[tuple[bytes, bytes]] | None = None) -> None:

@@ -8,9 +8,20 @@ first and ``Slot.submit`` uses it later: the service admits a request BEFORE it 
 """
 from __future__ import annotations
 
+import os
 import threading
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any, Callable
+
+
+def _lower_priority(nice: int) -> None:
+    """Raise this thread's nice value by ``nice`` (Linux: per thread, inherited by the threads it starts), so
+    the event loop thread wins the CPU (and the GIL's hand-over) over the work it queued."""
+    if nice > 0 and hasattr(os, "setpriority"):
+        try:
+            os.setpriority(os.PRIO_PROCESS, 0, min(19, os.getpriority(os.PRIO_PROCESS, 0) + nice))
+        except OSError:
+            pass
 
 
 class QueueFull(Exception):
@@ -18,13 +29,14 @@ class QueueFull(Exception):
 
 
 class BoundedRunner:
-    def __init__(self, max_waiting: int, name: str = "inloc-worker") -> None:
+    def __init__(self, max_waiting: int, name: str = "inloc-worker", nice: int = 0) -> None:
         if max_waiting < 0:
             raise ValueError(f"max_waiting must be >= 0, got {max_waiting}")
         self.capacity = 1 + int(max_waiting)
         self._pending = 0
         self._lock = threading.Lock()
-        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix=name)
+        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix=name, initializer=_lower_priority,
+                                        initargs=(nice,))
 
     @property
     def pending(self) -> int:
