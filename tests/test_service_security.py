@@ -270,9 +270,11 @@ def test_slow_clients_are_cut_off_and_cannot_hold_the_server(loc):
                     if not b:
                         break
                     got += b
-            except (socket.timeout, ConnectionResetError):
+            except ConnectionResetError:  # closed with its unread bytes: the kernel may reset instead of FIN
+                got = got or b"reset"
+            except socket.timeout:
                 pytest.fail("a slow client was not cut off")
-            assert got.startswith((b"HTTP/1.1 408", b"HTTP/1.1 503")), got
+            assert got.startswith((b"HTTP/1.1 408", b"HTTP/1.1 503", b"reset")), got
             s.close()
         # a body that never completes: 408 after body_timeout_s
         s = socket.create_connection((host, int(port)), timeout=WAIT_S)
