@@ -200,3 +200,6 @@ class QueryCameraConfig:
     """Intrinsics of a query that comes without them (``inloc localize`` files, ``inloc serve`` uploads)."""
 
     use_exif_focal: bool = True   # EXIF FocalLengthIn35mmFilm -> f = f35 / 36 mm * long side (px); else iPhone 7's
+    min_fov_deg: PosFloat = 1.0   # plausible field of view across the long side, lower bound (deg; a 1000 mm lens)
+    max_fov_deg: PosFloat = 170.0  # ... upper bound (deg; iPhone 7: 65)
+    max_focal_aspect: PosFloat = 2.0  # fx / fy must lie within [1 / this, this]

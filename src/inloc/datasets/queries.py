@@ -40,9 +40,9 @@ def load_queries(path: str | Path, intrinsics: str | None = None, *, frames: str
     if q.is_file():
         files = [q]
     elif q.is_dir() and (q / "database" / "cutouts").is_dir():
-        return _layout_queries(q, intrinsics)
+        return _layout_queries(q, intrinsics, query_camera)
     elif q.is_dir():
-        found = _dataset_queries(q, intrinsics, dict(frames=frames, color_intrinsics=color_intrinsics,
+        found = _dataset_queries(q, intrinsics, query_camera, dict(frames=frames, color_intrinsics=color_intrinsics,
                                                      depth_intrinsics=depth_intrinsics, depth_to_color=depth_to_color,
                                                      registered=registered, skip_bad=skip_bad))
         if found is not None:
@@ -70,18 +70,21 @@ def image_queries(files: list[Path], intrinsics: str | None = None,
     return out
 
 
-def _layout_queries(root: Path, intrinsics: str | None) -> list[Query]:
+def _layout_queries(root: Path, intrinsics: str | None, cfg: QueryCameraConfig | None) -> list[Query]:
     from . import inloc_layout, rgbd_frames
+    from .query_camera import check_intrinsics
 
     qs = inloc_layout.read_inloc_layout(root).queries
-    if intrinsics:
-        qs = [Query(x.name, x.image_path, rgbd_frames.parse_intrinsics(intrinsics, x.camera.width, x.camera.height))
+    if intrinsics:  # the same plausibility check as every other query camera
+        qs = [Query(x.name, x.image_path, check_intrinsics(
+                  rgbd_frames.parse_intrinsics(intrinsics, x.camera.width, x.camera.height), cfg))
               if x.camera is not None else x for x in qs]
     # reference poses are dropped; a query without a camera carries its problem (it fails alone)
     return [Query(x.name, x.image_path, x.camera, problem=x.problem) for x in qs]
 
 
-def _dataset_queries(root: Path, intrinsics: str | None, rgbd: dict) -> list[Query] | None:
+def _dataset_queries(root: Path, intrinsics: str | None, cfg: QueryCameraConfig | None,
+                     rgbd: dict) -> list[Query] | None:
     """A kapture or RGB-D frames folder's queries; None for a folder of another kind (plain images)."""
     from .source import detect_kind, load_source, make_spec
 
@@ -93,7 +96,7 @@ def _dataset_queries(root: Path, intrinsics: str | None, rgbd: dict) -> list[Que
         from .query_camera import query_camera
 
         qs = load_source(make_spec(root), as_queries=True).queries
-        return [Query(x.name, x.image_path, query_camera(x.camera.width, x.camera.height, intrinsics)[0]
+        return [Query(x.name, x.image_path, query_camera(x.camera.width, x.camera.height, intrinsics, cfg=cfg)[0]
                       if intrinsics else x.camera) for x in qs]
     if kind == "rgbd":
         spec = make_spec(str(root), **rgbd)
