@@ -16,7 +16,7 @@ import time
 from inloc.baselines.ablation import ROWS, run_ablation
 from inloc.config import get_config
 from inloc.datasets.source import load_source, make_spec
-from inloc.localizer import build_database
+from inloc import build_database
 from inloc.store import Store
 
 

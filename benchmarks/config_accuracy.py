@@ -26,7 +26,7 @@ import numpy as np
 
 from inloc.config import get_config
 from inloc.geometry import pose_error
-from inloc.localizer import Localizer
+from inloc import Localizer
 
 HERE = Path(__file__).resolve().parent
 

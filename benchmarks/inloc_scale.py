@@ -34,7 +34,7 @@ from inloc.datasets.panorama import cutout_camera, panorama_to_cutouts
 from inloc.datasets.synthetic import build_building, get_preset, scan_pano
 from inloc.datasets.synthetic.generate import pano_xyz, scan_cloud
 from inloc.datasets.inloc_layout import read_inloc_layout
-from inloc.localizer import Localizer, build_database
+from inloc import Localizer, build_database
 
 N_CUTOUTS, N_SCANS = 9972, 277
 

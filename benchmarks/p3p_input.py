@@ -18,7 +18,7 @@ from inloc.config import get_config
 from inloc.datasets.inloc_layout import read_inloc_layout
 from inloc.datasets.model import Query
 from inloc.geometry import pose_error
-from inloc.localizer import Localizer
+from inloc import Localizer
 
 BOUNDS = ((0.05, 5.0), (0.25, 10.0), (0.5, 10.0))
 

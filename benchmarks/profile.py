@@ -184,7 +184,7 @@ def real_data(root: str, db_limit: int | None, n_queries: int, split: str | None
 def run_one(a) -> dict:
     """Child process: build (or reuse) one database, localize the queries, return the profile."""
     from inloc.config import get_config
-    from inloc.localizer import Localizer, build_database
+    from inloc import Localizer, build_database
     from inloc.store import Store
 
     cfg = get_config(a.preset)

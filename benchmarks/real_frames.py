@@ -45,7 +45,7 @@ from inloc.datasets.rgbd_frames import parse_frame_range, read_rgbd_frames
 from inloc.datasets.source import SourceSpec
 from inloc.evaluation.metrics import evaluate
 from inloc.geometry import pose_error
-from inloc.localizer import Localizer, build_database
+from inloc import Localizer, build_database
 from inloc.store import Store
 
 THRESHOLDS = ((0.05, 5.0), (0.25, 10.0), (0.5, 10.0), (1.0, 10.0))

@@ -64,12 +64,12 @@ def reuse_mapper(full_store, full_index: dict[str, int], shard_size: int, binari
             recs = []
             for d in imgs:
                 k = full_index[d.name]
-                g = full_store.read_grids(k, shard_size)
+                g = full_store.read_grids(k)
                 if binarize_to is not None:
                     g.coarse = binarize(g.coarse, binarize_to)
                     g.fine = binarize(g.fine, binarize_to)
                 g = for_storage(g, config.dense.storage_dtype)
-                recs.append((d.name, g, full_globals[k], full_store.read_fine_xyz(k, shard_size)))
+                recs.append((d.name, g, full_globals[k], full_store.read_fine_xyz(k)))
             yield i, recs
 
     raws = []
@@ -116,7 +116,7 @@ def measure(loc, queries, recall_queries=()) -> dict:
 def sweep_reuse(a) -> list[dict]:
     from inloc.config import Config
     from inloc.datasets.inloc_layout import read_inloc_layout
-    from inloc.localizer import Localizer, build_database
+    from inloc import Localizer, build_database
     from inloc.datasets.model import Dataset
     from inloc.retrieval.evaluate import CovisibilityGT
     from inloc.store import Store
@@ -203,7 +203,7 @@ def sweep_generate(a) -> list[dict]:
         if not (bdir / "query").is_dir():
             generate(get_preset(a.generate).replace(n_query_floors=nf), seed=0, out=bdir, progress=False)
         full = Path(a.work) / f"{a.generate}_{nf}f_db"
-        from inloc.localizer import build_database
+        from inloc import build_database
         from inloc.store import Store
 
         t = time.perf_counter()

@@ -18,7 +18,7 @@ import httpx
 from inloc.client import localize as http_localize
 from inloc.datasets.inloc_layout import read_inloc_layout
 from inloc.datasets.model import Query
-from inloc.localizer import Localizer
+from inloc import Localizer
 from inloc.service import create_app, running_server
 
 

@@ -20,7 +20,7 @@ import numpy as np
 from inloc.datasets.inloc_layout import read_inloc_layout
 from inloc.datasets.model import Query
 from inloc.geometry import pose_error
-from inloc.localizer import Localizer
+from inloc import Localizer
 
 
 def _cpu() -> float:

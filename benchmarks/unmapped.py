@@ -47,7 +47,7 @@ from inloc.config import Config, get_config  # noqa: E402
 from inloc.datasets.model import Dataset  # noqa: E402
 from inloc.datasets.source import SourceSpec, load_source, make_spec  # noqa: E402
 from inloc.geometry import Pose, pose_error  # noqa: E402
-from inloc.localizer import Localizer, LocalizationResult, build_database, read_log  # noqa: E402
+from inloc import LocalizationResult, Localizer, build_database, read_log  # noqa: E402
 from inloc.store import Store  # noqa: E402
 from inloc.verify.acceptance import decide  # noqa: E402
 

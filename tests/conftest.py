@@ -19,7 +19,7 @@ def tiny_building(tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def tiny_db(tiny_building, tmp_path_factory) -> Path:
     """The tiny building's database, built once with the default preset."""
-    from inloc.localizer import build_database
+    from inloc import build_database
 
     return build_database(tiny_building, "default", tmp_path_factory.mktemp("db") / "tiny", progress=False).root
 
@@ -29,7 +29,7 @@ def tiny_results(tiny_building, tiny_db):
     """Default-preset localization results of every tiny query (query order)."""
     from inloc.datasets.inloc_layout import read_inloc_layout
     from inloc.datasets.model import Query
-    from inloc.localizer import Localizer
+    from inloc import Localizer
 
     ds = read_inloc_layout(tiny_building)
     loc = Localizer(tiny_db)

@@ -108,7 +108,7 @@ def test_replace_never_mutates_the_original():
 def test_localizer_and_ablation_do_not_mutate_the_callers_config(tiny_db, tiny_building):
     from inloc.baselines.ablation import run_ablation
     from inloc.datasets.inloc_layout import read_inloc_layout
-    from inloc.localizer import Localizer
+    from inloc import Localizer
 
     cfg = get_config("fast").replace(**{"retrieval.top_k": 5})
     before = cfg.to_dict()

@@ -12,7 +12,7 @@ from inloc.datasets.inloc_layout import read_inloc_layout  # noqa: E402
 from inloc.datasets.model import Dataset, Query  # noqa: E402
 from inloc.distributed import build_database_distributed, client_for, localize_distributed  # noqa: E402
 from inloc.geometry import pose_error  # noqa: E402
-from inloc.localizer import build_database  # noqa: E402
+from inloc import build_database  # noqa: E402
 
 
 def test_distributed_build_and_localize_match_single_process(tiny_building, tiny_db, tiny_results, tmp_path):
@@ -88,7 +88,7 @@ def test_distributed_localize_survives_a_lost_worker_and_an_interrupt(tiny_build
     import dask
 
     from inloc.runlog import TASK_FAILED
-    from inloc.localizer import read_log
+    from inloc import read_log
 
     ds = read_inloc_layout(tiny_building)
     queries = [Query(q.name, q.image_path, q.camera) for q in ds.queries[:4]]
@@ -121,7 +121,7 @@ def test_distributed_localize_survives_a_lost_worker_and_an_interrupt(tiny_build
 def test_distributed_build_recomputes_a_lost_shard_and_resumes_after_an_interrupt(tiny_building, tmp_path):
     import dask
 
-    from inloc.localizer import build_database
+    from inloc import build_database
 
     ds = read_inloc_layout(tiny_building)
     sub = Dataset("sub", ds.database[:24], [], ds.scans)

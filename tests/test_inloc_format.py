@@ -189,7 +189,7 @@ def test_layout_poses_points_by_hand(tmp_path, fmt, scans_dir):
 
 def test_missing_scan_fails_the_build_naming_the_file(tmp_path):
     from inloc.config import get_config
-    from inloc.localizer import build_database
+    from inloc import build_database
 
     _hand_layout(tmp_path / "data", write_v5_scan)
     (tmp_path / "data/database/scans/DUC1/DUC_scan_024.ptx.mat").unlink()
@@ -255,7 +255,7 @@ def test_authors_layout_builds_and_localizes_with_densepv(authors_layout, tmp_pa
     from inloc.config import get_config
     from inloc.datasets.results import read_results
     from inloc.geometry import pose_error
-    from inloc.localizer import Localizer, build_database
+    from inloc import Localizer, build_database
 
     root, spec = authors_layout
     ds = read_inloc_layout(root)
@@ -294,7 +294,7 @@ class _SpyCNN:
 
 def test_paper_resizes_before_the_cnn_and_keeps_original_pixels():
     from inloc.config import get_config
-    from inloc.localizer import describe_image
+    from inloc.build import describe_image
 
     cfg = get_config("paper")
     cnn = _SpyCNN()
@@ -314,7 +314,7 @@ def test_paper_one_network_and_weights_checksum(authors_layout, tmp_path, monkey
     import inloc.retrieval.netvlad as rn
     from inloc.config import get_config
     from inloc.features.vgg16 import random_weights
-    from inloc.localizer import Localizer, build_database
+    from inloc import Localizer, build_database
 
     root, _ = authors_layout
     w = random_weights("matlab", tmp_path / "Pitts30K_struct.mat", seed=0, width_div=16, clusters=8, whiten_dim=16)

@@ -14,7 +14,7 @@ from inloc.datasets.inloc_layout import read_inloc_layout
 from inloc.datasets.model import Dataset, Query
 from inloc.errors import InLocError
 from inloc.evaluation.metrics import evaluate
-from inloc.localizer import Localizer, LocalizationResult, build_database, read_log
+from inloc import LocalizationResult, Localizer, build_database, read_log
 
 
 def _recall(estimates, ds, m=0.25, deg=10.0) -> float:
@@ -165,9 +165,9 @@ def test_store_fine_xyz_and_shortlist_match_the_slow_paths(tiny_building, tiny_d
 
     loc = Localizer(tiny_db)
     for i in (0, len(loc.db) - 1):                                 # stored points = XYZ map at the fine cells
-        g = loc.store.read_grids(i, loc.shard_size)
+        g = loc.store.read_grids(i)
         X, ok = lift_points(g.fine_xy, loc.db[i].load_xyz())
-        Xs = loc.store.read_fine_xyz(i, loc.shard_size)
+        Xs = loc.store.read_fine_xyz(i)
         assert np.array_equal(np.isfinite(Xs).all(1), ok) and np.allclose(Xs[ok], X[ok])
     ds = read_inloc_layout(tiny_building)
     q = ds.queries[0]
@@ -201,7 +201,7 @@ def test_coarse_grid_cache_is_bounded_and_exact(tiny_db):
     loc = Localizer(tiny_db)
     a = loc._coarse_cells(0)
     assert loc._coarse_cells(0) is a                               # served from memory
-    ref = loc.store.read_grids(0, loc.shard_size, coarse_only=True)
+    ref = loc.store.read_grids(0, coarse_only=True)
     assert np.array_equal(a.desc, ref.coarse[ref.coarse_valid]) and np.array_equal(a.idx, np.flatnonzero(ref.coarse_valid))
     two = loc._with_threads(2)  # shares the cache, its byte count included
     assert two.config.num_threads == 2 and two._coarse is loc._coarse and two.store is loc.store
@@ -258,12 +258,12 @@ def test_build_on_worker_processes_writes_the_same_shards(tiny_building, tiny_db
 
 
 def test_speed_options_keep_the_tiny_answers(tiny_building, tiny_db, tiny_results):
-    """Progressive re-ranking, capped RANSAC, exact pruning and DensePV de-duplication change costs, not the
+    """Progressive re-ranking, capped RANSAC and DensePV de-duplication change costs, not the
     answers on the tiny building (each is a config value; off = the paper's behaviour)."""
     ds = read_inloc_layout(tiny_building)
     ref = ds.reference_poses()
     cfg = get_config("default").replace(**{"homography.rerank_first": 5, "homography.max_tentatives": 64,
-                                           "homography.prune": True, "pv.dedup_position_m": 0.05,
+                                           "pv.dedup_position_m": 0.05,
                                            "pv.dedup_rotation_deg": 2.0})
     loc = Localizer(tiny_db, cfg)
     res = [loc.localize(Query(q.name, q.image_path, q.camera)) for q in ds.queries]
@@ -301,7 +301,7 @@ def test_head_stage_skips_densepv_only_when_it_cannot_stop(tiny_building, tiny_d
 def test_pnp_on_homography_inliers(tiny_building, tiny_db, tiny_results):
     """pnp.input = "homography_inliers" (paper): every PnP inlier of the answer is an inlier of a fresh
     homography verification of the candidate's fine matches, and the tiny queries still localize."""
-    from inloc.localizer import describe_image
+    from inloc.build import describe_image
     from inloc.matching import match_coarse_to_fine
     from inloc.matching.homography import inlier_matches
 
@@ -313,9 +313,9 @@ def test_pnp_on_homography_inliers(tiny_building, tiny_db, tiny_results):
     r, q = next((r, q) for r, q in zip(res, ds.queries) if r.localized)
     i = loc.names.index(r.db_name)
     qg, _ = describe_image(q.load_image(), loc.config, loc.describer, None, raw=False)
-    fine = match_coarse_to_fine(qg, loc.store.read_grids(i, loc.shard_size), loc.config.matching)
+    fine = match_coarse_to_fine(qg, loc.store.read_grids(i), loc.config.matching)
     kept = inlier_matches(fine, qg.image_size, (loc.db[i].camera.width, loc.db[i].camera.height),
-                          loc.store.fine_cells(i, loc.shard_size), loc.config.homography)
+                          loc.store.fine_cells(i), loc.config.homography)
     assert 0 < len(kept) < len(fine)
     kept_pairs = {(tuple(a), tuple(b)) for a, b in zip(np.round(kept.q_xy, 2), np.round(kept.db_xy, 2))}
     got = {(tuple(a), tuple(b)) for a, b in zip(np.round(r.inlier_q_xy, 2), np.round(r.inlier_db_xy, 2))}
@@ -328,7 +328,7 @@ def test_pnp_on_homography_inliers(tiny_building, tiny_db, tiny_results):
 def test_describe_image_threads_bit_identical(tiny_building, tiny_db):
     """The query's dense SIFT on 2 threads (``SiftMemo.prefetch``, the word assignment in row blocks) gives
     the same grids and global descriptor, bit for bit, as one thread."""
-    from inloc.localizer import describe_image
+    from inloc.build import describe_image
 
     loc = Localizer(tiny_db, get_config("default"))
     q = read_inloc_layout(tiny_building).queries[0]

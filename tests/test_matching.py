@@ -288,16 +288,15 @@ def test_batched_coarse_mutual_nn_equals_per_pair_reference(pair):
     dbs = [_grids(pair[1]), _grids(cv2.resize(skimage.data.coffee(), (640, 480))), _grids(pair[0])]
     dbs[1].coarse_valid[::3] = False                       # images with different numbers of valid cells
     qc = CoarseCells.of(q)
-    for batch, gemm in ((1, "numpy"), (2, "numpy"), (3, "numpy"), (2, "torch")):  # both BLAS backends
-        got = coarse_mutual_nn_many(qc, [CoarseCells.of(g) for g in dbs], batch, gemm)
-        for g, (pairs, sim) in zip(dbs, got):
-            qi, di = np.flatnonzero(q.coarse_valid), np.flatnonzero(g.coarse_valid)
-            ref = {(int(qi[i]), int(di[j])) for i, j in _brute_mutual(q.coarse[qi], g.coarse[di])}
-            assert {tuple(p) for p in pairs.tolist()} == ref and len(pairs) == len(ref) > 0
-            assert np.allclose(sim, np.einsum("ij,ij->i", q.coarse[pairs[:, 0]], g.coarse[pairs[:, 1]]), atol=1e-5)
+    got = coarse_mutual_nn_many(qc, [CoarseCells.of(g) for g in dbs])
+    for g, (pairs, sim) in zip(dbs, got):
+        qi, di = np.flatnonzero(q.coarse_valid), np.flatnonzero(g.coarse_valid)
+        ref = {(int(qi[i]), int(di[j])) for i, j in _brute_mutual(q.coarse[qi], g.coarse[di])}
+        assert {tuple(p) for p in pairs.tolist()} == ref and len(pairs) == len(ref) > 0
+        assert np.allclose(sim, np.einsum("ij,ij->i", q.coarse[pairs[:, 0]], g.coarse[pairs[:, 1]]), atol=1e-5)
     assert {tuple(p) for p in got[2][0].tolist()} == {(i, i) for i in np.flatnonzero(q.coarse_valid)}  # itself
-    with pytest.raises(InLocError, match="coarse_gemm"):
-        coarse_mutual_nn_many(qc, [qc], 1, "mkl")
+    empty = CoarseCells(qc.idx[:0], qc.desc[:0], qc.all_xy, qc.image_size)  # no valid cell: no pairs
+    assert [len(p) for p, _ in coarse_mutual_nn_many(qc, [empty, qc])] == [0, len(qc.idx)]
     # ties: equal maxima in a column pair only its first row; padding (<= _NEG / 2) is never matched
     S = np.array([[[1.0, 0.2, -1e9], [1.0, 0.1, -1e9], [0.3, 0.9, -1e9]]], np.float32)
     b, i, j, s = mutual_best(S)
@@ -361,13 +360,13 @@ def test_inlier_matches_keeps_the_two_planes_only():
 
 
 def test_fine_matches_from_the_batched_coarse_pairs(pair):
-    """The localizer hands the fine level the coarse pairs its re-ranking found (batched, padded): the same
-    fine matches as recomputing them per image."""
+    """The localizer hands the fine level the coarse pairs its re-ranking found: the same fine matches as
+    recomputing them per image."""
     from inloc.config import MatchingConfig
     from inloc.matching.coarse_to_fine import CoarseCells, coarse_mutual_nn_many, match_coarse_to_fine
 
     q, dbs = _grids(pair[0]), [_grids(pair[1]), _grids(cv2.resize(skimage.data.coffee(), (640, 480)))]
-    got = coarse_mutual_nn_many(CoarseCells.of(q), [CoarseCells.of(g) for g in dbs], 16)
+    got = coarse_mutual_nn_many(CoarseCells.of(q), [CoarseCells.of(g) for g in dbs])
     for g, (pairs, _) in zip(dbs, got):
         a = match_coarse_to_fine(q, g, MatchingConfig())
         b = match_coarse_to_fine(q, g, MatchingConfig(), pairs)

@@ -22,7 +22,7 @@ from inloc.datasets.inloc_layout import read_inloc_layout
 from inloc.datasets.model import Dataset, Query
 from inloc.errors import InLocError
 from inloc.geometry import pose_error
-from inloc.localizer import Localizer, build_database, read_log
+from inloc import Localizer, build_database, read_log
 from inloc.runlog import RunLog
 
 FAST = ["--set", "retrieval.top_k=8", "--set", "homography.rerank_top=3"]

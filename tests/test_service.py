@@ -13,7 +13,7 @@ from inloc.client import ServiceBusy, localize  # noqa: E402
 from inloc.datasets.inloc_layout import read_inloc_layout  # noqa: E402
 from inloc.errors import InLocError  # noqa: E402
 from inloc.geometry import pose_error  # noqa: E402
-from inloc.localizer import LocalizationResult, Localizer  # noqa: E402
+from inloc import LocalizationResult, Localizer  # noqa: E402
 from inloc.service import create_app, running_server  # noqa: E402
 
 WAIT_S = 60  # every wait below is bounded by this

@@ -158,7 +158,7 @@ def _cmd_build(sub) -> None:
     _add_dask_args(p)
 
     def run(a):
-        from .localizer import build_database
+        from .build import build_database
 
         spec, cfg = _spec_from_args(a.source, a), _config_from_args(a)
         if a.scheduler:
@@ -367,7 +367,7 @@ def _cmd_export(sub) -> None:
             names = [r["name"] for r in store.read_names()]
             floor_of = {d.name: d.floor for d in ds.database}
         if a.log or a.results:
-            from .localizer import read_log
+            from .runlog import read_log
 
             log = Path(a.log) if a.log else Path(a.results).with_suffix(".log.jsonl")
             if not log.is_file():
@@ -408,7 +408,8 @@ def _cmd_report(sub) -> None:
     def run(a):
         from .evaluation.metrics import load_reference
         from .evaluation.report import write_report
-        from .localizer import Localizer, read_log
+        from .localizer import Localizer
+        from .runlog import read_log
 
         ref, floors = load_reference(a.reference, a.frames) if a.reference else ({}, {})
         out = write_report(read_log(a.log), Localizer(a.db), ref, floors, a.out, max_queries=a.max_queries)

@@ -130,13 +130,6 @@ class MatchingConfig:
                                       # fine resolution in (2k-1)^2 windows around each match only
     coarse_cache_mb: NonNegInt = 512       # coarse grids kept in memory by a Localizer (LRU): a batch of queries
                                       # re-reads the same shortlisted images (~0.6 MB each at 640x480)
-    coarse_batch: PosInt = 1             # shortlisted images whose coarse mutual NN is one batched matrix
-                                      # product, zero-padded to the largest (same pairs and similarities
-                                      # either way). 1: numpy runs a batch as a loop of products anyway, and
-                                      # padding + a (b, Na, n) similarity block beyond the cache cost 2x on the
-                                      # demo; 16 (before) suited torch's batched matmul
-    coarse_gemm: Literal["numpy", "torch"] = "numpy"  # BLAS of that product: numpy's OpenBLAS | torch's MKL (before;
-                                      # 1.6-1.8x slower on an AMD EPYC, where MKL avoids its fast kernels)
     fine_gemm: Literal["numpy", "torch"] = "numpy"  # BLAS of the fine windows' batched products: numpy's | torch's
                                       # bmm (before; as fast, but the default path then needs torch: ~1.8 s
                                       # more to start each process). The sums round differently
@@ -168,9 +161,6 @@ class HomographyConfig:
     max_tentatives: NonNegInt = 256         # > 0: each RANSAC fit sees at most this many tentatives (evenly spread),
                                       # its inliers are then counted over ALL of them (the counts only rank
                                       # images); 0 = RANSAC on every tentative (paper)
-    prune: bool = False               # skip the RANSAC of images that cannot reach the top rerank_top even
-                                      # if every tentative were an inlier (exact: same top candidates; pruned
-                                      # nothing on real frames, whose images all have many tentatives)
     rerank_first: NonNegInt = 30            # > 0: verify only the first n shortlisted images, pose + DensePV their
                                       # top candidates, and stop there if the answer is accepted with
                                       # >= early_min_agreeing agreeing candidates; else verify the rest of

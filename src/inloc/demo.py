@@ -5,12 +5,16 @@ import os
 import time
 from pathlib import Path
 
+from .build import build_database
 from .config import Config
 from .datasets.inloc_layout import read_inloc_layout
 from .datasets.model import Query
+from .datasets.synthetic import generate
 from .evaluation.metrics import evaluate, format_table
 from .evaluation.plots import plot_recall_curves
-from .localizer import Localizer, LocalizationResult, build_database
+from .evaluation.report import write_report
+from .localizer import Localizer
+from .results import LocalizationResult
 
 
 def retrieval_only(results: list[LocalizationResult], loc: Localizer) -> dict:
@@ -22,8 +26,6 @@ def retrieval_only(results: list[LocalizationResult], loc: Localizer) -> dict:
 def run_demo(out: Path, building: str = "demo", seed: int = 0, config: Config | None = None,
              workers: int | None = None) -> dict:
     """``workers``: local processes for the build and the batch (default: the CPU cores, at most 4)."""
-    from .datasets.synthetic import generate
-
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     bdir = out / "building"
@@ -54,8 +56,6 @@ def run_demo(out: Path, building: str = "demo", seed: int = 0, config: Config | 
         print(f"\n== {name}\n{format_table(rep)}")
     plot_recall_curves(reports, out / "recall.png")
     print("[5/5] report")
-    from .evaluation.report import write_report
-
     page = write_report(res, loc, ref, floors, out / "report", methods=reports)
     times = sorted(r.timings.get("total", 0.0) for r in res)
     print(f"\nmedian time per query: {times[len(times) // 2]:.2f} s; total demo time {time.perf_counter() - t0:.0f} s")

@@ -1,8 +1,9 @@
-"""dask.distributed adapters over ``build_database`` and batch localization (extra ``inloc[distributed]``).
+"""dask.distributed back-ends for ``build_database`` and batch localization (extra ``inloc[distributed]``).
 
-Work is split into one task per shard of database images (build) and one task per query (localize).
-Workers only compute; the calling process is the single writer of the store, the results file and the
-log, so a distributed run produces exactly the files of a single-process run. Results are written as
+Work is split into one task per shard of database images (build: a ``ShardMapper``, ``inloc.build``) and
+one task per query (localize: a ``Backend``, ``inloc.batch``). Workers only compute; the calling process is
+the single writer of the store, the results file and the log (the build's and ``inloc.batch.run_batch``'s
+own paths), so a distributed run produces exactly the files of a single-process run. Results are written as
 tasks finish, so a lost worker, a failing task or an interrupt loses nothing that finished, and a re-run
 resumes (the store's missing shards; the queries not in the log).
 
@@ -11,16 +12,19 @@ Point it at a cluster with ``--scheduler tcp://host:8786`` (e.g. a ``dask-jobque
 """
 from __future__ import annotations
 
-import contextlib
 import json
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Iterator, Sequence
 
+from .batch import Backend, run_batch
+from .build import ShardMapper, build_database, compute_shard
 from .config import Config
 from .datasets.model import Query
-from .datasets.results import write_results
 from .errors import InLocError
+from .localizer import Localizer
+from .results import LocalizationResult
+from .runlog import TASK_FAILED
 
 
 @contextmanager
@@ -46,12 +50,10 @@ def client_for(scheduler: str | None = None, workers: int | None = None) -> Iter
 
 
 def _shard_task(i: int, images, config: Config, describer) -> tuple[int, list]:
-    from .localizer import compute_shard
-
     return i, compute_shard(images, config, describer)
 
 
-def dask_shard_mapper(client, retries: int = 2):
+def dask_shard_mapper(client, retries: int = 2) -> ShardMapper:
     """A ``map_shards`` for ``build_database`` that runs each shard as a dask task.
 
     Shards are yielded as they finish (the caller writes each one atomically, so an interrupt or a crash
@@ -97,73 +99,53 @@ def dask_shard_mapper(client, retries: int = 2):
 
 
 def build_database_distributed(source, config, out_dir, client, **kw):
-    from .localizer import build_database
-
+    """``build_database`` with each feature shard a dask task (``dask_shard_mapper``)."""
     return build_database(source, config, out_dir, map_shards=dask_shard_mapper(client), **kw)
 
 
-_WORKER_LOCALIZERS: dict[tuple, object] = {}
+_WORKER_LOCALIZERS: dict[tuple, Localizer] = {}
 
 
 def _localize_task(db_dir: str, config_json: str, query: Query) -> dict:
     """Runs on a worker: one Localizer per (database, config) per worker process, reused across queries."""
-    from .localizer import Localizer
-
     key = (db_dir, config_json)
     if key not in _WORKER_LOCALIZERS:
         _WORKER_LOCALIZERS[key] = Localizer(db_dir, Config.from_dict(json.loads(config_json)))
     return _WORKER_LOCALIZERS[key].localize(query).to_json()
 
 
-def localize_distributed(db_dir: str | Path, queries: Sequence[Query], client, config: Config | None = None,
-                         results_path: str | Path | None = None, progress: bool = True,
-                         log_path: str | Path | None = None):
-    """Localize ``queries`` with one dask task each; results in query order, written by this process.
+def dask_backend(client, db_dir: str | Path, config: Config) -> Backend:
+    """A batch ``Backend`` (``inloc.batch``) with one dask task per query, yielding results as tasks finish. A
+    task that raised, or whose worker was lost for good (``KilledWorker``), gives that query a 'failed' record
+    with the reason (evidence ``distributed_task_failed``: run again on resume). An interrupt, or the consumer
+    stopping, cancels the remaining tasks."""
+    cfg_json = json.dumps(config.to_dict())
+    db = str(Path(db_dir).resolve())
 
-    Like ``Localizer.localize_batch``: every finished query is appended to the JSON-lines log as it
-    completes (same format and lock, ``inloc.runlog``); queries already in the log are not run again. A task
-    that raised, or whose worker was lost for good (``KilledWorker``), gives that query a 'failed' record with
-    the reason (evidence ``distributed_task_failed``: such records are run again on resume). An interrupt
-    cancels the remaining tasks and leaves everything finished on disk."""
-    from dask.distributed import as_completed
-    from tqdm import tqdm
+    def run(queries: Sequence[Query]) -> Iterator[LocalizationResult]:
+        from dask.distributed import as_completed
 
-    from .localizer import LocalizationResult, Localizer
-    from .runlog import TASK_FAILED, RunLog
-
-    loc = Localizer(db_dir, config)  # validates the store here, and gives the effective config
-    loc.close()
-    cfg_json = json.dumps(loc.config.to_dict())
-    log_path = Path(log_path) if log_path else (Path(results_path).with_suffix(".log.jsonl")
-                                                if results_path else None)
-    out: list = [None] * len(queries)
-    with (RunLog(log_path) if log_path is not None else contextlib.nullcontext()) as log:
-        done = log.done if log is not None else {}
-        todo = []
-        for k, q in enumerate(queries):
-            if q.name in done:
-                out[k] = done[q.name]
-            else:
-                todo.append(k)
-        db = str(Path(db_dir).resolve())
-        futures = {client.submit(_localize_task, db, cfg_json, queries[k], pure=False): k for k in todo}
+        futures = {client.submit(_localize_task, db, cfg_json, q, pure=False): q for q in queries}
         try:
-            for fut in tqdm(as_completed(list(futures)), total=len(futures), desc="localize", disable=not progress):
-                k = futures.pop(fut)
+            for fut in as_completed(list(futures)):
+                q = futures.pop(fut)
                 try:
-                    r = LocalizationResult.from_json(fut.result())
+                    yield LocalizationResult.from_json(fut.result())
                 except Exception as e:  # the task raised or its worker was lost: this query fails alone
-                    r = LocalizationResult(queries[k].name, "failed", reason=f"distributed task failed: "
-                                           f"{type(e).__name__}: {e}", evidence={TASK_FAILED: type(e).__name__},
-                                           camera=queries[k].camera)
-                out[k] = r
-                if log is not None:
-                    log.write(r)
-        except BaseException:  # KeyboardInterrupt: stop the cluster's work; the log holds what finished
+                    yield LocalizationResult(q.name, "failed", reason=f"distributed task failed: "
+                                             f"{type(e).__name__}: {e}", evidence={TASK_FAILED: type(e).__name__},
+                                             camera=q.camera)
+        except BaseException:  # KeyboardInterrupt, or closed early: stop the cluster's work
             client.cancel(list(futures))
             raise
-        if results_path is not None:
-            results_path = Path(results_path)
-            write_results(results_path, {r.query: r.pose for r in out if r.localized})
-            loc.config.save(results_path.with_suffix(".config.json"))
-    return out
+    return run
+
+
+def localize_distributed(db_dir: str | Path, queries: Sequence[Query], client, config: Config | None = None,
+                         results_path: str | Path | None = None, progress: bool = True,
+                         log_path: str | Path | None = None) -> list[LocalizationResult]:
+    """Localize ``queries`` with one dask task each (``dask_backend``): ``inloc.batch.run_batch``'s log,
+    resumption and results file, written by this process; results in query order."""
+    loc = Localizer(db_dir, config)  # validates the store here, and gives the effective config
+    loc.close()
+    return run_batch(queries, dask_backend(client, db_dir, loc.config), loc.config, results_path, log_path, progress)

@@ -1,6 +1,6 @@
 """The JSON-lines run log of a localization batch: one ``LocalizationResult.to_json()`` per line, appended
-and flushed as each query finishes, read back to resume. Shared by ``Localizer.localize_batch`` and
-``inloc.distributed`` so both write and resume the same format.
+and flushed as each query finishes, read back to resume. Written by ``inloc.batch.run_batch`` whichever
+back-end computes the results (one process, local workers, dask).
 
 A log has one writer at a time: ``RunLog`` holds an exclusive ``fcntl.flock`` on it while open, and a second
 run writing the same log stops with an ``InLocError`` instead of interleaving lines. A last line cut short by
@@ -14,16 +14,15 @@ import os
 from pathlib import Path
 
 from .errors import InLocError
+from .results import LocalizationResult
 
 # evidence key of a record whose task died (``inloc.distributed``: lost worker, task error): not a verdict on
 # the query, so a resumed run (single-process or distributed) runs that query again
 TASK_FAILED = "distributed_task_failed"
 
 
-def parse_log(text: str, path: Path, allow_partial_last: bool = False) -> list:
+def parse_log(text: str, path: Path, allow_partial_last: bool = False) -> list[LocalizationResult]:
     """LocalizationResults of a log's text; a corrupt line raises InLocError naming its number."""
-    from .localizer import LocalizationResult
-
     lines = text.split("\n")
     out = []
     for ln, line in enumerate(lines, 1):
@@ -38,8 +37,8 @@ def parse_log(text: str, path: Path, allow_partial_last: bool = False) -> list:
     return out
 
 
-def read_log(path: str | Path) -> list:
-    """Every record of a log, in file order."""
+def read_log(path: str | Path) -> list[LocalizationResult]:
+    """Every record of a log, in file order (a last line cut short by a kill is ignored)."""
     p = Path(path)
     if not p.is_file():
         raise InLocError("log file not found", p)
@@ -69,7 +68,7 @@ class RunLog:
         self.done = {r.query: r for r in parse_log(text, self.path) if TASK_FAILED not in r.evidence}
         self._fh.seek(0, os.SEEK_END)
 
-    def write(self, result) -> None:
+    def write(self, result: LocalizationResult) -> None:
         self._fh.write(json.dumps(result.to_json()) + "\n")
         self._fh.flush()
         os.fsync(self._fh.fileno())  # on disk as soon as the query is done

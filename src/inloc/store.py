@@ -6,6 +6,7 @@ Layout of a store folder::
   source.json         where the dataset comes from (``inloc.datasets.source.SourceSpec``)
   names.json          database image names in index order, with floor and scan
   describer.h5        the global describer's learned state (DenseVLAD vocabulary + PCA), if any
+  build.json          the layout: ``shard_size`` (images per feature shard), ``n_images``, ``source``
   features/shard_NNNNN.h5   per-image dense grids + raw global descriptors, ``shard_size`` images each
   points/<scan>.{xyz,rgb}.npy   each scan's coloured points for DensePV, shuffled (fixed seed) and capped at
                       ``pv.max_points``, uncompressed: memory-mapped at query time instead of decoding a
@@ -47,6 +48,10 @@ from .datasets.source import SourceSpec
 from .errors import InLocError
 from .features.grids import _ARRAYS as GRID_ARRAYS
 from .features.grids import DenseGrids, grids_from_arrays, read_grids, write_grids
+
+# config keys of options since removed (their code only reproduced a measured-and-rejected alternative):
+# dropped from a store's config.json, so that stores built before their removal stay readable
+_REMOVED_KEYS = {"matching": ("coarse_batch", "coarse_gemm"), "homography": ("prune",)}
 
 
 def file_sha256(path: str | Path, chunk: int = 1 << 22) -> str:
@@ -109,6 +114,7 @@ class Store:
         self._lock = threading.Lock()
         self._layouts: dict[int, _Layout | None] = {}  # image index -> where its arrays are (see read_grids)
         self._maps: dict[Path, mmap.mmap] = {}          # shard file -> read-only map
+        self._shard_size: int | None = None             # from build.json, read once (``shard_size``)
 
     def __enter__(self) -> "Store":
         return self
@@ -125,6 +131,21 @@ class Store:
     index_path = property(lambda self: self.root / "index.faiss")
     complete_path = property(lambda self: self.root / "COMPLETE")
     weights_path = property(lambda self: self.root / "weights.json")
+    build_path = property(lambda self: self.root / "build.json")
+
+    # layout ------------------------------------------------------------------------------------
+    def write_build_info(self, shard_size: int, n_images: int, source: bool) -> None:
+        """The store's layout (``build.json``): readers find an image's shard from it (``shard_size``)."""
+        self.write_json(self.build_path, {"shard_size": int(shard_size), "n_images": int(n_images),
+                                          "source": bool(source)})
+        self._shard_size = None
+
+    @property
+    def shard_size(self) -> int:
+        """Images per feature shard, as the build wrote it in ``build.json``."""
+        if self._shard_size is None:
+            self._shard_size = int(self.read_json(self.build_path)["shard_size"])
+        return self._shard_size
 
     # CNN weights pinning ---------------------------------------------------------------------------
     def pin_weights(self, weights_file: str | Path) -> None:
@@ -207,10 +228,10 @@ class Store:
 
     def missing_files(self) -> list[Path]:
         """Files a complete store must hold that are not there (e.g. a folder deleted half-way)."""
-        need = [self.config_path, self.names_path, self.global_path, self.index_path, self.root / "build.json"]
+        need = [self.config_path, self.names_path, self.global_path, self.index_path, self.build_path]
         missing = [p for p in need if not p.is_file()]
-        if (self.root / "build.json").is_file():
-            b = self.read_json(self.root / "build.json")
+        if self.build_path.is_file():
+            b = self.read_json(self.build_path)
             if b.get("source", False) and not self.source_path.is_file():  # built from a re-openable source
                 missing.append(self.source_path)
             n_shards = -(-int(b["n_images"]) // int(b["shard_size"]))
@@ -233,7 +254,17 @@ class Store:
             raise InLocError(f"corrupt store file ({e})", path) from None
 
     def read_config(self) -> Config:
-        return Config.load(self.config_path)
+        """The build's config (keys of options removed since then are dropped: ``_REMOVED_KEYS``)."""
+        d = self.read_json(self.config_path)
+        if isinstance(d, dict):
+            for section, keys in _REMOVED_KEYS.items():
+                for k in keys:
+                    if isinstance(d.get(section), dict):
+                        d[section].pop(k, None)
+        try:
+            return Config.from_dict(d)
+        except InLocError as e:
+            raise InLocError(str(e), self.config_path) from None
 
     def read_source(self) -> SourceSpec:
         return SourceSpec(**self.read_json(self.source_path))
@@ -294,17 +325,18 @@ class Store:
             self._handles.setdefault(me, {})[i] = f
         return f
 
-    def _layout(self, index: int, shard_size: int) -> "_Layout | None":
+    def _layout(self, index: int) -> "_Layout | None":
         """Where image ``index``'s arrays lie in its shard file (found once, through h5py), or None when one
         is not a plain contiguous dataset (chunked, filtered: read through h5py then)."""
         with self._lock:
             if index in self._layouts:
                 return self._layouts[index]
-        key = f"{index % shard_size:06d}"
-        f = self._shard_handle(index // shard_size)
+        n = self.shard_size
+        key = f"{index % n:06d}"
+        f = self._shard_handle(index // n)
         if key not in f:
             raise InLocError(f"database image {index} is not in its feature shard (damaged store?)", f.filename)
-        lay = _Layout.of(f, key, self.shard_path(index // shard_size))
+        lay = _Layout.of(f, key, self.shard_path(index // n))
         with self._lock:
             self._layouts[index] = lay
         return lay
@@ -320,38 +352,38 @@ class Store:
         n = int(np.prod(shape))
         return np.frombuffer(mm, dtype, n, off).reshape(shape) if n else np.zeros(shape, dtype)
 
-    def _item(self, index: int, shard_size: int) -> h5py.Group:
-        key = f"{index % shard_size:06d}"
-        f = self._shard_handle(index // shard_size)
+    def _item(self, index: int) -> h5py.Group:
+        n = self.shard_size
+        key = f"{index % n:06d}"
+        f = self._shard_handle(index // n)
         if key not in f:
             raise InLocError(f"database image {index} is not in its feature shard (damaged store?)", f.filename)
         return f[key]
 
-    def read_grids(self, index: int, shard_size: int, coarse_only: bool = False,
-                   fine_float16: bool = False) -> DenseGrids:
+    def read_grids(self, index: int, *, coarse_only: bool = False, fine_float16: bool = False) -> DenseGrids:
         """Dense grids of the database image at ``index`` (index order = names.json); ``fine_float16``:
         see ``inloc.features.grids.read_grids``."""
-        lay = self._layout(index, shard_size)
+        lay = self._layout(index)
         if lay is None:
-            return read_grids(self._item(index, shard_size)["grids"], coarse_only, fine_float16)
+            return read_grids(self._item(index)["grids"], coarse_only, fine_float16)
         names = GRID_ARRAYS[:3] if coarse_only else GRID_ARRAYS
         fine = lay.extents["fine"]
         return grids_from_arrays({n: self._view(lay, n) for n in names}, lay.shapes, fine[1][1], fine[2],
                                  coarse_only, fine_float16)
 
-    def fine_cells(self, index: int, shard_size: int) -> int:
+    def fine_cells(self, index: int) -> int:
         """Number of fine grid cells of image ``index`` (from the dataset's shape: nothing is read)."""
-        lay = self._layout(index, shard_size)
+        lay = self._layout(index)
         if lay is not None:
             return int(lay.extents["fine"][1][0])
-        return int(self._shard_handle(index // shard_size)[f"{index % shard_size:06d}"]["grids"]["fine"].shape[0])
+        return int(self._item(index)["grids"]["fine"].shape[0])
 
-    def read_fine_xyz(self, index: int, shard_size: int) -> np.ndarray | None:
+    def read_fine_xyz(self, index: int) -> np.ndarray | None:
         """World points at the fine cell centres of image ``index``, or None (a store built without them)."""
-        lay = self._layout(index, shard_size)
+        lay = self._layout(index)
         if lay is not None:
             return self._view(lay, "fine_xyz") if "fine_xyz" in lay.extents else None
-        g = self._item(index, shard_size)
+        g = self._item(index)
         return g["fine_xyz"][()] if "fine_xyz" in g else None
 
     def close(self) -> None:

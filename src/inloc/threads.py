@@ -11,6 +11,10 @@ from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import TypeVar
 
+import cv2
+import faiss
+from threadpoolctl import threadpool_limits
+
 A = TypeVar("A")
 B = TypeVar("B")
 
@@ -25,8 +29,6 @@ def pin_this_thread() -> None:
     multi-threaded in a pool thread or a batch's stream thread: oversubscribed cores, and sums rounded
     differently from the same call on a pinned thread (answers that depend on which thread ran the query)."""
     if _OMP_PINNED:
-        import faiss
-
         faiss.omp_set_num_threads(1)
         torch = sys.modules.get("torch")  # MKL also follows the thread's own count (measured: 2 cores busy)
         if torch is not None:
@@ -57,10 +59,6 @@ def pin_library_threads() -> None:
     caller parallelises over independent items (``thread_map``, worker processes) instead, and pools nested
     in those threads oversubscribe the cores (measured on a loaded 2-core machine: faiss' OpenMP search 7x
     and numpy's (N, 3) @ (3, 3) through multi-threaded OpenBLAS 3x slower, wall)."""
-    import cv2
-    import faiss
-    from threadpoolctl import threadpool_limits
-
     global _OMP_PINNED
     threadpool_limits(1)  # BLAS (numpy's OpenBLAS) and OpenMP pools that threadpoolctl knows
     cv2.setNumThreads(1)

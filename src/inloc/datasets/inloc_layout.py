@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 import scipy.io
 
-from ..errors import InLocError
+from ..errors import InLocError, report_bad
 from ..geometry import Camera, Pose
 from . import imageio
 from .matfile import load_cell, load_mat, mat_variables
@@ -213,8 +213,6 @@ def read_inloc_layout(root: str | Path, query_camera: Camera | None = None,
     missing or broken alignment) are all found in one pass: an InLocError lists every one, or, with
     ``skip_bad``, each is left out with a warning. A query image that cannot be read is kept as a query
     with its ``problem`` (it fails alone when localized)."""
-    from .rgbd_frames import report_bad
-
     root = Path(root)
     cut_root = root / "database" / "cutouts"
     if not cut_root.is_dir():

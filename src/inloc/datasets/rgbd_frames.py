@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import InLocError
+from ..errors import InLocError, report_bad
 from ..geometry import Camera, Pose
 from . import imageio
 from .model import DatabaseImage, Dataset, Query, Scan
@@ -122,9 +122,7 @@ def list_frames(root: str | Path) -> dict[int, Path]:
 
 def frame_size(root: str | Path) -> tuple[int, int]:
     """(width, height) of the first colour image (header only)."""
-    from .inloc_layout import image_size
-
-    return image_size(next(iter(list_frames(root).values())))
+    return imageio.image_size(next(iter(list_frames(root).values())))
 
 
 def select_frames(numbers: list[int], frames: slice | range | None) -> list[int]:
@@ -246,20 +244,6 @@ class FramePoints:
 
 
 # ------------------------------------------------------------------------------------------- reader
-def report_bad(bad: list[InLocError], skip: bool, root: Path) -> None:
-    """Every bad input of a dataset at once: one InLocError listing them all, or (``skip``) a warning each."""
-    if not bad:
-        return
-    if skip:
-        import warnings
-
-        for e in bad:
-            warnings.warn(f"skipped: {e}", stacklevel=3)
-        return
-    raise InLocError(f"{len(bad)} bad input(s), fix them or pass --skip-bad (skip_bad=True) to leave them out:\n  "
-                     + "\n  ".join(str(e) for e in bad), root)
-
-
 def read_rgbd_frames(root: str | Path, frames: slice | range | None, color_camera: Camera,
                      depth_camera: Camera, depth_to_color: Pose | None = None, registered: bool = False,
                      depth_scale: float = 1000.0, floor: str = "scene", as_queries: bool = False,
@@ -285,10 +269,8 @@ def read_rgbd_frames(root: str | Path, frames: slice | range | None, color_camer
     if registered and (depth_camera.width, depth_camera.height) != (color_camera.width, color_camera.height):
         raise InLocError("registered depth must have the colour image size", root)
     first = all_frames[chosen[0]]
-    from .inloc_layout import image_size
-
-    if image_size(first) != (color_camera.width, color_camera.height):
-        raise InLocError(f"colour image is {image_size(first)}, colour camera is "
+    if imageio.image_size(first) != (color_camera.width, color_camera.height):
+        raise InLocError(f"colour image is {imageio.image_size(first)}, colour camera is "
                          f"{color_camera.width}x{color_camera.height}", first)
     database: list[DatabaseImage] = []
     queries: list[Query] = []

@@ -12,7 +12,13 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
+import numpy as np
+
 from ..errors import InLocError
+from ..geometry import Pose
+from . import rgbd_frames as rf
+from .imageio import read_matrix
+from .inloc_layout import read_inloc_layout
 from .model import Dataset
 
 
@@ -53,19 +59,15 @@ def make_spec(root: str | Path, **kw) -> SourceSpec:
 def load_source(spec: SourceSpec, as_queries: bool = False) -> Dataset:
     """Open the dataset a spec names (database side, or its frames as queries for ``rgbd``)."""
     if spec.kind == "inloc":
-        from .inloc_layout import read_inloc_layout
-
         return read_inloc_layout(spec.root, skip_bad=spec.skip_bad)
     if spec.kind == "rgbd":
-        from . import rgbd_frames as rf
-
         color, depth, d2c = _rgbd_calibration(spec)
         return rf.read_rgbd_frames(spec.root, rf.parse_frame_range(spec.frames), color_camera=color,
                                    depth_camera=depth, depth_to_color=d2c, registered=spec.registered,
                                    floor=spec.floor, as_queries=as_queries,
                                    skip_bad=spec.skip_bad)
     if spec.kind == "kapture":
-        from ..interchange.kapture_io import read_kapture
+        from ..interchange.kapture_io import read_kapture  # optional: the kapture package
 
         return read_kapture(spec.root, spec.floor, as_queries=as_queries)
     raise InLocError(f"unknown dataset kind {spec.kind!r}")
@@ -74,11 +76,6 @@ def load_source(spec: SourceSpec, as_queries: bool = False) -> Dataset:
 def _rgbd_calibration(spec: SourceSpec):
     """(colour Camera, depth Camera, depth->colour Pose | None) of an ``rgbd`` spec. Defaults: the
     7-Scenes Kinect calibration (colour) and ``camera-intrinsics.txt`` of the folder (depth)."""
-    import numpy as np
-
-    from ..geometry import Pose
-    from . import rgbd_frames as rf
-
     root = Path(spec.root)
     w, h = rf.frame_size(root)
     color = (rf.parse_intrinsics(spec.color_intrinsics, w, h) if spec.color_intrinsics
@@ -95,8 +92,6 @@ def _rgbd_calibration(spec: SourceSpec):
     if spec.depth_to_color is None:
         d2c = rf.SEVEN_SCENES_KINECT.depth_to_color
     elif Path(spec.depth_to_color).is_file():
-        from .imageio import read_matrix
-
         d2c = Pose.from_matrix(read_matrix(spec.depth_to_color, (4, 4)))
     else:
         try:

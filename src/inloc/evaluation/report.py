@@ -22,7 +22,8 @@ from .metrics import EvalReport, evaluate, format_table  # noqa: E402
 from .plots import plot_recall_curves  # noqa: E402
 
 if TYPE_CHECKING:
-    from ..localizer import LocalizationResult, Localizer
+    from ..localizer import Localizer
+    from ..results import LocalizationResult
 
 THUMB_W = 320
 

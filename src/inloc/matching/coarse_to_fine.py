@@ -107,48 +107,28 @@ class CoarseCells:
         return self.idx.nbytes + self.desc.nbytes + self.all_xy.nbytes
 
 
-def coarse_mutual_nn_many(q: CoarseCells, dbs: Sequence[CoarseCells], batch: int = 16, gemm: str = "numpy"
-                          ) -> list[tuple[np.ndarray, np.ndarray]]:
+def coarse_mutual_nn_many(q: CoarseCells, dbs: Sequence[CoarseCells]) -> list[tuple[np.ndarray, np.ndarray]]:
     """Coarse mutual-NN pairs (query cell, database cell) and their similarities, of one query against
-    many database images: one batched matrix product per ``batch`` images (zero-padded to the largest,
-    padding masked) instead of a small product per image. ``gemm`` (``matching.coarse_gemm``): whose BLAS
-    computes the product, numpy's (OpenBLAS) or torch's (MKL); the sums are rounded differently."""
-    if gemm not in ("numpy", "torch"):
-        raise InLocError(f"matching.coarse_gemm must be 'numpy' or 'torch', got {gemm!r}")
+    each of many database images: one (1, Na, Nb) matrix product per image (numpy's BLAS; batching images
+    into one padded product was measured 2x slower, torch's BLAS 1.6-1.8x slower)."""
     out: list[tuple[np.ndarray, np.ndarray]] = []
     empty = (np.zeros((0, 2), np.int64), np.zeros(0, np.float32))
-    torch = _torch() if gemm == "torch" else None
-    A = torch.from_numpy(q.desc) if torch is not None else q.desc
-    for s in range(0, len(dbs), max(1, batch)):
-        chunk = dbs[s:s + max(1, batch)]
-        n = max(len(c.idx) for c in chunk)
+    for c in dbs:
+        n = len(c.idx)
         if len(q.idx) == 0 or n == 0:
-            out += [empty] * len(chunk)
+            out.append(empty)
             continue
-        if len(chunk) == 1:  # nothing to pad
-            B = chunk[0].desc[None]
-        else:
-            B = np.zeros((len(chunk), n, q.desc.shape[1]), np.float32)
-            for k, c in enumerate(chunk):
-                B[k, :len(c.idx)] = c.desc
-        if torch is not None:
-            S = torch.matmul(A, torch.from_numpy(B).transpose(1, 2)).numpy()   # (b, Na, n)
-        else:
-            S = np.matmul(A, B.transpose(0, 2, 1))
-        cols = np.arange(n)[None, :] < np.array([len(c.idx) for c in chunk])[:, None]  # padding: invalid
-        b, i, j, sim = masked_mutual_best(S, np.ones(S.shape[:2], bool), cols)
-        bounds = np.searchsorted(b, np.arange(len(chunk) + 1))
-        for k, c in enumerate(chunk):
-            r = slice(bounds[k], bounds[k + 1])
-            out.append((np.stack([q.idx[i[r]], c.idx[j[r]]], 1).astype(np.int64), sim[r].astype(np.float32)))
+        S = np.matmul(q.desc, c.desc[None].transpose(0, 2, 1))    # (1, Na, n)
+        _, i, j, sim = masked_mutual_best(S, np.ones(S.shape[:2], bool), np.ones((1, n), bool))
+        out.append((np.stack([q.idx[i], c.idx[j]], 1).astype(np.int64), sim.astype(np.float32)))
     return out
 
 
-def coarse_mutual_nn(q: DenseGrids, db: DenseGrids, gemm: str = "numpy") -> np.ndarray:
+def coarse_mutual_nn(q: DenseGrids, db: DenseGrids) -> np.ndarray:
     """(Mc, 2) mutual-NN pairs of valid coarse cells (query index, database index)."""
     if q.binary != db.binary:
         raise InLocError("coarse_mutual_nn: one grid is binary, the other float")
-    return coarse_mutual_nn_many(CoarseCells.of(q), [CoarseCells.of(db)], 1, gemm)[0][0]
+    return coarse_mutual_nn_many(CoarseCells.of(q), [CoarseCells.of(db)])[0][0]
 
 
 def coarse_matches(q: DenseGrids, db: DenseGrids) -> Matches:
@@ -193,12 +173,12 @@ def fine_windows(g: DenseGrids, coarse_idx: np.ndarray, n: int) -> np.ndarray:
 
 
 def _torch():
-    """torch, imported on demand: only the ``"torch"`` product settings need it (the default path does not,
+    """torch, imported on demand: only ``matching.fine_gemm = "torch"`` needs it (the default path does not,
     so a process starts ~1.8 s faster and torch stays an optional dependency)."""
     try:
         import torch
     except ImportError as e:
-        raise InLocError("matching.coarse_gemm / fine_gemm = 'torch' needs torch (pip install torch)") from e
+        raise InLocError("matching.fine_gemm = 'torch' needs torch (pip install torch)") from e
     pin_this_thread()  # a pinned process pins torch's threads once it is loaded
     return torch
 
@@ -411,7 +391,7 @@ def match_coarse_to_fine(q: DenseGrids, db: DenseGrids, cfg: MatchingConfig,
         raise InLocError(f"incompatible grids: query {q.coarse.dtype}{q.coarse.shape[1:]} / "
                          f"{q.fine.shape[1:]}, database {db.coarse.dtype}{db.coarse.shape[1:]} / "
                          f"{db.fine.shape[1:]}")
-    cp = coarse_mutual_nn(q, db, cfg.coarse_gemm) if coarse_pairs is None else coarse_pairs
+    cp = coarse_mutual_nn(q, db) if coarse_pairs is None else coarse_pairs
     if len(cp) == 0:
         return _empty(cp)
     k = max(1, int(cfg.fine_subsample))

@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 
 import cv2
@@ -170,6 +170,24 @@ class DenseVLAD:
         if self.cfg.whiten:
             self.fit_whitening(raws[self._whiten_choice(count)])
         return self.whiten(raws)
+
+    # ---------------------------------------------------- the build's steps (``GlobalDescriber``)
+    @property
+    def learn_images(self) -> int:
+        """Database images (evenly spread) the vocabulary is learned on (``vocab_images``)."""
+        return int(self.cfg.vocab_images)
+
+    def learn(self, images: Sequence[np.ndarray]) -> None:
+        """Learn the vocabulary (whitening is learned later, from the stored raw VLADs)."""
+        self._fit_vocabulary(images)
+
+    def learn_whitening(self, raws: np.ndarray) -> bool:
+        """PCA-whitening from the (N, D) raw database VLADs (a seeded sample of ``whiten_train`` of them);
+        False (nothing learned) when whitening is off."""
+        if not self.cfg.whiten:
+            return False
+        self.fit_whitening(raws[self._whiten_choice(len(raws))])
+        return True
 
     def _reiterable(self, images: Iterable[np.ndarray]) -> Iterable[np.ndarray]:
         if isinstance(images, Iterator):

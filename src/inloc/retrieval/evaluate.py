@@ -14,13 +14,19 @@ within ``fallback_angle_deg``).
 """
 from __future__ import annotations
 
+import json
+import time
 from collections.abc import Callable, Mapping, Sequence
 
 import numpy as np
 
 from ..config import Config, RetrievalGTConfig
+from ..datasets.imageio import write_text
+from ..datasets.inloc_layout import read_inloc_layout
 from ..datasets.model import DatabaseImage, Dataset, Query
 from ..errors import InLocError
+from . import make_global_describer
+from .index import GlobalIndex
 
 DEFAULT_NS = (1, 5, 10, 20, 50, 100)
 
@@ -140,9 +146,6 @@ def shortlist_dataset(dataset: Dataset, cfg: Config, top_k: int | None = None,
                       database_descriptors: np.ndarray | None = None,
                       progress: Callable | None = None) -> dict[str, list[str]]:
     """Describe (and fit) the database with the configured retriever, index it, shortlist every query."""
-    from . import make_global_describer
-    from .index import GlobalIndex
-
     desc = describer or make_global_describer(cfg)
     D = database_descriptors if database_descriptors is not None else describe_database(dataset, desc, progress)
     index = GlobalIndex(D.shape[1])
@@ -177,12 +180,6 @@ class _LazyImages:
 def evaluate_retrieval_cli(root: str, cfg: Config, top_k: int | None = None, restrict_floor: bool = False,
                            json_out: str | None = None) -> str:
     """`inloc evaluate-retrieval`: read an InLoc layout, shortlist, score; returns the printed table."""
-    import json
-    import time
-
-    from ..datasets.imageio import write_text
-    from ..datasets.inloc_layout import read_inloc_layout
-
     ds = read_inloc_layout(root)
     if not any(q.pose is not None for q in ds.queries):
         raise InLocError("no query has a reference pose: nothing to evaluate", root)

@@ -34,6 +34,22 @@ class NetVLADDescriber:
     def fit(self, images=None) -> "NetVLADDescriber":
         return self
 
+    # the build's steps (``GlobalDescriber``): nothing is learned, raw = final descriptor
+    learn_images = 0
+
+    def learn(self, images=None) -> None:
+        """Nothing to learn (the network is trained)."""
+
+    def learn_whitening(self, raws: np.ndarray) -> bool:
+        return False
+
+    def whiten(self, raws: np.ndarray) -> np.ndarray:
+        """Identity: NetVLAD's descriptors are final."""
+        return raws
+
+    def describe_raw(self, rgb: np.ndarray) -> np.ndarray:
+        return self.describe(rgb)
+
     def describe(self, rgb: np.ndarray) -> np.ndarray:
         return self.model.describe(resize_max_side(np.asarray(rgb), self.max_side)).astype(np.float32)
 

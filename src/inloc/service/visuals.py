@@ -13,7 +13,8 @@ from ..errors import InLocError
 from ..geometry import Pose
 
 if TYPE_CHECKING:
-    from ..localizer import LocalizationResult, Localizer
+    from ..localizer import Localizer
+    from ..results import LocalizationResult
 
 
 def encode_jpeg(rgb: np.ndarray, quality: int = 90) -> bytes:

@@ -13,7 +13,7 @@ The candidate with the highest score is the answer (``select_best``).
 """
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 
 import cv2
@@ -22,7 +22,7 @@ import numpy as np
 from ..config import PVConfig
 from ..errors import InLocError
 from ..features.dense_sift import DenseDescriptors, dense_sift, descriptor_centres, to_gray
-from ..geometry import Camera, Pose
+from ..geometry import Camera, Pose, pose_error
 from ..threads import thread_map
 from .points import Points
 from .render import Rendering, fill_holes, render_camera, render_points
@@ -161,6 +161,36 @@ def verify_candidates(query_rgb: np.ndarray, query_camera: Camera, poses: Sequen
 
     scored = dict(zip(todo, thread_map(score, todo, threads)))
     return [scored[i] if i in scored else failed("no pose") for i in range(len(poses))]
+
+
+def dedup_poses(todo: Sequence[int], scored: Sequence[int], poses: Mapping[int, Pose | None],
+                floors: Mapping[int, str | None], cfg: PVConfig) -> tuple[list[int], dict[int, int]]:
+    """Which candidates of ``todo`` DensePV must render, and which share another's rendering and score.
+
+    With ``cfg.dedup_position_m`` > 0, a candidate whose pose agrees with that of an earlier one (within
+    ``dedup_position_m`` and ``dedup_rotation_deg``, same floor) shares its score instead of being rendered
+    again: the first such candidate among ``scored`` (already scored, in their order) and then the ones of
+    ``todo`` to be rendered before it. ``poses`` and ``floors`` are keyed like ``todo`` and ``scored``.
+    Returns (to render, in ``todo``'s order; {candidate: the candidate whose score it shares})."""
+    dedup = cfg.dedup_position_m > 0
+    render: list[int] = []
+    share: dict[int, int] = {}
+    for k in todo:
+        p = poses[k]
+        rep = None
+        if dedup and p is not None:
+            for j in [*scored, *render]:
+                pj = poses[j]
+                if pj is not None and floors[j] == floors[k]:
+                    dt, dr = pose_error(pj, p)
+                    if dt <= cfg.dedup_position_m and dr <= cfg.dedup_rotation_deg:
+                        rep = j
+                        break
+        if rep is None:
+            render.append(k)
+        else:
+            share[k] = rep
+    return render, share
 
 
 def select_best(results: Sequence[PVResult]) -> int | None:
