@@ -165,12 +165,12 @@ def test_coarse_cells_cache_is_byte_bounded_lru():
         return CoarseCells(np.arange(10), np.full((10, 4), i, np.float32), np.zeros((10, 2), np.float32), (8, 8))
 
     one = cells(0).nbytes()
-    cache = CoarseCellsCache(2 * one)
+    cache = CoarseCellsCache()
     loads = []
-    get = lambda i: cache.get(i, lambda: loads.append(i) or cells(i))  # noqa: E731
+    get = lambda i: cache.get(i, lambda: loads.append(i) or cells(i), 2 * one)  # noqa: E731
     get(0), get(1), get(0), get(2)            # 1 is the least recently used when 2 comes in
     assert list(cache.cells) == [0, 2] and cache.nbytes == 2 * one and loads == [0, 1, 2]
     assert get(0).desc[0, 0] == 0 and loads == [0, 1, 2]
-    tiny = CoarseCellsCache(0)
-    tiny.get(5, lambda: cells(5))
+    tiny = CoarseCellsCache()
+    tiny.get(5, lambda: cells(5), 0)
     assert list(tiny.cells) == [5]            # one entry always stays

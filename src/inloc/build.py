@@ -53,7 +53,7 @@ def load_cnn(config: Config):
     """The VGG16/NetVLAD network when the config needs it (paper preset), else None. ONE instance serves
     the dense features and the global describer (``make_global_describer(cfg, cnn)``)."""
     if config.retrieval.method == "netvlad" or config.dense.kind == "vgg16":
-        from .features.vgg16 import load_netvlad
+        from .features.vgg16 import load_netvlad  # optional: torch
 
         return load_netvlad(config.retrieval.netvlad_weights, config.retrieval.netvlad_format)
     return None

@@ -112,8 +112,7 @@ class Localizer:
         self.index = GlobalIndex.load(self.store.index_path)
         self._points = CandidatePoints(dataset.scans, self.db, cfg.pv, stored=self.store.read_points,
                                        stored_cells=self.store.read_cells)
-        self._coarse = CoarseCellsCache(cfg.matching.coarse_cache_mb * 2**20)
-        self._search = ProgressiveSearch.of(cfg.homography)
+        self._coarse = CoarseCellsCache()
         if cfg.pin_library_threads:
             pin_library_threads()
 
@@ -157,7 +156,8 @@ class Localizer:
 
     def _coarse_cells(self, i: int) -> CoarseCells:
         """Coarse-level matching input of database image ``i``, through the byte-bounded LRU."""
-        return self._coarse.get(i, lambda: CoarseCells.of(self.store.read_grids(i, coarse_only=True)))
+        return self._coarse.get(i, lambda: CoarseCells.of(self.store.read_grids(i, coarse_only=True)),
+                                self.config.matching.coarse_cache_mb * 2**20)
 
     def with_threads(self, n: int) -> "Localizer":
         """This Localizer with ``num_threads = n``: the same store, database, models and caches (all
@@ -207,21 +207,22 @@ class Localizer:
             return LocalizationResult(query.name, "failed", reason="retrieval returned no candidates",
                                       timings=timer.timings)
         st = _QueryState(rgb, cam, grids, idx, scores)
-        for stage in self._search.stages(len(idx)):  # the head of the shortlist first, the rest if needed
+        search = ProgressiveSearch.of(cfg.homography)
+        for stage in search.stages(len(idx)):  # the head of the shortlist first, the rest if needed
             self._verify_shortlist(st, stage.n, timer)
             order = self._ranked(st, stage.top)
             with timer("matching"):
                 self._fine_matches(st, order)
             with timer("pnp"):
                 self._poses(st, order)
-            if not self._search.worth_scoring(stage, lambda: [c.evidence() for c in self._candidates(st, order)],
-                                              cfg.acceptance):
+            if not search.worth_scoring(stage, lambda: [c.evidence() for c in self._candidates(st, order)],
+                                        cfg.acceptance):
                 continue  # no early answer possible: the head's DensePV would be wasted
             with timer("pv"):
                 self._densepv(st, order)
             cands = self._candidates(st, order)
             dec = self._decide(cands)
-            if self._search.stops(stage, dec):
+            if search.stops(stage, dec):
                 break
         timer.timings["total"] = time.perf_counter() - t0
         res = LocalizationResult(query.name, "failed", candidates=cands, shortlist=shortlist,

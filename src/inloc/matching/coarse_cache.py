@@ -14,16 +14,17 @@ from .coarse_to_fine import CoarseCells
 
 
 class CoarseCellsCache:
-    """``get(i, load)``: image ``i``'s cells, from the cache or ``load()``; the least recently used are
-    evicted beyond ``max_bytes`` (one entry always stays). Thread-safe: the coarse stage runs on threads."""
+    """``get(i, load, max_bytes)``: image ``i``'s cells, from the cache or ``load()``; the least recently used
+    are evicted beyond ``max_bytes`` (one entry always stays). Thread-safe: the coarse stage runs on threads."""
 
-    def __init__(self, max_bytes: int) -> None:
-        self.max_bytes = int(max_bytes)
+    def __init__(self) -> None:
         self.cells: OrderedDict[int, CoarseCells] = OrderedDict()
         self.nbytes = 0
         self._lock = threading.Lock()
 
-    def get(self, i: int, load: Callable[[], CoarseCells]) -> CoarseCells:
+    def get(self, i: int, load: Callable[[], CoarseCells], max_bytes: int) -> CoarseCells:
+        """``max_bytes``: the caller's current budget (``matching.coarse_cache_mb``; a Localizer's config may
+        be replaced between queries)."""
         with self._lock:
             if i in self.cells:
                 self.cells.move_to_end(i)
@@ -33,6 +34,6 @@ class CoarseCellsCache:
             if i not in self.cells:
                 self.cells[i] = c
                 self.nbytes += c.nbytes()
-            while self.nbytes > self.max_bytes and len(self.cells) > 1:
+            while self.nbytes > max_bytes and len(self.cells) > 1:
                 self.nbytes -= self.cells.popitem(last=False)[1].nbytes()
         return c

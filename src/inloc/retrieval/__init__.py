@@ -56,7 +56,7 @@ def make_global_describer(cfg: Config, model=None):
     if r.method == "densevlad":
         return DenseVLAD(r.densevlad)
     if r.method == "netvlad":
-        from .netvlad import NetVLADDescriber
+        from .netvlad import NetVLADDescriber  # optional: torch
 
         return NetVLADDescriber(r.netvlad_weights, r.netvlad_format, cfg.image.max_side,
                                 r.netvlad_bf16, r.netvlad_channels_last, model=model)
@@ -66,7 +66,7 @@ def make_global_describer(cfg: Config, model=None):
 def load_global_describer(cfg: Config, path: str | Path):
     """Reload a describer saved by ``describer.save(path)`` (type from ``cfg.retrieval.method``)."""
     if cfg.retrieval.method == "netvlad":
-        from .netvlad import NetVLADDescriber
+        from .netvlad import NetVLADDescriber  # optional: torch
 
         return NetVLADDescriber.load(path)
     if cfg.retrieval.method == "densevlad":
