@@ -203,7 +203,7 @@ def test_coarse_grid_cache_is_bounded_and_exact(tiny_db):
     assert loc._coarse_cells(0) is a                               # served from memory
     ref = loc.store.read_grids(0, coarse_only=True)
     assert np.array_equal(a.desc, ref.coarse[ref.coarse_valid]) and np.array_equal(a.idx, np.flatnonzero(ref.coarse_valid))
-    two = loc._with_threads(2)  # shares the cache, its byte count included
+    two = loc.with_threads(2)  # shares the cache, its byte count included
     assert two.config.num_threads == 2 and two._coarse is loc._coarse and two.store is loc.store
     for c in (loc.config, two.config):
         c.matching.coarse_cache_mb = 2 * a.nbytes() / 2**20         # room for two images
