@@ -321,12 +321,12 @@ def test_store_has_one_handle_per_thread_and_closes_them_all(tiny_building, tmp_
     build_database(Dataset("sub", full.database[:8], [], full.scans), cfg, tmp_path / "db", shard_size=4,
                    progress=False)
     with Store(tmp_path / "db") as s:
-        main_grids = s.read_grids(5, 4)
+        main_grids = s.read_grids(5)
         seen = {}
         both_alive = threading.Barrier(2)  # so the two threads have distinct ids
 
         def read():
-            g = s.read_grids(5, 4)
+            g = s.read_grids(5)
             seen[threading.get_ident()] = (s._shard_handle(1), g)
             both_alive.wait(timeout=30)
 
@@ -342,7 +342,7 @@ def test_store_has_one_handle_per_thread_and_closes_them_all(tiny_building, tmp_
         open_now = [h for per in s._handles.values() for h in per.values()]
     assert open_now and not any(h.id.valid for h in open_now)  # leaving the block closed every one
     assert s._handles == {}
-    assert np.array_equal(s.read_grids(5, 4).fine, main_grids.fine)  # and it can still be read
+    assert np.array_equal(s.read_grids(5).fine, main_grids.fine)  # and it can still be read
     s.close()
 
 
@@ -355,23 +355,23 @@ def test_store_reads_mapped_arrays_equal_to_h5py_and_falls_back_for_chunked_data
     from inloc.store import Store, _Layout
 
     with Store(tiny_db) as s:
-        ss = s.read_json(s.root / "build.json")["shard_size"]
+        assert s.shard_size == s.read_json(s.root / "build.json")["shard_size"]  # the Store reads its layout
         for i in (0, 3):
-            item = s._item(i, ss)
+            item = s._item(i)
             slow = read_grids(item["grids"], fine_float16=True)
-            fast = s.read_grids(i, ss, fine_float16=True)
-            assert s._layout(i, ss) is not None
+            fast = s.read_grids(i, fine_float16=True)
+            assert s._layout(i) is not None
             for name in ("coarse", "coarse_xy", "coarse_valid", "fine", "fine_xy", "fine_valid"):
                 a, b = getattr(slow, name), getattr(fast, name)
                 assert a.dtype == b.dtype and np.array_equal(a, b), name
             assert fast.coarse_shape == slow.coarse_shape and fast.fine_shape == slow.fine_shape
             assert fast.image_size == slow.image_size
             assert not fast.fine.flags.writeable          # a view of the map: writing would raise
-            assert np.array_equal(s.read_fine_xyz(i, ss), item["fine_xyz"][()], equal_nan=True)
-            assert s.fine_cells(i, ss) == len(slow.fine)
-            coarse = s.read_grids(i, ss, coarse_only=True)
+            assert np.array_equal(s.read_fine_xyz(i), item["fine_xyz"][()], equal_nan=True)
+            assert s.fine_cells(i) == len(slow.fine)
+            coarse = s.read_grids(i, coarse_only=True)
             assert np.array_equal(coarse.coarse, slow.coarse) and len(coarse.fine) == 0
-        grids = s.read_grids(0, ss)
+        grids = s.read_grids(0)
     with h5py.File(tmp_path / "x.h5", "w") as f:
         item = f.create_group("000000")
         write_grids(item.create_group("grids"), grids)
