@@ -47,12 +47,12 @@ def reuse_mapper(full_store, full_index: dict[str, int], shard_size: int, binari
             recs = []
             for d in imgs:
                 k = full_index[d.name]
-                g = full_store.read_grids(k, shard_size)
+                g = full_store.read_grids(k)
                 if binarize_to is not None:
                     g.coarse = binarize(g.coarse, binarize_to)
                     g.fine = binarize(g.fine, binarize_to)
                 g = for_storage(g, config.dense.storage_dtype)
-                recs.append((d.name, g, full_globals[k], full_store.read_fine_xyz(k, shard_size)))
+                recs.append((d.name, g, full_globals[k], full_store.read_fine_xyz(k)))
             yield i, recs
 
     raws = []

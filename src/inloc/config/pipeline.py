@@ -92,8 +92,6 @@ class MatchingConfig:
     mutual: bool = True               # mutual nearest neighbours (else each query cell's nearest)
     refine: Literal["none", "parabola"] = "none"  # sub-cell refinement of fine matches (db side)
     coarse_cache_mb: NonNegInt = 512       # coarse grids kept in memory by a Localizer (LRU, MB)
-    coarse_batch: PosInt = 1             # shortlisted images per batched coarse product (zero-padded)
-    coarse_gemm: Literal["numpy", "torch"] = "numpy"  # BLAS of the coarse product: numpy's | torch's
     compact_batch: PosInt = 16        # fine window pairs per batched product (similar lengths)
 
 
@@ -113,10 +111,8 @@ class HomographyConfig:
     rerank_level: Literal["fine", "coarse"] = "coarse"  # matches that re-rank: coarse-to-fine (paper) | coarse only
     retrieval_weight: float = 1.0     # re-rank score = weight * retrieval score + inliers
     max_tentatives: NonNegInt = 256   # > 0: each RANSAC fit sees at most this many tentatives; 0 = all (paper)
-    prune: bool = False               # skip RANSAC of images that cannot reach the top rerank_top (exact)
     rerank_first: NonNegInt = 30      # > 0: verify the first n shortlisted, stop there if accepted; 0 = all (paper)
     early_min_agreeing: PosInt = 3    # agreeing candidates an early answer needs
-    early_skip_pv: bool = True        # the head stage skips DensePV when no early answer is possible
     early_top: PosInt = 10            # candidates the head stage poses and verifies (<= rerank_top)
 
 

@@ -28,6 +28,10 @@ REMOVED: dict[str, tuple[Callable[[Any], bool], str]] = {
     "pv.shared_query_grid": (lambda v: v is False, "the query is always described per candidate mask"),
     "pv.contrast_measure": (lambda v: v == "mass", "DensePV's contrast is always VLFeat's (\"mass\")"),
     "retrieval.netvlad_bf16": (lambda v: v is False, "NetVLAD always runs in float32"),
+    "matching.coarse_batch": (lambda v: v == 1, "each shortlisted image's coarse product is its own"),
+    "matching.coarse_gemm": (lambda v: v == "numpy", "the coarse products always use numpy's BLAS"),
+    "homography.prune": (lambda v: v is False, "every shortlisted image of a stage is verified"),
+    "homography.early_skip_pv": (lambda v: v is True, "a head stage that cannot stop early skips DensePV"),
 }
 
 
