@@ -13,9 +13,18 @@ import pytest
 
 from inloc.baselines.bow import BoWRetriever
 from inloc.baselines.direct_2d3d import Direct2D3D
-from inloc.baselines.sparse_pe import (SparseFeatures, extract_database_features, extract_sparse,
-                                       features_signature, load_features, match_descriptors, rootsift,
-                                       save_features, sparse_pe, spatial_verify)
+from inloc.baselines.sparse_pe import (
+    SparseFeatures,
+    extract_database_features,
+    extract_sparse,
+    features_signature,
+    load_features,
+    match_descriptors,
+    rootsift,
+    save_features,
+    sparse_pe,
+    spatial_verify,
+)
 from inloc.config import get_config
 from inloc.datasets.inloc_layout import read_inloc_layout
 from inloc.errors import InLocError
@@ -210,6 +219,7 @@ def test_baseline_errors(tiny):
 
 
 # ------------------------------------------------------------------------------------ ablation
+@pytest.mark.slow
 def test_ablation_command_writes_every_row(tiny, tiny_building, tiny_db, tmp_path):
     import shutil
 

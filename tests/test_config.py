@@ -106,9 +106,9 @@ def test_replace_never_mutates_the_original():
 
 
 def test_localizer_and_ablation_do_not_mutate_the_callers_config(tiny_db, tiny_building):
+    from inloc import Localizer
     from inloc.baselines.ablation import run_ablation
     from inloc.datasets.inloc_layout import read_inloc_layout
-    from inloc import Localizer
 
     cfg = get_config("fast").replace(**{"retrieval.top_k": 5})
     before = cfg.to_dict()

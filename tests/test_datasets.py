@@ -11,8 +11,7 @@ from scipy.spatial.transform import Rotation
 from inloc.datasets import rgbd_frames as rf
 from inloc.datasets.imageio import read_rgb, write_rgb
 from inloc.datasets.inloc_layout import InLocWriter, export_dataset, read_inloc_layout
-from inloc.datasets.panorama import (cutout_camera, cutout_rotation,
-                                     pano_bearings, panorama_to_cutouts)
+from inloc.datasets.panorama import cutout_camera, cutout_rotation, pano_bearings, panorama_to_cutouts
 from inloc.datasets.results import read_results, write_results
 from inloc.errors import InLocError
 from inloc.geometry import Camera, Pose, project_points

@@ -188,8 +188,8 @@ def test_layout_poses_points_by_hand(tmp_path, fmt, scans_dir):
 
 
 def test_missing_scan_fails_the_build_naming_the_file(tmp_path):
-    from inloc.config import get_config
     from inloc import build_database
+    from inloc.config import get_config
 
     _hand_layout(tmp_path / "data", write_v5_scan)
     (tmp_path / "data/database/scans/DUC1/DUC_scan_024.ptx.mat").unlink()
@@ -251,11 +251,12 @@ def authors_layout(tmp_path_factory) -> tuple[Path, object]:
     return root, spec
 
 
+@pytest.mark.slow
 def test_authors_layout_builds_and_localizes_with_densepv(authors_layout, tmp_path):
+    from inloc import Localizer, build_database
     from inloc.config import get_config
     from inloc.datasets.results import read_results
     from inloc.geometry import pose_error
-    from inloc import Localizer, build_database
 
     root, spec = authors_layout
     ds = read_inloc_layout(root)
@@ -293,8 +294,8 @@ class _SpyCNN:
 
 
 def test_paper_resizes_before_the_cnn_and_keeps_original_pixels():
-    from inloc.config import get_config
     from inloc.build import describe_image
+    from inloc.config import get_config
 
     cfg = get_config("paper")
     cnn = _SpyCNN()
@@ -312,9 +313,9 @@ def test_paper_one_network_and_weights_checksum(authors_layout, tmp_path, monkey
 
     import inloc.features.vgg16 as vgg16
     import inloc.retrieval.netvlad as rn
+    from inloc import Localizer, build_database
     from inloc.config import get_config
     from inloc.features.vgg16 import random_weights
-    from inloc import Localizer, build_database
 
     root, _ = authors_layout
     w = random_weights("matlab", tmp_path / "Pitts30K_struct.mat", seed=0, width_div=16, clusters=8, whiten_dim=16)

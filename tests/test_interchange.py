@@ -104,6 +104,7 @@ def test_kapture_refuses_distorted_cameras_and_paths_outside(tmp_path):
             read_kapture(root, as_queries=True)
 
 
+@pytest.mark.slow
 def test_kapture_source_builds_and_localizes(tiny_building, tiny_results, tmp_path):
     ds = read_inloc_layout(tiny_building)
     ref = ds.reference_poses()

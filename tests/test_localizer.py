@@ -9,12 +9,12 @@ import h5py
 import numpy as np
 import pytest
 
+from inloc import LocalizationResult, Localizer, build_database, read_log
 from inloc.config import get_config
 from inloc.datasets.inloc_layout import read_inloc_layout
 from inloc.datasets.model import Dataset, Query
 from inloc.errors import InLocError
 from inloc.evaluation.metrics import evaluate
-from inloc import LocalizationResult, Localizer, build_database, read_log
 
 
 def _recall(estimates, ds, m=0.25, deg=10.0) -> float:
@@ -96,6 +96,7 @@ def test_wrong_intrinsics_size_is_a_failure_record(tiny_building, tiny_db):
     assert r.status == "failed" and "intrinsics" in r.reason
 
 
+@pytest.mark.slow
 def test_resumed_build_equals_uninterrupted(tiny_building, tmp_path):
     full = read_inloc_layout(tiny_building)
     sub = Dataset("sub", full.database[:24], [], full.scans)
@@ -134,6 +135,7 @@ def _cli(*args: str) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "inloc.cli", *args], capture_output=True, text=True, timeout=600)
 
 
+@pytest.mark.slow
 def test_cli_localize_evaluate_report(tiny_building, tiny_db, tmp_path):
     out = tmp_path / "res.txt"
     q = _cli("localize", str(tiny_db), "--queries", str(tiny_building), "--out", str(out))
@@ -160,6 +162,7 @@ def test_cli_build_bad_source(tmp_path):
     assert r.returncode == 2 and "not a dataset" in r.stderr
 
 
+@pytest.mark.slow
 def test_store_fine_xyz_and_shortlist_match_the_slow_paths(tiny_building, tiny_db, tiny_results):
     from inloc.pose import lift_points
 
@@ -221,6 +224,7 @@ def _same_answers(a: LocalizationResult, b: LocalizationResult) -> bool:
         (a.pose is None) == (b.pose is None) and (a.pose is None or np.allclose(a.pose.t, b.pose.t, atol=1e-6))
 
 
+@pytest.mark.slow
 def test_batch_on_worker_processes_gives_the_single_process_results(tiny_building, tiny_db, tiny_results,
                                                                     tmp_path):
     ds = read_inloc_layout(tiny_building)
@@ -238,6 +242,7 @@ def test_batch_on_worker_processes_gives_the_single_process_results(tiny_buildin
     assert len(read_log(log)) == len(queries)                                          # each query once
 
 
+@pytest.mark.slow
 def test_build_on_worker_processes_writes_the_same_shards(tiny_building, tiny_db, tmp_path):
     import shutil
 
@@ -257,6 +262,7 @@ def test_build_on_worker_processes_writes_the_same_shards(tiny_building, tiny_db
                 assert np.array_equal(a[k]["fine_xyz"][()], b[k]["fine_xyz"][()], equal_nan=True)
 
 
+@pytest.mark.slow
 def test_speed_options_keep_the_tiny_answers(tiny_building, tiny_db, tiny_results):
     """Progressive re-ranking, capped RANSAC and DensePV de-duplication change costs, not the
     answers on the tiny building (each is a config value; off = the paper's behaviour)."""
@@ -276,6 +282,7 @@ def test_speed_options_keep_the_tiny_answers(tiny_building, tiny_db, tiny_result
     assert any(r.evidence["n_verified"] < len(r.shortlist) for r in res)   # the options did skip work
 
 
+@pytest.mark.slow
 def test_head_stage_skips_densepv_when_it_cannot_stop(tiny_building, tiny_db):
     """A head stage whose poses hold no group of ``early_min_agreeing`` agreeing candidates skips its DensePV:
     with a group size no 3-candidate head can reach, DensePV runs once per query, on the final stage only."""
@@ -292,6 +299,7 @@ def test_head_stage_skips_densepv_when_it_cannot_stop(tiny_building, tiny_db):
     assert all(n > 3 for n in scored)                   # the final stage's candidates, not the head's 3
 
 
+@pytest.mark.slow
 def test_pnp_on_homography_inliers(tiny_building, tiny_db, tiny_results):
     """pnp.input = "homography_inliers" (paper): every PnP inlier of the answer is an inlier of a fresh
     homography verification of the candidate's fine matches, and the tiny queries still localize."""

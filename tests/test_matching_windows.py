@@ -13,8 +13,7 @@ import pytest
 
 from inloc.config import MatchingConfig
 from inloc.features.grids import DenseGrids, read_grids, write_grids
-from inloc.matching.coarse_to_fine import (_windowed_matches, compact_windows, fine_windows,
-                                           match_coarse_to_fine)
+from inloc.matching.coarse_to_fine import _windowed_matches, compact_windows, fine_windows, match_coarse_to_fine
 
 
 def _synthetic_grids(rng, binary: bool, valid_frac: float, ch: int = 9, cw: int = 12, ratio: int = 4,
@@ -94,6 +93,7 @@ def test_compacted_windows_equal_reference(binary, valid_frac):
                 np.testing.assert_array_equal(a, b)
 
 
+@pytest.mark.slow
 def test_default_matching_runs_without_torch():
     """torch is optional (the cnn extra): the default pipeline's modules and its coarse-to-fine matching
     must not import it (it also costs ~1.8 s at every process start: CLI, batch workers, service)."""

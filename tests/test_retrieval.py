@@ -11,8 +11,13 @@ from inloc.datasets.model import ArrayXYZ, DatabaseImage, Dataset, Query
 from inloc.errors import InLocError
 from inloc.geometry import Camera, look_at
 from inloc.retrieval import DenseVLAD, GlobalIndex, load_global_describer, make_global_describer, pack_signs
-from inloc.retrieval.evaluate import (CovisibilityGT, describe_database, random_recall, retrieval_recall,
-                                      shortlist_dataset)
+from inloc.retrieval.evaluate import (
+    CovisibilityGT,
+    describe_database,
+    random_recall,
+    retrieval_recall,
+    shortlist_dataset,
+)
 
 FAST = DenseVLADConfig(bin_sizes=(4, 6), step=3, max_side=160, vocab_size=16, train_descriptors=20_000)
 
@@ -259,6 +264,7 @@ def test_random_recall():
 
 
 # ------------------------------------------------------------------------------------------ tiny building
+@pytest.mark.slow
 def test_densevlad_on_tiny_building(tiny_building):
     """recall@10 on the synthetic building, far above a random shortlist.
 

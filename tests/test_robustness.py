@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 import pytest
 
+from inloc import Localizer, build_database, read_log
 from inloc.cli import main
 from inloc.datasets import rgbd_frames as rf
 from inloc.datasets.imageio import image_size, read_rgb, write_rgb
@@ -22,7 +23,6 @@ from inloc.datasets.inloc_layout import read_inloc_layout
 from inloc.datasets.model import Dataset, Query
 from inloc.errors import InLocError
 from inloc.geometry import pose_error
-from inloc import Localizer, build_database, read_log
 from inloc.runlog import RunLog
 
 FAST = ["--set", "retrieval.top_k=8", "--set", "homography.rerank_top=3"]
@@ -114,6 +114,7 @@ def test_a_record_cut_short_by_a_kill_is_dropped_on_resume(tmp_path):
         RunLog(p)
 
 
+@pytest.mark.slow
 def test_query_size_contradicting_its_intrinsics_fails_alone(tiny_building, tiny_db, tmp_path):
     qs = read_inloc_layout(tiny_building).queries[:2]
     wrong = dataclasses.replace(qs[0], camera=qs[0].camera.scaled(640, 480), pose=None)
@@ -123,6 +124,7 @@ def test_query_size_contradicting_its_intrinsics_fails_alone(tiny_building, tiny
     assert res[1].status in ("localized", "rejected")
 
 
+@pytest.mark.slow
 def test_huge_query_is_shrunk_on_load_and_localizes_like_the_original(tiny_building, tiny_db, tiny_results):
     loc = Localizer(tiny_db)
     q = read_inloc_layout(tiny_building).queries[0]
@@ -142,6 +144,7 @@ def test_huge_query_is_shrunk_on_load_and_localizes_like_the_original(tiny_build
     assert dp < max(2 * dp_ref, 0.10) and dr < max(2 * dr_ref, 2.0), (dp, dr, dp_ref, dr_ref)
 
 
+@pytest.mark.slow
 def test_a_12000x9000_photo_is_decoded_at_reduced_scale(tmp_path):
     """Peak memory of reading it with max_side 1600 stays far below its 324 MB of full-size pixels."""
     path = tmp_path / "huge.jpg"
@@ -259,6 +262,7 @@ def test_inloc_layout_reports_every_bad_cutout_at_once(tiny_building, tmp_path):
     assert len(ok.database) == len(ds.database) - 3
 
 
+@pytest.mark.slow
 def test_build_lists_every_unreadable_image_and_keeps_the_good_shards(tiny_building, tmp_path):
     from inloc.config import get_config
 

@@ -9,11 +9,11 @@ import pytest
 httpx = pytest.importorskip("httpx")
 pytest.importorskip("fastapi")
 
+from inloc import LocalizationResult, Localizer  # noqa: E402
 from inloc.client import ServiceBusy, localize  # noqa: E402
 from inloc.datasets.inloc_layout import read_inloc_layout  # noqa: E402
 from inloc.errors import InLocError  # noqa: E402
 from inloc.geometry import pose_error  # noqa: E402
-from inloc import LocalizationResult, Localizer  # noqa: E402
 from inloc.service import create_app, running_server  # noqa: E402
 
 WAIT_S = 60  # every wait below is bounded by this
@@ -34,6 +34,7 @@ def _intr(cam) -> str:
     return f"{cam.fx!r},{cam.fy!r},{cam.cx!r},{cam.cy!r}"
 
 
+@pytest.mark.slow
 def test_localize_over_http_matches_in_process(server, tiny_building, tiny_results):
     ds = read_inloc_layout(tiny_building)
     ref = ds.reference_poses()

@@ -219,7 +219,7 @@ def test_health_answers_while_pixel_bombs_are_decoded(loc):
 
 
 def test_results_cache_is_bounded_in_bytes():
-    from inloc.service.app import Entry, Results, ResultRef
+    from inloc.service.app import Entry, ResultRef, Results
 
     res = Results(keep=100, max_bytes=200_000)
     ref = ResultRef("q", "failed", None, None, None)
@@ -246,6 +246,7 @@ def test_uploads_stay_in_memory(loc):
 
 
 # --------------------------------------------------------------------------- 3. slow clients
+@pytest.mark.slow
 def test_slow_clients_are_cut_off_and_cannot_hold_the_server(loc):
     scfg = ServeConfig(max_connections=8, header_timeout_s=1.5, body_timeout_s=1.5)
     with running_server(create_app(_Fast(loc), serve=scfg), scfg) as url:
@@ -327,14 +328,12 @@ _TRUNCATE = textwrap.dedent("""
     from inloc.errors import InLocError
     root, mapped = sys.argv[1], sys.argv[2] == "1"
     s = Store(root, mapped=mapped)
-    import json
-    shard = json.load(open(s.root / "build.json"))["shard_size"]
-    g = s.read_grids(0, shard)
+    g = s.read_grids(0)
     float(g.fine.sum())
     with open(s.shard_path(0), "r+b") as f:
         f.truncate(4096)   # in place, as a careless copy or a disk problem would
     try:
-        float(s.read_grids(0, shard).fine.sum())
+        float(s.read_grids(0).fine.sum())
     except InLocError as e:
         print("error:", e)
         sys.exit(0)
@@ -342,6 +341,7 @@ _TRUNCATE = textwrap.dedent("""
 """)
 
 
+@pytest.mark.slow
 def test_truncated_shard_is_an_error_not_sigbus(tiny_db, tmp_path):
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parents[1] / "src"),
                                                          os.environ.get("PYTHONPATH", "")])}

@@ -10,8 +10,16 @@ import scipy.io
 
 from inloc.cli import main as cli_main
 from inloc.datasets.inloc_layout import read_inloc_layout
-from inloc.datasets.synthetic import (PRESETS, build_building, cast, generate, load_building, make_query_specs,
-                                      render_query, render_view)
+from inloc.datasets.synthetic import (
+    PRESETS,
+    build_building,
+    cast,
+    generate,
+    load_building,
+    make_query_specs,
+    render_query,
+    render_view,
+)
 from inloc.datasets.synthetic.config import NONE
 from inloc.errors import InLocError
 from inloc.geometry import project_points
@@ -110,6 +118,7 @@ def _array_bytes(v) -> bytes:
     return np.ascontiguousarray(v).tobytes()
 
 
+@pytest.mark.slow
 def test_same_seed_identical_files_different_seed_different_building(tmp_path):
     a = generate(MICRO, 3, tmp_path / "a", progress=False, workers=3)
     c = generate(MICRO, 3, tmp_path / "c", progress=False, workers=1)

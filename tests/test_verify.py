@@ -9,12 +9,19 @@ from scipy.spatial.transform import Rotation
 
 from inloc import kernels
 from inloc.config import AcceptanceConfig, PVConfig, get_config
+from inloc.datasets.model import ArrayPoints, DatabaseImage, Scan
 from inloc.errors import InLocError
 from inloc.features.dense_sift import dense_sift
 from inloc.geometry import Camera, Pose, look_at
-from inloc.verify import (CandidateEvidence, decide, pv_score, render_points, render_scale, select_best,
-                          verify_candidates)
-from inloc.datasets.model import ArrayPoints, DatabaseImage, Scan
+from inloc.verify import (
+    CandidateEvidence,
+    decide,
+    pv_score,
+    render_points,
+    render_scale,
+    select_best,
+    verify_candidates,
+)
 from inloc.verify.points import CandidatePoints, ScanCache, fuse
 from inloc.verify.render import fill_holes
 

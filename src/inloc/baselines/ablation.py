@@ -33,13 +33,13 @@ from ..datasets.model import Query
 from ..datasets.results import write_results
 from ..errors import InLocError
 from ..evaluation.metrics import EvalReport, evaluate
+from ..evaluation.plots import plot_recall_curves
 from ..geometry import Pose
 from ..verify.acceptance import CandidateEvidence, best_candidate
 from ..verify.pv import verify_candidates
 from .bow import BoWRetriever
 from .direct_2d3d import Direct2D3D
-from .sparse_pe import (SparsePEResult, extract_database_features, extract_sparse, features_signature,
-                        sparse_pe)
+from .sparse_pe import SparsePEResult, extract_database_features, extract_sparse, features_signature, sparse_pe
 
 ROWS = ("direct", "bow_sparse", "bow_sparse_pv", "global_sparse", "global_sparse_pv", "global_dense",
         "global_dense_pv")
@@ -248,7 +248,6 @@ def format_ablation_table(rows: Sequence[str], labels: dict[str, str], reports: 
 
 def write_ablation(res: AblationResult, out_dir: str | Path, cfg: Config) -> Path:
     """table.md, table.csv, curves.png, results/<row>.txt, errors.json and the config used."""
-    from ..evaluation.plots import plot_recall_curves
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)

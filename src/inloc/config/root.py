@@ -10,10 +10,21 @@ from typing import Any, Callable
 
 from .. import configcheck
 from ..configcheck import PosInt
+from ..datasets.imageio import write_text
 from ..errors import InLocError
 from .baselines import BaselineConfig
-from .pipeline import (AcceptanceConfig, DenseFeatureConfig, EvalConfig, HomographyConfig, ImageConfig,
-                       MatchingConfig, PnPConfig, PVConfig, QueryCameraConfig, RetrievalConfig)
+from .pipeline import (
+    AcceptanceConfig,
+    DenseFeatureConfig,
+    EvalConfig,
+    HomographyConfig,
+    ImageConfig,
+    MatchingConfig,
+    PnPConfig,
+    PVConfig,
+    QueryCameraConfig,
+    RetrievalConfig,
+)
 from .serve import ServeConfig
 
 # Options removed in issue 25 (benchmarks/RESULTS.md "Options removed in issue 25"): a config file written
@@ -91,7 +102,6 @@ class Config:
         return configcheck.from_dict(cls, _drop_removed(d))
 
     def save(self, path: str | Path) -> None:
-        from ..datasets.imageio import write_text
 
         write_text(path, json.dumps(self.to_dict(), indent=2) + "\n")
 

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import h5py
 import numpy as np
 import scipy.io
 import scipy.io.matlab
@@ -45,7 +46,6 @@ def load_mat(path: str | Path, variables: list[str] | None = None) -> dict[str, 
             return scipy.io.loadmat(str(path), variable_names=variables)
         except Exception as e:
             raise InLocError(f"cannot read .mat file ({e})", path) from None
-    import h5py
 
     try:
         with h5py.File(path, "r") as f:
@@ -59,7 +59,6 @@ def load_mat(path: str | Path, variables: list[str] | None = None) -> dict[str, 
 
 
 def _h5_value(f, ds, path: Path):
-    import h5py
 
     if not isinstance(ds, h5py.Dataset):
         raise InLocError(f"{ds.name}: MATLAB structs are not supported here (expected an array or a cell)", path)
@@ -86,7 +85,6 @@ def mat_variables(path: str | Path) -> list[str]:
     try:
         if mat_version(path) == "v5":
             return [w[0] for w in scipy.io.whosmat(str(path))]
-        import h5py
 
         with h5py.File(path, "r") as f:
             return [n for n in f.keys() if not n.startswith("#")]
@@ -108,7 +106,6 @@ def load_cell(path: str | Path, name: str, elements: list[int] | None = None) ->
         items = _cell_items(cell, path, name)
         picked = items if elements is None else [items[i] for i in elements if i < len(items)]
     else:
-        import h5py
 
         try:
             with h5py.File(path, "r") as f:

@@ -10,6 +10,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Protocol
 
+import cv2
 import numpy as np
 
 from ..errors import InLocError
@@ -126,7 +127,6 @@ class ArrayQuery(Query):
 
     def load(self, max_side: int | None = None) -> tuple[np.ndarray, Camera]:
         """As ``Query.load``, from the pixels in memory (shrunk to ``max_side`` the same way)."""
-        import cv2
 
         rgb, cam = self.load_image(), self.working_camera(max_side)
         if (rgb.shape[1], rgb.shape[0]) != (self.camera.width, self.camera.height):

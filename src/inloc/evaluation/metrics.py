@@ -16,6 +16,8 @@ from pathlib import Path
 import numpy as np
 
 from ..config import EvalConfig
+from ..datasets.results import read_results
+from ..datasets.source import load_source, make_spec
 from ..errors import InLocError
 from ..geometry import Pose, pose_error
 
@@ -157,7 +159,6 @@ def load_reference(ref: str | Path, frames: str | None = None) -> tuple[dict[str
     """Reference poses (+ floors) from a results-format file, an InLoc-layout folder
     (``query/reference_poses.txt`` [+ ``query/floors.txt``]) or an RGB-D frames folder (``frames``
     = ``START:STOP:STEP``; colour-camera poses with the 7-Scenes Kinect calibration)."""
-    from ..datasets.results import read_results
 
     ref = Path(ref)
     if ref.is_file():
@@ -170,7 +171,6 @@ def load_reference(ref: str | Path, frames: str | None = None) -> tuple[dict[str
         return read_results(rp), (read_floors(fl) if fl.is_file() else {})
     if (ref / "database" / "cutouts").is_dir():
         raise InLocError("InLoc layout without query/reference_poses.txt: no reference poses", ref)
-    from ..datasets.source import load_source, make_spec
 
     ds = load_source(make_spec(ref, kind="rgbd", frames=frames), as_queries=True)
     return ds.reference_poses(), {q.name: q.floor for q in ds.queries if q.floor}

@@ -13,6 +13,10 @@ from typing import TYPE_CHECKING
 import cv2
 import matplotlib
 
+from ..datasets.imageio import read_rgb
+from ..verify.pv import pv_score
+from ..verify.render import render_camera, render_points
+
 matplotlib.use("Agg")
 import numpy as np  # noqa: E402
 
@@ -65,8 +69,6 @@ def error_map_image(err: np.ndarray, size: tuple[int, int]) -> np.ndarray:
 
 def _query_panels(r: "LocalizationResult", loc: "Localizer", qimg: np.ndarray, out: Path) -> dict[str, str]:
     """Write the per-query PNGs; returns {column: relative path}."""
-    from ..verify.pv import pv_score
-    from ..verify.render import render_camera, render_points
 
     files = {}
     stem = "".join(c if c.isalnum() else "_" for c in r.query)
@@ -113,7 +115,6 @@ def write_report(results: list["LocalizationResult"], loc: "Localizer", referenc
     for r in results[:max_queries]:
         if r.query not in paths:
             continue
-        from ..datasets.imageio import read_rgb
 
         try:
             # at the size the run used (image.max_side): inliers and the pose refer to those pixels

@@ -7,6 +7,7 @@ all-against-all coarse level uses faiss' binary flat index when the arrays are l
 """
 from __future__ import annotations
 
+import faiss
 import numpy as np
 
 from ..errors import InLocError
@@ -60,7 +61,6 @@ def _nn_numpy(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.
 
 
 def _nn_faiss(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    import faiss
 
     bits = a.shape[1] * 8
     ib = faiss.IndexBinaryFlat(bits)

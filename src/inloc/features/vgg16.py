@@ -23,6 +23,7 @@ from pathlib import Path
 from typing import Literal
 
 import numpy as np
+import scipy.io
 import torch
 import torch.nn.functional as F
 from torch import nn
@@ -201,7 +202,6 @@ def _layer_weights(layer) -> list[np.ndarray]:
 
 
 def _load_matlab(path: Path) -> tuple[VGG16NetVLAD, np.ndarray]:
-    import scipy.io
 
     try:
         mat = scipy.io.loadmat(str(path), struct_as_record=False, squeeze_me=True)
@@ -319,7 +319,6 @@ def random_weights(fmt: Literal["matlab", "pytorch"], path: str | Path, seed: in
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     if fmt == "matlab":
-        import scipy.io
 
         layers = []
         names = [f"conv{b + 1}_{i + 1}" for b, n in enumerate(VGG16_BLOCKS) for i in range(n)]

@@ -12,7 +12,9 @@ watched for changes (503 with the reason). Details: ``inloc.service.app`` and ``
 from __future__ import annotations
 
 import contextlib
+import faulthandler
 import socket
+import sys
 import threading
 import time
 from typing import Iterator
@@ -30,8 +32,6 @@ def serve(app, host: str, port: int, scfg) -> None:
     file truncated underneath) prints the Python traceback of every thread instead of dying silently. The
     process's GIL switch interval is set to ``serve.switch_interval_ms`` (with ``serve.worker_nice`` on the
     worker: ``/health`` answers in milliseconds while localizations run)."""
-    import faulthandler
-    import sys
 
     import uvicorn
 

@@ -7,10 +7,12 @@ import io
 from typing import TYPE_CHECKING
 
 import cv2
+import matplotlib
 import numpy as np
 
 from ..errors import InLocError
 from ..geometry import Pose
+from ..verify.render import render_camera, render_points
 
 if TYPE_CHECKING:
     from ..localizer import Localizer
@@ -43,7 +45,6 @@ def database_image(loc: "Localizer", res: "LocalizationResult") -> np.ndarray:
 
 def rendering(loc: "Localizer", res: "LocalizationResult") -> np.ndarray:
     """DensePV's view: the candidate's points rendered from the estimated pose at the render scale."""
-    from ..verify.render import render_camera, render_points
 
     if res.pose is None or res.db_name is None or res.camera is None:
         raise KeyError("this result has no pose to render")
@@ -67,7 +68,6 @@ def floor_map(loc: "Localizer", floor: str, pose: Pose | None, label: str, n_poi
               height_band_m: float = 1.0) -> bytes:
     """PNG: the floor's scan points within ``height_band_m`` of the database cameras' height seen from
     above, the database camera centres, and ``pose``'s camera with its viewing direction."""
-    import matplotlib
 
     matplotlib.use("Agg")
     from matplotlib.figure import Figure

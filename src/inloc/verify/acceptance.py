@@ -22,6 +22,7 @@ from __future__ import annotations
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 
 from ..config import AcceptanceConfig
@@ -59,7 +60,6 @@ def inlier_spread(q_xy: np.ndarray, width: int, height: int, grid: tuple[int, in
     coverage = len(np.unique(cy * cols + cx)) / (cols * rows)
     hull = 0.0
     if len(xy) >= 3:
-        import cv2  # convex hull + polygon area: OpenCV's (collinear / duplicate points are fine)
 
         hull = float(cv2.contourArea(cv2.convexHull(xy.astype(np.float32)))) / (width * height)
     return float(coverage), hull

@@ -10,6 +10,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+import skimage.data
 
 # skimage.data images that ship with the wheel (no download) and are colour photographs
 PHOTOS = ("astronaut", "coffee", "chelsea", "rocket", "hubble_deep_field", "immunohistochemistry",
@@ -129,7 +130,6 @@ def procedural_poster(rng, w: int = 256, h: int = 192) -> np.ndarray:
 
 def load_photo(name: str) -> np.ndarray:
     """A skimage.data colour photograph as linear float RGB (bundled with scikit-image: offline)."""
-    import skimage.data
 
     im = getattr(skimage.data, name)()
     im = im[0] if isinstance(im, tuple) else im
