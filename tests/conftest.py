@@ -2,6 +2,7 @@
 test session into a temporary folder; returns the Path of its InLoc layout (read it with
 ``inloc.datasets.inloc_layout.read_inloc_layout``; rebuild the scene with
 ``inloc.datasets.synthetic.load_building`` to render arbitrary views)."""
+
 from __future__ import annotations
 
 from pathlib import Path

@@ -1,4 +1,5 @@
 """dask.distributed execution gives the single-process results (LocalCluster of 2 workers)."""
+
 from __future__ import annotations
 
 import h5py
@@ -83,8 +84,7 @@ def _same_results(res, ref):
             assert dp < 0.02 and dr < 0.5
 
 
-def test_distributed_localize_survives_a_lost_worker_and_an_interrupt(tiny_building, tiny_db, tiny_results,
-                                                                       tmp_path):
+def test_distributed_localize_survives_a_lost_worker_and_an_interrupt(tiny_building, tiny_db, tiny_results, tmp_path):
     import _thread
 
     import dask

@@ -5,6 +5,7 @@
 Prints one line per difference and a summary; exits 1 on any difference. Timestamps (the COMPLETE marker)
 are not compared.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -20,11 +21,13 @@ SKIP = {"COMPLETE"}
 def _h5_items(path: Path) -> dict[str, object]:
     out: dict[str, object] = {}
     with h5py.File(path, "r") as f:
+
         def visit(name: str, obj) -> None:
             if isinstance(obj, h5py.Dataset):
                 out[name] = obj[()]
             for k, v in obj.attrs.items():
                 out[f"{name}@{k}"] = v
+
         f.visititems(visit)
         for k, v in f.attrs.items():
             out[f"@{k}"] = v
