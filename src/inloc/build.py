@@ -43,10 +43,8 @@ ShardMapper = Callable[[list, Config, GlobalDescriber], Iterator[tuple[int, list
 
 def _check_same_config(store: Store, config: Config) -> None:
     if store.config_path.is_file():
-        old = store.read_config().to_dict()
-        new = config.to_dict()
-        feat = lambda d: (d["retrieval"]["method"], d["retrieval"]["densevlad"], d["dense"], d["image"])  # noqa: E731
-        if feat(old) != feat(new):  # query-time settings (top_k, thresholds) may change freely
+        # only the build-time settings must match; query-time ones (top_k, thresholds) may change freely
+        if store.read_config().build_settings() != config.build_settings():
             raise InLocError(
                 "an unfinished or finished build with different feature settings is here; "
                 "use another --out or delete it",

@@ -12,10 +12,8 @@ from __future__ import annotations
 import copy
 import time
 import traceback
-from contextlib import contextmanager
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Iterator, Sequence
+from typing import Sequence
 
 import numpy as np
 
@@ -25,7 +23,6 @@ from .config import Config, get_config
 from .datasets.model import DatabaseImage, Dataset, Query
 from .datasets.source import load_source
 from .errors import InLocError
-from .features.grids import DenseGrids
 from .geometry import Camera, Pose
 from .matching.coarse_cache import CoarseCellsCache
 from .matching.coarse_to_fine import (
@@ -37,6 +34,7 @@ from .matching.coarse_to_fine import (
 )
 from .matching.homography import inlier_matches, rerank, verify
 from .pose.pnp import PoseEstimate, estimate_pose, estimate_pose_points
+from .querystate import QueryState, StageTimer
 from .results import CandidateResult, LocalizationResult
 from .retrieval import open_global_describer
 from .retrieval.index import GlobalIndex
@@ -45,45 +43,8 @@ from .store import Store
 from .threads import pin_library_threads, pin_this_thread, thread_map
 from .verify.acceptance import Decision, decide, inlier_spread
 from .verify.points import CandidatePoints
-from .verify.pv import PVResult, dedup_poses, verify_candidates
+from .verify.pv import dedup_poses, verify_candidates
 from .verify.render import render_camera
-
-
-class StageTimer:
-    """Wall seconds per pipeline stage: ``with timer("pnp"): ...`` (a stage may be entered repeatedly)."""
-
-    def __init__(self) -> None:
-        self.timings: dict[str, float] = {}
-
-    @contextmanager
-    def __call__(self, stage: str) -> Iterator[None]:
-        t = time.perf_counter()
-        try:
-            yield
-        finally:
-            self.timings[stage] = self.timings.get(stage, 0.0) + time.perf_counter() - t
-
-
-@dataclass
-class _QueryState:
-    """One query's intermediate results, stage by stage; ``k`` (shortlist position) keys every stage."""
-
-    rgb: np.ndarray
-    camera: Camera
-    grids: DenseGrids  # the query's dense grids
-    idx: np.ndarray  # shortlist: database indices in retrieval order
-    scores: np.ndarray  # ... and their retrieval scores
-    n_h: np.ndarray = None  # homography inliers per shortlisted image, -1 = not verified
-    cells: CoarseCells | None = None  # the query's coarse cells (coarse re-ranking)
-    coarse: dict[int, np.ndarray] = field(default_factory=dict)  # coarse mutual-NN pairs found re-ranking
-    fine: dict[int, Matches] = field(default_factory=dict)  # fine matches of candidates
-    pnp_in: dict[int, Matches] = field(default_factory=dict)  # the matches each P3P got (pnp.input)
-    poses: dict[int, PoseEstimate] = field(default_factory=dict)  # P3P-LO-RANSAC per candidate
-    pv: dict[int, PVResult] = field(default_factory=dict)  # DensePV per candidate
-
-    def __post_init__(self) -> None:
-        if self.n_h is None:
-            self.n_h = np.full(len(self.idx), -1, np.int64)
 
 
 class Localizer:
@@ -96,14 +57,7 @@ class Localizer:
         cfg = built if config is None else (get_config(config) if isinstance(config, str) else config)
         # Feature settings are fixed at build time: always use the built ones (in a new Config: the
         # caller's object is never modified).
-        cfg = cfg.replace(
-            **{
-                "retrieval.method": built.retrieval.method,
-                "retrieval.densevlad": built.retrieval.densevlad,
-                "dense": built.dense,
-                "image": built.image,
-            }
-        )
+        cfg = cfg.replace(**built.build_settings())
         self.config = cfg
         if dataset is None:
             dataset = load_source(self.store.read_source())
@@ -215,7 +169,7 @@ class Localizer:
         return res
 
     def _localize(self, query: Query, floor: str | None) -> LocalizationResult:
-        """The pipeline, one stage per method; ``_QueryState`` carries the typed intermediate results."""
+        """The pipeline, one stage per method; ``QueryState`` carries the typed intermediate results."""
         cfg = self.config
         timer = StageTimer()
         t0 = time.perf_counter()
@@ -230,7 +184,7 @@ class Localizer:
             return LocalizationResult(
                 query.name, "failed", reason="retrieval returned no candidates", timings=timer.timings
             )
-        st = _QueryState(rgb, cam, grids, idx, scores)
+        st = QueryState(rgb, cam, grids, idx, scores)
         search = ProgressiveSearch.of(cfg.homography)
         for stage in search.stages(len(idx)):  # the head of the shortlist first, the rest if needed
             self._verify_shortlist(st, stage.n, timer)
@@ -276,7 +230,7 @@ class Localizer:
         """(dense grids, global descriptor) of the query (their dense SIFT on ``num_threads`` threads)."""
         return describe_image(rgb, self.config, self.describer, self.cnn, raw=False, threads=self.config.num_threads)
 
-    def _verify_shortlist(self, st: "_QueryState", n: int, timer: "StageTimer") -> None:
+    def _verify_shortlist(self, st: "QueryState", n: int, timer: "StageTimer") -> None:
         """Homography inliers of the first ``n`` shortlisted images not yet verified (``st.n_h``).
 
         ``rerank_level = "coarse"``: coarse mutual NN, then one homography verification per image.
@@ -313,13 +267,13 @@ class Localizer:
 
             st.n_h[todo] = thread_map(inliers, list(range(len(todo))), thr)
 
-    def _ranked(self, st: "_QueryState", top: int | None = None) -> np.ndarray:
+    def _ranked(self, st: "QueryState", top: int | None = None) -> np.ndarray:
         """Shortlist positions of the top ``top`` (default ``rerank_top``) verified images, best first."""
         ver = np.flatnonzero(st.n_h >= 0)
         order = ver[np.asarray(rerank(st.scores[ver], st.n_h[ver], self.config.homography), int)]
         return order if top is None else order[:top]
 
-    def _fine_matches(self, st: "_QueryState", order: np.ndarray) -> None:
+    def _fine_matches(self, st: "QueryState", order: np.ndarray) -> None:
         todo = [int(k) for k in order if int(k) not in st.fine]
         # fine level read as stored (float16 by default): the matcher converts only the cells it compares
         # longest first: the fine level's cost grows with the coarse pairs it starts from
@@ -336,7 +290,7 @@ class Localizer:
         )
         st.fine.update(zip(todo, ms))
 
-    def _poses(self, st: "_QueryState", order: np.ndarray) -> None:
+    def _poses(self, st: "QueryState", order: np.ndarray) -> None:
         """One P3P-LO-RANSAC per candidate (3D from the store's fine-cell XYZ, or the XYZ map)."""
         cfg = self.config
 
@@ -357,7 +311,7 @@ class Localizer:
         # longest first: a P3P-LO-RANSAC's cost grows with its matches
         st.poses.update(zip(todo, thread_map(pose_of, todo, cfg.num_threads, cost=lambda k: len(st.fine[k].q_xy))))
 
-    def _densepv(self, st: "_QueryState", order: np.ndarray) -> None:
+    def _densepv(self, st: "QueryState", order: np.ndarray) -> None:
         """DensePV of the candidates' poses; with ``pv.dedup_*`` a pose that agrees with an already scored
         one (same floor) shares its rendering and score instead of being rendered again."""
         cfg = self.config
@@ -385,7 +339,7 @@ class Localizer:
         for k, rep in share.items():
             st.pv[k] = st.pv[rep]
 
-    def _candidates(self, st: "_QueryState", order: np.ndarray) -> list[CandidateResult]:
+    def _candidates(self, st: "QueryState", order: np.ndarray) -> list[CandidateResult]:
         """The ranked candidates with every stage's evidence (what the log keeps and ``decide`` sees)."""
         cfg = self.config
         out = []

@@ -29,10 +29,11 @@ from .pipeline import (
     RetrievalGTConfig,
 )
 from .presets import PRESETS, get_config
-from .root import REMOVED, Config
+from .root import BUILD_KEYS, REMOVED, Config
 from .serve import ServeConfig
 
 __all__ = [
+    "BUILD_KEYS",
     "AcceptanceConfig",
     "BaselineConfig",
     "Config",

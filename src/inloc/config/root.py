@@ -71,6 +71,11 @@ def _drop_removed(d: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+# Settings a database's features are computed with: fixed at build time (``Config.build_settings``); a
+# Localizer always uses the built values, a resumed build must have the same ones.
+BUILD_KEYS = ("retrieval.method", "retrieval.densevlad", "dense", "image")
+
+
 @dataclass
 class Config:
     name: str = "default"  # preset name (logs and reports)
@@ -93,6 +98,17 @@ class Config:
         configcheck.check(self)  # every field against its type hint (``inloc.configcheck``)
 
     # ---------------------------------------------------------------------------------- I/O
+    def build_settings(self) -> dict[str, Any]:
+        """The settings fixed at build time (``BUILD_KEYS``: a store's features depend on them), by dotted key."""
+        d = self.to_dict()
+        out = {}
+        for key in BUILD_KEYS:
+            node: Any = d
+            for part in key.split("."):
+                node = node[part]
+            out[key] = node
+        return out
+
     def to_dict(self) -> dict[str, Any]:
         return dataclasses.asdict(self)
 
