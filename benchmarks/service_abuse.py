@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import collections
+import json
 import os
 import shutil
 import socket
@@ -51,8 +52,11 @@ def _inloc(*args: str, **kw) -> subprocess.CompletedProcess:
 
 def ensure_db(db: str | None, work: Path) -> tuple[Path, Path | None]:
     """(database folder, InLoc-layout building or None)."""
-    if db:
-        return Path(db), None
+    if db:  # its InLoc-layout source, when it has one, gives a real query (else a synthetic image is sent)
+        src = Path(db) / "source.json"
+        spec = json.loads(src.read_text()) if src.is_file() else {}
+        root = Path(spec["root"]) if spec.get("kind") == "inloc" and spec.get("root") else None
+        return Path(db), (root if root is not None and root.is_dir() else None)
     building, store = work / "tiny", work / "db"
     if not (store / "COMPLETE").is_file():
         work.mkdir(parents=True, exist_ok=True)
