@@ -37,8 +37,8 @@ def main() -> None:
         ds = load_source(spec)
         queries = ds.queries
     else:
-        spec = make_spec(a.rgbd, kind="rgbd", frames=a.db_frames)
-        queries = load_source(make_spec(a.rgbd, kind="rgbd", frames=a.query_frames), as_queries=True).queries
+        spec = make_spec(a.rgbd, kind="rgbd", frames=a.db_frames, camera="7scenes")
+        queries = load_source(make_spec(a.rgbd, kind="rgbd", frames=a.query_frames, camera="7scenes"), as_queries=True).queries
         ds = None
     queries = [q for q in queries if q.pose is not None][: a.limit]
     ref = {q.name: q.pose for q in queries}

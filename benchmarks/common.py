@@ -174,7 +174,7 @@ def split_source(split: str, root: str, db_frames: str = DB_FRAMES, centres: np.
     if split == "dense" or split.startswith("sparse"):
         step = 2 if split == "dense" else int(split[len("sparse"):])
         frames = f"{start}:{stop}:{step}"
-        return SourceSpec(kind="rgbd", root=str(Path(root).resolve()), frames=frames), f"frames {frames}"
+        return SourceSpec(kind="rgbd", root=str(Path(root).resolve()), frames=frames, camera="7scenes"), f"frames {frames}"
     if split.startswith("wide"):
         d_min = float(split[len("wide"):])
         if centres is None:

@@ -131,7 +131,7 @@ def database_source(key: str, a):
     if key == "sun3d":
         return sun3d_spec(a.sun3d), None
     if key == "kitchen_tune":
-        return SourceSpec(kind="rgbd", root=str(Path(a.kitchen).resolve()), frames=TUNE_DB), None
+        return SourceSpec(kind="rgbd", root=str(Path(a.kitchen).resolve()), frames=TUNE_DB, camera="7scenes"), None
     if key.startswith("kitchen_"):
         split = {"s20": "sparse20", "s10": "sparse10", "d2": "dense"}.get(key[8:], "wide" + key[9:])
         src, _ = split_source(split, a.kitchen, centres=query_centres(query_set("kitchen_rf", a)))

@@ -20,6 +20,9 @@ problem); 130 interrupted (everything finished so far is on disk: re-run the sam
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="inloc", description="Indoor visual localization (InLoc) toolbox.",
                                 epilog=EXIT_CODES)
+    from . import __version__
+
+    p.add_argument("--version", action="version", version=f"inloc {__version__}")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, fn in sorted(globals().items()):
         if name.startswith("_cmd_") and callable(fn):
@@ -97,8 +100,11 @@ def _config_from_args(args: argparse.Namespace):
 def _add_rgbd_args(p: argparse.ArgumentParser, what: str) -> None:
     g = p.add_argument_group(f"RGB-D frames ({what})")
     g.add_argument("--frames", help="frame selection START:STOP:STEP (Python slice over frame numbers)")
-    g.add_argument("--color-intrinsics", help="colour camera: 3x3 K text file or fx,fy,cx,cy "
-                   "(default: 7-Scenes Kinect colour calibration fx 532.57 fy 531.54 cx 320 cy 240)")
+    g.add_argument("--color-intrinsics", help="colour camera: 3x3 K text file or fx,fy,cx,cy (required unless "
+                   "--registered or --camera names the calibration)")
+    g.add_argument("--camera", choices=["7scenes"], help="a named calibration for frames that come without one: "
+                   "7scenes = the 7-Scenes Kinect (colour fx 532.57 fy 531.54 cx 320 cy 240, depth -> colour "
+                   "extrinsic below); without it, --color-intrinsics or --registered, a frames folder is refused")
     g.add_argument("--depth-intrinsics", help="depth camera: 3x3 K file or fx,fy,cx,cy "
                    "(default: camera-intrinsics.txt of the folder)")
     g.add_argument("--depth-to-color", help="depth -> colour extrinsic: 'tx,ty,tz' metres or a 4x4 file "
@@ -133,7 +139,8 @@ def _spec_from_args(root: str, args: argparse.Namespace):
 
     return make_spec(root, frames=args.frames, color_intrinsics=args.color_intrinsics,
                      depth_intrinsics=args.depth_intrinsics, depth_to_color=args.depth_to_color,
-                     registered=args.registered, skip_bad=bool(getattr(args, "skip_bad", False)))
+                     registered=args.registered, skip_bad=bool(getattr(args, "skip_bad", False)),
+                     camera=args.camera)
 
 
 def _cmd_build(sub) -> None:
@@ -177,11 +184,45 @@ def _load_queries(a, store):
     command's intrinsics and RGB-D arguments: ``inloc.datasets.queries.load_queries``."""
     from .datasets.queries import load_queries
 
-    return load_queries(a.queries, getattr(a, "intrinsics", None), frames=a.frames,
-                        color_intrinsics=a.color_intrinsics, depth_intrinsics=a.depth_intrinsics,
-                        depth_to_color=a.depth_to_color, registered=a.registered,
-                        skip_bad=bool(getattr(a, "skip_bad", False)),
-                        query_camera=_config_from_args(a).query_camera)
+    intrinsics = getattr(a, "intrinsics", None)
+    if getattr(a, "hloc_queries", None):
+        if intrinsics:
+            raise InLocError("give --intrinsics or --hloc-queries, not both")
+        from .datasets.queries import is_hloc_intrinsics
+
+        if not is_hloc_intrinsics(a.hloc_queries):
+            raise InLocError("not an hloc queries_with_intrinsics.txt (lines 'name MODEL width height params...')",
+                             a.hloc_queries)
+        intrinsics = a.hloc_queries
+    qs = load_queries(a.queries, intrinsics, frames=a.frames,
+                      color_intrinsics=a.color_intrinsics, depth_intrinsics=a.depth_intrinsics,
+                      depth_to_color=a.depth_to_color, registered=a.registered,
+                      skip_bad=bool(getattr(a, "skip_bad", False)),
+                      query_camera=_config_from_args(a).query_camera, camera=a.camera,
+                      recursive=bool(getattr(a, "recursive", False)))
+    for name, why in qs.skipped:
+        print(f"skipped {name}: {why}", file=sys.stderr)
+    return qs
+
+
+def _refuse_build_keys(a) -> None:
+    """``--set`` of a key fixed at build time (the database's value is always used): an error naming it."""
+    from .localizer import build_time_keys
+
+    bad = build_time_keys(kv.split("=", 1)[0].strip() for kv in a.set)
+    if bad:
+        raise InLocError(f"--set {', '.join(bad)}: fixed when the database was built (retrieval.method, "
+                         "retrieval.densevlad.*, dense.*, image.* come from the database); rebuild with it "
+                         "(inloc build --set ...) instead")
+
+
+def _camera_summary(res) -> str | None:
+    """'N of M queries used the default iPhone 7 camera: pass --intrinsics' (None when none did)."""
+    n = sum(getattr(r, "camera_source", None) == "default" for r in res)
+    if not n:
+        return None
+    return (f"{n} of {len(res)} queries used the default iPhone 7 camera (no intrinsics, no EXIF focal length): "
+            "pass --intrinsics (fx,fy,cx,cy, a K file or an hloc queries_with_intrinsics.txt) if it is not one")
 
 
 def _cmd_localize(sub) -> None:
@@ -201,9 +242,17 @@ def _cmd_localize(sub) -> None:
     p.add_argument("--queries", required=True)
     p.add_argument("--out", required=True, help="results file R.txt (overwritten at the end); its log R.log.jsonl "
                    "is appended to and resumed")
-    p.add_argument("--intrinsics", help="query intrinsics: 3x3 K file or fx,fy,cx,cy at the image size "
-                   "(default: InLoc's iPhone 7 intrinsics scaled to the image; a layout's query/cameras.txt)")
-    p.add_argument("--floor", help="restrict retrieval to one floor/scene")
+    p.add_argument("--intrinsics", help="query intrinsics: 3x3 K file or fx,fy,cx,cy at the image size, or an "
+                   "hloc queries_with_intrinsics.txt (one camera per query; PINHOLE / SIMPLE_PINHOLE) (default: "
+                   "a layout's query/cameras.txt, the EXIF focal length, else InLoc's iPhone 7 intrinsics scaled "
+                   "to the image: the summary counts the queries that got it; each log record has camera_source)")
+    p.add_argument("--hloc-queries", metavar="FILE", help="hloc queries_with_intrinsics.txt "
+                   "('name MODEL width height params', PINHOLE / SIMPLE_PINHOLE; distorted models fail their query)")
+    p.add_argument("--recursive", action="store_true", help="a folder of images: its subfolders too (queries "
+                   "named by their path below QUERIES); without it each subfolder is listed as skipped")
+    p.add_argument("--pairs-out", metavar="FILE", help="also write the retrieval shortlists as an hloc pairs "
+                   "file ('query_name db_name' per line, best first)")
+    p.add_argument("--floor", help="restrict retrieval to one floor/scene (one of the database's)")
     _add_config_args(p)
     _add_rgbd_args(p, "when QUERIES is a frames folder")
     _add_dask_args(p)
@@ -211,8 +260,10 @@ def _cmd_localize(sub) -> None:
     def run(a):
         from .localizer import Localizer
 
+        _refuse_build_keys(a)
         loc = Localizer(a.db, _config_from_args(a) if (a.set or a.preset != "default") else None)
         if a.floor:
+            loc.check_floor(a.floor)
             loc.config = loc.config.replace(**{"retrieval.restrict_to_floor": a.floor})
         queries = _load_queries(a, loc.store)
         if a.scheduler:
@@ -224,6 +275,13 @@ def _cmd_localize(sub) -> None:
             res = loc.localize_batch(queries, a.out, workers=_workers(a))
         counts = {s: sum(r.status == s for r in res) for s in ("localized", "rejected", "failed")}
         print(f"{len(res)} queries: " + ", ".join(f"{v} {k}" for k, v in counts.items()) + f" -> {a.out}")
+        summary = _camera_summary(res)
+        if summary:
+            print(summary)
+        if a.pairs_out:
+            from .interchange.hloc import write_pairs
+
+            print(f"pairs -> {write_pairs(a.pairs_out, res)}")
         for r in res:
             if r.status == "failed":
                 print(f"  failed: {r.query}: {r.reason}", file=sys.stderr)
@@ -253,11 +311,13 @@ def _cmd_serve(sub) -> None:
 
     def run(a):
         from .localizer import Localizer
-        from .service import create_app, serve
+        from .service import check_port, create_app, serve
 
-        loc = Localizer(a.db, _config_from_args(a) if (a.set or a.preset != "default") else None)
-        scfg = loc.config.serve
+        _refuse_build_keys(a)
+        scfg = _config_from_args(a).serve  # the port is checked before the database loads (seconds to minutes)
         host, port = a.host or scfg.host, a.port if a.port is not None else scfg.port
+        check_port(host, port)
+        loc = Localizer(a.db, _config_from_args(a) if (a.set or a.preset != "default") else None)
         print(f"inloc serve: {len(loc.db)} database images, preset {loc.config.name} -> http://{host}:{port}/")
         serve(create_app(loc, example=a.example, host=host), host, port, scfg)
     p.set_defaults(func=run)
@@ -369,6 +429,8 @@ def _cmd_report(sub) -> None:
     p.add_argument("--out", required=True, help="report folder")
     p.add_argument("--max-queries", type=int, default=60, help="queries shown in the per-query table")
     p.add_argument("--frames", help="with an RGB-D frames folder as --reference: START:STOP:STEP")
+    p.add_argument("--queries", help="the --queries the run localized, when they are not the database's own "
+                   "dataset (e.g. a folder of photos): their images are drawn in the per-query table")
 
     def run(a):
         from .evaluation.metrics import load_reference
@@ -377,7 +439,13 @@ def _cmd_report(sub) -> None:
         from .runlog import read_log
 
         ref, floors = load_reference(a.reference, a.frames) if a.reference else ({}, {})
-        out = write_report(read_log(a.log), Localizer(a.db), ref, floors, a.out, max_queries=a.max_queries)
+        images = None
+        if a.queries:
+            from .datasets.queries import load_queries
+
+            images = {q.name: q.image_path for q in load_queries(a.queries, recursive=True, camera="7scenes")}
+        out = write_report(read_log(a.log), Localizer(a.db), ref, floors, a.out, max_queries=a.max_queries,
+                           query_images=images)
         print(f"report: {out}")
     p.set_defaults(func=run)
 

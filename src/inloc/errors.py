@@ -10,6 +10,7 @@ class InLocError(Exception):
 
     def __init__(self, message: str, path: object | None = None) -> None:
         self.path = None if path is None else str(path)
+        self.message = message  # without the path (to re-raise it under another path, or store it)
         super().__init__(f"{self.path}: {message}" if self.path else message)
 
 

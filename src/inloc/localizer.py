@@ -80,6 +80,15 @@ class _QueryState:
             self.n_h = np.full(len(self.idx), -1, np.int64)
 
 
+# Config keys fixed at build time: a Localizer always uses the database's values (see ``Localizer``)
+BUILD_KEYS = ("retrieval.method", "retrieval.densevlad", "dense", "image")
+
+
+def build_time_keys(keys) -> list[str]:
+    """The keys of ``keys`` (dotted config paths) that are fixed when the database is built."""
+    return [k for k in keys if any(k == b or k.startswith(b + ".") for b in BUILD_KEYS)]
+
+
 class Localizer:
     """Localize query images against a built database (``build_database``)."""
 
@@ -189,13 +198,22 @@ class Localizer:
             res.camera = query.working_camera(self.config.image.max_side)
         except InLocError:
             res.camera = None
+        res.camera_source = query.camera_source
         return res
+
+    def check_floor(self, floor: str | None) -> None:
+        """InLocError naming the database's floors when ``floor`` is not one of them (None: any floor)."""
+        floors = sorted({str(f) for f in self.floors})
+        if floor is not None and str(floor) not in floors:
+            shown = repr(floor) if len(str(floor)) <= 60 else repr(str(floor)[:60]) + "..."
+            raise InLocError(f"unknown floor {shown}; this database has {floors}")
 
     def _localize(self, query: Query, floor: str | None) -> LocalizationResult:
         """The pipeline, one stage per method; ``_QueryState`` carries the typed intermediate results."""
         cfg = self.config
         timer = StageTimer()
         t0 = time.perf_counter()
+        self.check_floor(floor or cfg.retrieval.restrict_to_floor)
         with timer("load"):
             rgb, cam = query.load(cfg.image.max_side)  # size checked against the camera; shrunk to image.max_side
         with timer("features"):

@@ -63,6 +63,15 @@ class LocalizationResult:
     evidence: dict = field(default_factory=dict)
     timings: dict[str, float] = field(default_factory=dict)
     camera: Camera | None = None                  # the query camera used
+    camera_source: str | None = None              # where it came from: given | exif | layout | dataset | default ...
+
+    def __repr__(self) -> str:  # short: the inlier arrays and candidates are thousands of numbers
+        pos = None if self.pose is None else "(" + ", ".join(f"{v:.3f}" for v in self.pose.center) + ")"
+        n = self.candidates[0].n_inliers if self.candidates else 0
+        best = next((c for c in self.candidates if c.db_name == self.db_name), None)
+        n = best.n_inliers if best is not None else n
+        return (f"LocalizationResult(query={self.query!r}, status={self.status!r}, db_name={self.db_name!r}, "
+                f"position={pos}, n_inliers={n}, reason={self.reason!r})")
 
     @property
     def localized(self) -> bool:
@@ -76,7 +85,7 @@ class LocalizationResult:
             "inlier_q_xy": None if self.inlier_q_xy is None else np.round(self.inlier_q_xy, 2).tolist(),
             "inlier_db_xy": None if self.inlier_db_xy is None else np.round(self.inlier_db_xy, 2).tolist(),
             "evidence": _jsonable(self.evidence), "timings": self.timings,
-            "camera": None if self.camera is None else asdict(self.camera),
+            "camera": None if self.camera is None else asdict(self.camera), "camera_source": self.camera_source,
         }
 
     @classmethod
@@ -91,15 +100,17 @@ class LocalizationResult:
         return cls(d["query"], d["status"], _pose_from_json(d.get("pose")), d.get("db_name"), d.get("reason"),
                    cands, [tuple(x) for x in d.get("shortlist", [])], arr(d.get("inlier_q_xy")),
                    arr(d.get("inlier_db_xy")), d.get("evidence", {}), d.get("timings", {}),
-                   Camera(**d["camera"]) if d.get("camera") else None)
+                   Camera(**d["camera"]) if d.get("camera") else None, d.get("camera_source"))
 
 
 def _pose_json(p: Pose | None) -> dict | None:
-    return None if p is None else {"q": p.quaternion.tolist(), "t": p.t.tolist()}
+    """A pose as in the service's answers: world->camera quaternion (w, x, y, z) and translation."""
+    return None if p is None else {"q_wxyz": p.quaternion.tolist(), "t": p.t.tolist()}
 
 
 def _pose_from_json(d: dict | None) -> Pose | None:
-    return None if d is None else Pose.from_qt(d["q"], d["t"])
+    """Reads ``{"q_wxyz", "t"}`` and the older logs' ``{"q", "t"}``."""
+    return None if d is None else Pose.from_qt(d["q_wxyz"] if "q_wxyz" in d else d["q"], d["t"])
 
 
 def _jsonable(o):

@@ -268,7 +268,10 @@ class Store:
             raise InLocError(str(e), self.config_path) from None
 
     def read_source(self) -> SourceSpec:
-        return SourceSpec(**self.read_json(self.source_path))
+        d = self.read_json(self.source_path)
+        if d.get("kind") == "rgbd" and "camera" not in d:
+            d["camera"] = "7scenes"  # built before the calibration had to be named: it used the 7-Scenes one
+        return SourceSpec(**d)
 
     def read_names(self) -> list[dict]:
         return list(self.read_json(self.names_path))

@@ -21,11 +21,30 @@ _ORIENT = {
 }
 
 
+# read through Pillow (HEIC/HEIF: pillow-heif; GIF: its first frame), the others through OpenCV
+PIL_SUFFIXES = (".heic", ".heif", ".gif")
+IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png", ".heic", ".heif", ".gif")
+MIN_SIDE = 16  # smaller query images cannot be described (dense SIFT / CNN grids): a clear failure up front
+
+
+def register_heif() -> bool:
+    """Let Pillow open HEIC / HEIF (pillow-heif); False when the package is missing."""
+    try:
+        import pillow_heif
+    except ImportError:
+        return False
+    pillow_heif.register_heif_opener()  # idempotent; libheif applies the stored rotation (EXIF says 1 after)
+    return True
+
+
 def _header(path: Path) -> tuple[int, int, int]:
     """(stored width, stored height, EXIF orientation 1..8) from the file header, without decoding."""
     import warnings
 
     from PIL import Image
+
+    if path.suffix.lower() in (".heic", ".heif") and not register_heif():
+        raise InLocError("HEIC/HEIF image: install pillow-heif to read it", path)
 
     if not path.is_file():
         raise InLocError("image file not found", path)
@@ -41,8 +60,35 @@ def _header(path: Path) -> tuple[int, int, int]:
                 except Exception:  # a broken EXIF block is not a broken image
                     o = 1
     except Exception as e:  # PIL raises many types for a bad header
-        raise InLocError(f"not a readable image ({type(e).__name__}: {e})", path) from None
+        raise InLocError(f"not a readable image ({type(e).__name__}: {_without(e, path)})", path) from None
     return int(w), int(h), (o if o in _ORIENT else 1)
+
+
+def check_query_size(width: int, height: int, name: str | Path | None = None) -> None:
+    """InLocError for a query image too small to describe (a 1x1 upload, a thumbnail)."""
+    if min(width, height) < MIN_SIDE:
+        raise InLocError(f"image too small ({width}x{height}): a query needs at least {MIN_SIDE} px on each side",
+                         name)
+
+
+def _read_pil(path: Path) -> np.ndarray:
+    """HxWx3 uint8 RGB of a HEIC / HEIF (upright as stored by libheif) or a GIF (first frame), as stored."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            im.seek(0)
+            return np.asarray(im.convert("RGB"))
+    except Exception as e:
+        raise InLocError(f"cannot decode image ({type(e).__name__}: {_without(e, path)})", path) from None
+
+
+def _without(e: Exception, path: Path) -> str:
+    """A library's message without the path it repeats (InLocError puts the path in front once)."""
+    text = str(e)
+    for form in (f"'{path}'", f'"{path}"', str(path)):
+        text = text.replace(form, "")
+    return " ".join(text.split()).rstrip(" :") or type(e).__name__
 
 
 def image_size(path: str | Path) -> tuple[int, int]:
@@ -71,6 +117,11 @@ def read_rgb(path: str | Path, max_side: int | None = None) -> np.ndarray:
     path = Path(path)
     sw, sh, orient = _header(path)
     tw, th = fit_size(sw, sh, max_side)
+    if path.suffix.lower() in PIL_SUFFIXES:
+        img = _read_pil(path)
+        if (img.shape[1], img.shape[0]) != (tw, th):
+            img = cv2.resize(img, (tw, th), interpolation=cv2.INTER_AREA)
+        return np.ascontiguousarray(_ORIENT[orient](img)) if orient != 1 else img
     data = np.fromfile(str(path), dtype=np.uint8)
     if path.suffix.lower() in (".jpg", ".jpeg") and not _jpeg_complete(data):
         raise InLocError("JPEG is truncated (no end-of-image marker)", path)
@@ -162,6 +213,7 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=str(path.parent))
     os.close(fd)
+    os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes it 0600: the file gets the mode open() would give it
     try:
         yield Path(tmp)
         os.replace(tmp, path)
@@ -169,6 +221,19 @@ def atomic_path(path: str | Path) -> Iterator[Path]:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def _umask() -> int:
+    """The process umask: from /proc (Linux), else by setting and restoring it (there is no getter)."""
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("Umask:"):
+                return int(line.split()[1], 8)
+    except (OSError, ValueError):
+        pass
+    m = os.umask(0o22)
+    os.umask(m)
+    return m
 
 
 def write_text(path: str | Path, text: str) -> None:

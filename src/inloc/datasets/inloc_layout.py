@@ -282,10 +282,16 @@ def _read_queries(root: Path, query_camera: Camera | None, query_dir: str) -> li
             continue
         name = p.name
         try:  # an unreadable query image fails alone when localized (Query.problem), not the whole layout
-            cam, problem = query_camera or cams.get(name) or iphone7_camera(*image_size(p)), None
-        except InLocError as e:
-            cam, problem = None, str(e)
-        out.append(Query(name, p, cam, refs.get(name), floors.get(name), problem))
+            if query_camera is not None:
+                cam, source = query_camera, "given"
+            elif name in cams:
+                cam, source = cams[name], "layout"
+            else:
+                cam, source = iphone7_camera(*image_size(p)), "default"
+            problem = None
+        except InLocError as e:  # the path is the query's: not repeated in the message
+            cam, source, problem = None, None, e.message
+        out.append(Query(name, p, cam, refs.get(name), floors.get(name), problem, camera_source=source))
     return out
 
 

@@ -85,6 +85,7 @@ class Query:
     pose: Pose | None = None  # reference pose, if known (never read by the localizer)
     floor: str | None = None
     problem: str | None = None  # why this query cannot be localized, found while listing it (e.g. no header)
+    camera_source: str | None = None  # where ``camera`` came from: given | exif | layout | dataset | default
 
     def load_image(self) -> np.ndarray:
         """The full-size upright RGB image."""
@@ -106,6 +107,7 @@ class Query:
         if (w, h) != (self.camera.width, self.camera.height):
             raise InLocError(f"query image is {w}x{h} but its camera is {self.camera.width}x{self.camera.height} "
                              "(wrong intrinsics?)", self.image_path)
+        imageio.check_query_size(w, h, self.image_path)
         rgb = imageio.read_rgb(self.image_path, max_side)
         if (rgb.shape[1], rgb.shape[0]) != (cam.width, cam.height):  # cannot happen: one size rule (fit_size)
             raise InLocError(f"decoded {rgb.shape[1]}x{rgb.shape[0]}, expected {cam.width}x{cam.height}",

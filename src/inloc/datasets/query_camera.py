@@ -32,10 +32,13 @@ def image_header(data: bytes, name: str | Path | None = None) -> tuple[int, int,
     """(displayed width, displayed height, EXIF 35 mm focal length or None) from the header only."""
     from PIL import Image
 
+    from .imageio import register_heif
+
+    register_heif()
     try:
         with Image.open(io.BytesIO(data)) as im:
             w, h = im.size
-            if im.format in ("JPEG", "MPO", "TIFF", "WEBP"):
+            if im.format in ("JPEG", "MPO", "TIFF", "WEBP", "HEIF"):
                 exif = im.getexif()  # parsed from the header Pillow has already read
             else:  # PNG & co: getexif() DECODES the whole image to look for a trailing eXIf chunk (~0.8 s for
                 exif = Image.Exif()  # a 6000x6000 PNG of 100 KB); only a chunk before the pixels counts here
@@ -43,6 +46,9 @@ def image_header(data: bytes, name: str | Path | None = None) -> tuple[int, int,
                     exif.load(im.info["exif"])
     except Exception as e:  # PIL raises many types for a bad header
         raise InLocError(f"cannot read image header ({type(e).__name__}: {e})", name) from None
+    from .imageio import check_query_size
+
+    check_query_size(w, h, name)
     if exif.get(ORIENTATION) in (5, 6, 7, 8):
         w, h = h, w
     f35 = exif.get_ifd(EXIF_IFD).get(FOCAL_35MM) if exif else None
@@ -132,14 +138,24 @@ def query_camera(width: int, height: int, intrinsics: str | Path | None = None, 
 def camera_for_file(path: str | Path, intrinsics: str | Path | None = None,
                     cfg: QueryCameraConfig | None = None) -> Camera:
     """``query_camera`` of an image file (header read only)."""
+    return camera_and_source_for_file(path, intrinsics, cfg)[0]
+
+
+def camera_and_source_for_file(path: str | Path, intrinsics: str | Path | Camera | None = None,
+                               cfg: QueryCameraConfig | None = None) -> tuple[Camera, str]:
+    """(Camera, source) of an image file, as ``query_camera`` (header read only). ``intrinsics`` may also be
+    a Camera (e.g. from an hloc ``queries_with_intrinsics.txt``): scaled to the image if sized otherwise."""
     from . import imageio
 
     p = Path(path)
     w, h = imageio.image_size(p)  # the size ``read_rgb`` decodes (one rule; clear errors for bad files)
-    with open(p, "rb") as f:
-        head = f.read()
-    f35 = image_header(head, p)[2]
+    imageio.check_query_size(w, h, p)
     try:
-        return query_camera(w, h, intrinsics, f35, cfg)[0]
+        if isinstance(intrinsics, Camera):
+            cam = intrinsics if (intrinsics.width, intrinsics.height) == (w, h) else intrinsics.scaled(w, h)
+            return check_intrinsics(cam, cfg), "given"
+        with open(p, "rb") as f:
+            f35 = image_header(f.read(), p)[2]
+        return query_camera(w, h, intrinsics, f35, cfg)
     except InLocError as e:
         raise e if e.path else InLocError(str(e), p) from None

@@ -33,9 +33,13 @@ class SourceSpec:
     registered: bool = False               # rgbd: depth already in the colour camera
     floor: str = "scene"
     skip_bad: bool = False                 # leave out bad inputs with a warning (default: list them all, stop)
+    camera: str | None = None              # rgbd: a named calibration ("7scenes") when no colour intrinsics
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+
+NAMED_CAMERAS = ("7scenes",)  # --camera: a calibration for RGB-D frames that come without one
 
 
 def detect_kind(root: str | Path) -> str:
@@ -47,8 +51,33 @@ def detect_kind(root: str | Path) -> str:
     if (root / "sensors" / "sensors.txt").is_file() or (
             root.is_dir() and any((p / "sensors" / "sensors.txt").is_file() for p in root.iterdir() if p.is_dir())):
         return "kapture"
+    why = _not_a_map(root)
+    if why:
+        raise InLocError(why, root)
     raise InLocError("not a dataset: expected an InLoc layout (database/cutouts/), RGB-D frames "
                      "(frame-N.color.*, directly or under frames/) or a kapture (sensors/sensors.txt)", root)
+
+
+def _not_a_map(root: Path) -> str | None:
+    """Why a folder that looks like something else (photos, a COLMAP model) cannot be built into a map."""
+    if not root.is_dir():
+        return None
+    names = {p.name for p in root.iterdir()}
+    colmap = ({"cameras.txt", "images.txt"} <= names or {"cameras.bin", "images.bin"} <= names
+              or (root / "sparse").is_dir() or "database.db" in names)
+    if colmap:
+        return ("a COLMAP model is not a map inloc can build (not supported yet): it has camera poses and sparse "
+                "points but no depth for every database pixel, which dense matching and DensePV need. Give depth "
+                "with the images: a kapture with depth maps (sensors/records_depth.txt), a posed RGB-D recording "
+                "(frame-N.color.* / .depth.png / .pose.txt) or an InLoc layout (database/cutouts/ with .mat 3D)")
+    from .imageio import IMAGE_SUFFIXES
+
+    if any(p.suffix.lower() in IMAGE_SUFFIXES for p in root.iterdir() if p.is_file()):
+        return ("a folder of photos is not a map: a database needs a pose and depth (3D) for every image. Give a "
+                "posed RGB-D recording (frame-N.color.* / .depth.png / .pose.txt), a kapture with depth maps "
+                "(sensors/records_depth.txt) or an InLoc layout (database/cutouts/ with .mat 3D); photos are "
+                "queries (inloc localize --queries)")
+    return None
 
 
 def make_spec(root: str | Path, **kw) -> SourceSpec:
@@ -77,6 +106,13 @@ def _rgbd_calibration(spec: SourceSpec):
     """(colour Camera, depth Camera, depth->colour Pose | None) of an ``rgbd`` spec. Defaults: the
     7-Scenes Kinect calibration (colour) and ``camera-intrinsics.txt`` of the folder (depth)."""
     root = Path(spec.root)
+    if spec.camera not in (None, *NAMED_CAMERAS):
+        raise InLocError(f"unknown camera {spec.camera!r}; named cameras: {', '.join(NAMED_CAMERAS)}")
+    if not spec.color_intrinsics and not spec.registered and spec.camera is None:
+        raise InLocError("RGB-D frames without colour intrinsics: the colour camera and the depth -> colour "
+                         "extrinsic are unknown. Pass --color-intrinsics (and --depth-to-color), --registered when "
+                         "the depth is registered to the colour image, or --camera 7scenes for the 7-Scenes "
+                         "Kinect calibration", root)
     w, h = rf.frame_size(root)
     color = (rf.parse_intrinsics(spec.color_intrinsics, w, h) if spec.color_intrinsics
              else rf.SEVEN_SCENES_KINECT.color_camera.scaled(w, h))

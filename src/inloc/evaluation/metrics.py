@@ -172,5 +172,5 @@ def load_reference(ref: str | Path, frames: str | None = None) -> tuple[dict[str
         raise InLocError("InLoc layout without query/reference_poses.txt: no reference poses", ref)
     from ..datasets.source import load_source, make_spec
 
-    ds = load_source(make_spec(ref, kind="rgbd", frames=frames), as_queries=True)
+    ds = load_source(make_spec(ref, kind="rgbd", frames=frames, camera="7scenes"), as_queries=True)
     return ds.reference_poses(), {q.name: q.floor for q in ds.queries if q.floor}

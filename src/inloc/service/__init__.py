@@ -25,6 +25,28 @@ __all__ = ["create_app", "serve", "running_server"]
 from .guard import uvicorn_config as _uvicorn_config
 
 
+def check_port(host: str, port: int) -> None:
+    """InLocError unless ``host:port`` can be listened on now: the port in 1..65535 and free (a bind test,
+    before the database loads, so a typo or a busy port costs no loading time)."""
+    from ..errors import InLocError
+
+    if not isinstance(port, int) or not 1 <= port <= 65535:
+        raise InLocError(f"port {port} is out of range: 1..65535")
+    try:
+        infos = socket.getaddrinfo(host, port, type=socket.SOCK_STREAM)
+    except socket.gaierror as e:
+        raise InLocError(f"cannot resolve host {host!r}: {e.strerror or e}") from None
+    family, _, _, _, addr = infos[0]
+    with socket.socket(family, socket.SOCK_STREAM) as s:
+        if hasattr(socket, "SO_REUSEADDR"):  # as uvicorn binds: a port in TIME_WAIT is free
+            s.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+        try:
+            s.bind(addr)
+        except OSError as e:
+            raise InLocError(f"cannot listen on {host}:{port}: {e.strerror or e} (is another server using it? "
+                             "pick another --port)") from None
+
+
 def serve(app, host: str, port: int, scfg) -> None:
     """Run ``app`` with uvicorn until interrupted (Ctrl-C). A fatal signal (e.g. SIGBUS from a memory-mapped
     file truncated underneath) prints the Python traceback of every thread instead of dying silently. The
