@@ -330,3 +330,14 @@ def test_pairs_lines():
     assert pairs_lines(rs) == ["q1.jpg db/a.jpg", "q1.jpg db/b.jpg"]
     with pytest.raises(InLocError, match="whitespace"):
         pairs_lines([LocalizationResult("my photo.jpg", "rejected", shortlist=[("a", 1.0)])])
+
+
+def test_heic_upload_decodes(tmp_path):
+    from inloc.datasets.imageio import decode_rgb
+    from inloc.datasets.query_camera import image_header
+
+    rgb = np.random.default_rng(5).integers(0, 255, (40, 60, 3), dtype=np.uint8)
+    data = _heic(tmp_path / "u.heic", rgb, orientation=6, f35=26).read_bytes()
+    w, h, f35 = image_header(data, "u.heic")
+    assert (w, h, f35) == (40, 60, 26)
+    assert decode_rgb(data, "u.heic").shape == (60, 40, 3)

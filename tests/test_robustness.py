@@ -231,7 +231,8 @@ def test_rgbd_build_reports_every_bad_frame_at_once_or_skips_them(tmp_path):
     assert len([x for x in w if "skipped" in str(x.message)]) == 3
     q = rf.read_rgbd_frames(root, None, cam, dcam, as_queries=True)  # query poses are never needed
     assert len(q.queries) == 5 and q.queries[1].pose is None
-    r = subprocess.run([sys.executable, "-m", "inloc.cli", "build", str(root), "--out", str(tmp_path / "db"), "--camera", "7scenes"],
+    r = subprocess.run([sys.executable, "-m", "inloc.cli", "build", str(root), "--out", str(tmp_path / "db"),
+                        "--camera", "7scenes"],
                        capture_output=True, text=True, timeout=300,
                        env={"PYTHONPATH": str(Path(__file__).parents[1] / "src"), "PATH": "/usr/bin:/bin"})
     assert r.returncode == 2 and "3 bad input(s)" in r.stderr and "frame-000003.depth.png" in r.stderr

@@ -144,11 +144,31 @@ def decode_rgb(data: bytes | np.ndarray, name: str | Path | None = None) -> np.n
     RGB; raises InLocError naming ``name`` for empty, corrupt or truncated data."""
     data = np.frombuffer(data, np.uint8) if isinstance(data, (bytes, bytearray, memoryview)) else data
     img = cv2.imdecode(data, cv2.IMREAD_COLOR) if data.size else None
+    if img is None and data.size:  # HEIC / HEIF (pillow-heif: upright as stored), GIF (first frame)
+        rgb = _decode_pil(data.tobytes())
+        if rgb is not None:
+            return rgb
     if img is None:
         raise InLocError("cannot decode image (corrupt, truncated or unknown format)", name)
     if data[:3].tobytes() == b"\xff\xd8\xff" and not _jpeg_complete(data):  # JPEG by its magic bytes
         raise InLocError("JPEG is truncated (no end-of-image marker)", name)
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
+def _decode_pil(data: bytes) -> np.ndarray | None:
+    import io
+
+    from PIL import Image
+
+    register_heif()
+    try:
+        with Image.open(io.BytesIO(data)) as im:
+            if im.format not in ("HEIF", "GIF"):
+                return None
+            im.seek(0)
+            return np.ascontiguousarray(np.asarray(im.convert("RGB")))
+    except Exception:
+        return None
 
 
 def _jpeg_complete(data: np.ndarray) -> bool:

@@ -349,7 +349,7 @@ def create_app(localizer, config: Config | str | None = None, serve: ServeConfig
                 cam, src = query_camera(rgb.shape[1], rgb.shape[0], up.intrinsics, up.focal_35mm, qcfg,
                                         allow_files=False)
             t_dec = time.perf_counter() - t_start
-            res = loc.localize(ArrayQuery(up.name, Path(up.name), cam, rgb=rgb), up.floor)
+            res = loc.localize(ArrayQuery(up.name, Path(up.name), cam, camera_source=src, rgb=rgb), up.floor)
             watch.check()  # changed while localizing: no answer from a damaged store
             jpeg = visuals.encode_jpeg(visuals.preview(rgb, scfg.preview_side))
             return res, src, jpeg, t_start, t_dec
