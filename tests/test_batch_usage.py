@@ -144,6 +144,8 @@ def test_localize_refuses_build_time_keys(tiny_db, capsys):
                      "--set", key]) == 2
         err = capsys.readouterr().err
         assert key.split("=")[0] in err and "fixed when the database was built" in err
+    assert main(["serve", str(tiny_db), "--set", "dense.grid_step=4"]) == 2  # before anything is loaded
+    assert "dense.grid_step" in capsys.readouterr().err
 
 
 # ------------------------------------------------------------------------------------ one run on a photo folder

@@ -80,7 +80,8 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a config value, e.g. --set retrieval.top_k=50 (repeatable); the value is parsed "
                    "to the key's type (int, float, true/false, none, a,b,c for tuples, or one of the choices) "
-                   "and checked; unknown keys and bad values stop with an error")
+                   "and checked; unknown keys and bad values stop with an error, and so do keys fixed at build time "
+                   "(retrieval.method, retrieval.densevlad.*, dense.*, image.*) at localize / serve")
 
 
 def _config_from_args(args: argparse.Namespace):
@@ -230,8 +231,10 @@ def _cmd_localize(sub) -> None:
                        description="Localize queries and write the submission file (name qw qx qy qz tx ty tz, "
                        "world->camera; rejected and failed queries are left out) plus a JSON-lines log with "
                        "every stage's evidence (--out with .log.jsonl) and the config used (.config.json). "
-                       "QUERIES is one image, a folder of images, an InLoc-layout folder (its query/ images) or "
-                       "an RGB-D frames folder (poses in it are never read). A query that cannot be read (not an "
+                       "QUERIES is one image, a folder of images (.jpg .jpeg .png .heic .heif .gif; every other "
+                       "entry is listed as skipped, with the reason), an InLoc-layout folder (its query/ images) or "
+                       "an RGB-D frames folder (poses in it are never read). Each log record says where its "
+                       "camera came from (camera_source: given, exif, layout, dataset, 7scenes, default). A query that cannot be read (not an "
                        "image, empty, truncated, size contradicting its intrinsics) gets a 'failed' record with "
                        "the reason; the others run. Existing files: the log is resumed (queries already in it "
                        "are not run again; delete it to re-run them), the results file and .config.json are "
