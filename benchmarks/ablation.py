@@ -7,6 +7,7 @@ Real RGB-D frames (temporal split: database = one stretch, queries = another):
         --query-frames 700:1000:15 --db /tmp/rk_db --out /tmp/ablation_rk
 Prints the table (also OUT/table.md) and the per-row wall time per query.
 """
+
 from __future__ import annotations
 
 import time
@@ -38,7 +39,9 @@ def main() -> None:
         queries = ds.queries
     else:
         spec = make_spec(a.rgbd, kind="rgbd", frames=a.db_frames, camera="7scenes")
-        queries = load_source(make_spec(a.rgbd, kind="rgbd", frames=a.query_frames, camera="7scenes"), as_queries=True).queries
+        queries = load_source(
+            make_spec(a.rgbd, kind="rgbd", frames=a.query_frames, camera="7scenes"), as_queries=True
+        ).queries
         ds = None
     queries = [q for q in queries if q.pose is not None][: a.limit]
     ref = {q.name: q.pose for q in queries}
@@ -47,9 +50,10 @@ def main() -> None:
     t = time.perf_counter()
     res = run_ablation(a.db, queries, ref, a.out, cfg, floors, a.rows, dataset=ds, progress=False)
     print(res.table)
-    print(f"\n{len(queries)} queries; build {t_build:.0f} s; ablation {time.perf_counter() - t:.0f} s; "
-          "database-side baselines: " + ", ".join(f"{k} {v:.1f} s" for k, v in res.extra.items()
-                                                   if isinstance(v, float)))
+    print(
+        f"\n{len(queries)} queries; build {t_build:.0f} s; ablation {time.perf_counter() - t:.0f} s; "
+        "database-side baselines: " + ", ".join(f"{k} {v:.1f} s" for k, v in res.extra.items() if isinstance(v, float))
+    )
     for e in res.extra["errors"]:
         print("error:", e)
     print(f"-> {res.out_dir}")

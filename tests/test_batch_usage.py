@@ -1,5 +1,6 @@
 """Batches as users run them (issue 27, items 5-8): camera provenance, formats and folders, rough edges,
 hloc interop."""
+
 from __future__ import annotations
 
 import json
@@ -16,6 +17,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
+from inloc import read_log
 from inloc.cli import main
 from inloc.datasets import rgbd_frames as rf
 from inloc.datasets.imageio import image_size, read_rgb, write_rgb, write_text
@@ -24,15 +26,19 @@ from inloc.datasets.queries import hloc_intrinsics, is_hloc_intrinsics, load_que
 from inloc.errors import InLocError
 from inloc.geometry import Camera, Pose
 from inloc.results import LocalizationResult
-from inloc import read_log
 
 FAST = ["--set", "retrieval.top_k=8", "--set", "homography.rerank_top=3"]
 SRC = str(Path(__file__).parents[1] / "src")
 
 
 def _cli(*args, timeout=300):
-    return subprocess.run([sys.executable, "-m", "inloc.cli", *args], capture_output=True, text=True,
-                          timeout=timeout, env={**os.environ, "PYTHONPATH": SRC})
+    return subprocess.run(
+        [sys.executable, "-m", "inloc.cli", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        env={**os.environ, "PYTHONPATH": SRC},
+    )
 
 
 def _heic(path: Path, rgb: np.ndarray, orientation: int = 1, f35: float | None = None) -> Path:
@@ -138,10 +144,13 @@ def test_old_rgbd_store_keeps_the_7scenes_camera(tmp_path):
 
 
 def test_localize_refuses_build_time_keys(tiny_db, capsys):
-    for key in ("dense.grid_step=4", "retrieval.method=netvlad", "image.max_side=100",
-                "retrieval.densevlad.max_side=100"):
-        assert main(["localize", str(tiny_db), "--queries", "x.jpg", "--out", "/nonexistent/r.txt",
-                     "--set", key]) == 2
+    for key in (
+        "dense.grid_step=4",
+        "retrieval.method=netvlad",
+        "image.max_side=100",
+        "retrieval.densevlad.max_side=100",
+    ):
+        assert main(["localize", str(tiny_db), "--queries", "x.jpg", "--out", "/nonexistent/r.txt", "--set", key]) == 2
         err = capsys.readouterr().err
         assert key.split("=")[0] in err and "fixed when the database was built" in err
     assert main(["serve", str(tiny_db), "--set", "dense.grid_step=4"]) == 2  # before anything is loaded
@@ -163,8 +172,18 @@ def photo_run(tiny_building, tiny_db, tmp_path_factory):
     (d / "notes.txt").write_text("taken on the 3rd floor")
     (d / "old").mkdir()
     out = tmp_path_factory.mktemp("photo_out") / "res.txt"
-    r = _cli("localize", str(tiny_db), "--queries", str(d), "--out", str(out), "--pairs-out",
-             str(out.parent / "pairs.txt"), *FAST, timeout=600)
+    r = _cli(
+        "localize",
+        str(tiny_db),
+        "--queries",
+        str(d),
+        "--out",
+        str(out),
+        "--pairs-out",
+        str(out.parent / "pairs.txt"),
+        *FAST,
+        timeout=600,
+    )
     return d, out, r, q
 
 
@@ -224,8 +243,10 @@ def test_unknown_floor_names_the_floors(tiny_building, tiny_db, capsys):
     from inloc import Localizer
 
     q = read_inloc_layout(tiny_building).queries[0]
-    assert main(["localize", str(tiny_db), "--queries", str(q.image_path), "--out", "/nonexistent/r.txt",
-                 "--floor", "F9"]) == 2
+    assert (
+        main(["localize", str(tiny_db), "--queries", str(q.image_path), "--out", "/nonexistent/r.txt", "--floor", "F9"])
+        == 2
+    )
     err = capsys.readouterr().err
     assert "unknown floor 'F9'; this database has [" in err
     loc = Localizer(tiny_db)
@@ -260,8 +281,9 @@ def test_tiny_image_is_a_clear_failure_and_the_path_is_said_once(tiny_db, tmp_pa
 
 def test_result_repr_is_short():
     pose = Pose(np.eye(3), np.array([1.0, 2.0, 3.0]))
-    r = LocalizationResult("q.jpg", "localized", pose, "db.jpg", inlier_q_xy=np.zeros((5000, 2)),
-                           inlier_db_xy=np.zeros((5000, 2)))
+    r = LocalizationResult(
+        "q.jpg", "localized", pose, "db.jpg", inlier_q_xy=np.zeros((5000, 2)), inlier_db_xy=np.zeros((5000, 2))
+    )
     s = repr(r)
     assert len(s) < 300 and "q.jpg" in s and "db.jpg" in s and "localized" in s and "n_inliers" in s
     assert "(-1.000, -2.000, -3.000)" in s
@@ -299,8 +321,10 @@ def test_hloc_queries_with_intrinsics(tmp_path):
     for n in ("a.jpg", "b.jpg", "c.jpg", "d.jpg"):
         write_rgb(d / n, rng.integers(0, 255, (40, 60, 3), dtype=np.uint8))
     f = tmp_path / "queries_with_intrinsics.txt"
-    f.write_text("# hloc\nquery/a.jpg PINHOLE 60 40 50 52 30 20\nquery/b.jpg SIMPLE_PINHOLE 120 80 100 60 40\n"
-                 "query/c.jpg SIMPLE_RADIAL 60 40 50 30 20 0.01\n")
+    f.write_text(
+        "# hloc\nquery/a.jpg PINHOLE 60 40 50 52 30 20\nquery/b.jpg SIMPLE_PINHOLE 120 80 100 60 40\n"
+        "query/c.jpg SIMPLE_RADIAL 60 40 50 30 20 0.01\n"
+    )
     assert is_hloc_intrinsics(f) and not is_hloc_intrinsics(tmp_path / "nope.txt")
     np.savetxt(tmp_path / "K.txt", np.eye(3))
     assert not is_hloc_intrinsics(tmp_path / "K.txt")
@@ -319,16 +343,31 @@ def test_hloc_queries_with_intrinsics(tmp_path):
 def test_cli_hloc_queries_option(tiny_db, tmp_path, capsys):
     f = tmp_path / "K.txt"
     np.savetxt(f, np.eye(3))
-    assert main(["localize", str(tiny_db), "--queries", str(tmp_path), "--out", str(tmp_path / "r.txt"),
-                 "--hloc-queries", str(f)]) == 2
+    assert (
+        main(
+            [
+                "localize",
+                str(tiny_db),
+                "--queries",
+                str(tmp_path),
+                "--out",
+                str(tmp_path / "r.txt"),
+                "--hloc-queries",
+                str(f),
+            ]
+        )
+        == 2
+    )
     assert "not an hloc queries_with_intrinsics.txt" in capsys.readouterr().err
 
 
 def test_pairs_lines():
     from inloc.interchange.hloc import pairs_lines
 
-    rs = [LocalizationResult("q1.jpg", "localized", shortlist=[("db/a.jpg", 0.9), ("db/b.jpg", 0.5)]),
-          LocalizationResult("q2.jpg", "failed")]
+    rs = [
+        LocalizationResult("q1.jpg", "localized", shortlist=[("db/a.jpg", 0.9), ("db/b.jpg", 0.5)]),
+        LocalizationResult("q2.jpg", "failed"),
+    ]
     assert pairs_lines(rs) == ["q1.jpg db/a.jpg", "q1.jpg db/b.jpg"]
     with pytest.raises(InLocError, match="whitespace"):
         pairs_lines([LocalizationResult("my photo.jpg", "rejected", shortlist=[("a", 1.0)])])

@@ -6,6 +6,7 @@ processes) here, ``inloc.distributed.dask_backend`` on a dask cluster. ``run_bat
 for all of them: queries already in the log are skipped, every result is appended to the log (locked against
 a second writer, ``inloc.runlog``) as it arrives, and the submission file and the config are written at the end.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -37,8 +38,14 @@ def default_log_path(results_path: str | Path | None, log_path: str | Path | Non
     return Path(results_path).with_suffix(".log.jsonl") if results_path else None
 
 
-def run_batch(queries: Sequence[Query], backend: Backend, config: Config, results_path: str | Path | None = None,
-              log_path: str | Path | None = None, progress: bool = True) -> list[LocalizationResult]:
+def run_batch(
+    queries: Sequence[Query],
+    backend: Backend,
+    config: Config,
+    results_path: str | Path | None = None,
+    log_path: str | Path | None = None,
+    progress: bool = True,
+) -> list[LocalizationResult]:
     """Results of ``queries`` (in their order) computed by ``backend``; one failure never stops the batch.
 
     Writes the submission file (localized queries only, as the benchmark expects; rewritten whole, atomically,
@@ -47,7 +54,7 @@ def run_batch(queries: Sequence[Query], backend: Backend, config: Config, result
     in the log are not run again (an interrupt loses nothing finished; records of tasks that died are run
     again). The back-end's iterator is closed on the way out (an interrupt: it cancels its work)."""
     log_path = default_log_path(results_path, log_path)
-    with (RunLog(log_path) if log_path is not None else contextlib.nullcontext()) as log:
+    with RunLog(log_path) if log_path is not None else contextlib.nullcontext() as log:
         done = dict(log.done) if log is not None else {}
         todo = [q for q in queries if q.name not in done]
         bar = tqdm(total=len(todo), desc="localize", disable=not progress)
@@ -70,9 +77,14 @@ def run_batch(queries: Sequence[Query], backend: Backend, config: Config, result
     return out
 
 
-def localize_batch(localizer: "Localizer", queries: Sequence[Query], results_path: str | Path | None = None,
-                   log_path: str | Path | None = None, progress: bool = True,
-                   workers: int = 1) -> list[LocalizationResult]:
+def localize_batch(
+    localizer: "Localizer",
+    queries: Sequence[Query],
+    results_path: str | Path | None = None,
+    log_path: str | Path | None = None,
+    progress: bool = True,
+    workers: int = 1,
+) -> list[LocalizationResult]:
     """``run_batch`` with ``local_backend(localizer, workers)``: ``workers`` > 1 runs that many streams on
     ``num_threads=1``, this process and ``workers - 1`` local processes with their own Localizer (results
     identical to one process; the log is in completion order)."""
@@ -83,11 +95,13 @@ def local_backend(localizer: "Localizer", workers: int = 1) -> Backend:
     """Results as they finish: here, or on ``workers`` streams: this process (a thread on the Localizer's
     caches with ``num_threads=1``: it starts at once, while the others start up) and ``workers - 1`` local
     processes. Each stream takes the next query when it is free."""
+
     def run(queries: Sequence[Query]) -> Iterator[LocalizationResult]:
         if workers <= 1 or len(queries) <= 1:
             yield from (localizer.localize(q) for q in queries)
             return
         yield from _streams(localizer, queries, workers)
+
     return run
 
 
@@ -111,8 +125,9 @@ def _streams(localizer: "Localizer", queries: Sequence[Query], workers: int) -> 
         try:
             r = LocalizationResult.from_json(f.result())
         except Exception as e:  # a lost worker process: that query fails (re-run on resume)
-            r = LocalizationResult(q.name, "failed", reason=f"worker process failed: {type(e).__name__}: {e}",
-                                   evidence={TASK_FAILED: True})
+            r = LocalizationResult(
+                q.name, "failed", reason=f"worker process failed: {type(e).__name__}: {e}", evidence={TASK_FAILED: True}
+            )
         done.put(r)
         submit()
 
@@ -124,14 +139,16 @@ def _streams(localizer: "Localizer", queries: Sequence[Query], workers: int) -> 
         try:
             pool.submit(_worker_localize, q).add_done_callback(lambda f, q=q: remote(f, q))
         except RuntimeError as e:  # the pool is broken or shut down: this query fails, the stream ends
-            done.put(LocalizationResult(q.name, "failed", reason=f"worker pool failed: {e}",
-                                        evidence={TASK_FAILED: True}))
+            done.put(
+                LocalizationResult(q.name, "failed", reason=f"worker pool failed: {e}", evidence={TASK_FAILED: True})
+            )
             done.put(None)
 
     n_proc = min(workers, len(queries)) - 1
     init = (type(localizer), str(localizer.store.root), cfg, localizer.dataset)
-    with ProcessPoolExecutor(n_proc, mp_context=multiprocessing.get_context("spawn"),
-                             initializer=_init_worker, initargs=init) as pool:
+    with ProcessPoolExecutor(
+        n_proc, mp_context=multiprocessing.get_context("spawn"), initializer=_init_worker, initargs=init
+    ) as pool:
         streams = 2 * n_proc  # two queries queued per process: it never waits for the next one
         for _ in range(streams):
             submit()

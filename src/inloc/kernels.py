@@ -21,6 +21,7 @@ the magnitude as ``float32(sqrt(double(x)^2 + double(y)^2))``, which is glibc's 
 (~1.5 s for the five), once per machine (``cache=True``: cached in ``__pycache__`` for later processes).
 ``INLOC_KERNELS=numpy`` (or :func:`use`) selects the numpy path, and it is used when numba is missing.
 """
+
 from __future__ import annotations
 
 import functools

@@ -6,6 +6,7 @@ A log has one writer at a time: ``RunLog`` holds an exclusive ``fcntl.flock`` on
 run writing the same log stops with an ``InLocError`` instead of interleaving lines. A last line cut short by
 a killed process is dropped on open (that query runs again).
 """
+
 from __future__ import annotations
 
 import fcntl
@@ -57,8 +58,10 @@ class RunLog:
             fcntl.flock(self._fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             self._fh.close()
-            raise InLocError("another run is writing this log right now (it holds its lock); wait for it, "
-                             "or write to another --out", self.path) from None
+            raise InLocError(
+                "another run is writing this log right now (it holds its lock); wait for it, or write to another --out",
+                self.path,
+            ) from None
         self._fh.seek(0)
         text = self._fh.read()
         if text and not text.endswith("\n"):  # cut short by a kill: drop the partial record

@@ -1,4 +1,5 @@
 """Image and small-file I/O at the edge, with errors that name the file (OpenCV underneath)."""
+
 from __future__ import annotations
 
 import os
@@ -12,11 +13,14 @@ import numpy as np
 
 from ..errors import InLocError
 
-
 # EXIF orientation (tag 0x0112) -> the transform that shows the image upright (as PIL's exif_transpose)
 _ORIENT = {
-    2: lambda a: a[:, ::-1], 3: lambda a: a[::-1, ::-1], 4: lambda a: a[::-1],
-    5: lambda a: a.swapaxes(0, 1), 6: lambda a: np.rot90(a, -1), 7: lambda a: a.swapaxes(0, 1)[::-1, ::-1],
+    2: lambda a: a[:, ::-1],
+    3: lambda a: a[::-1, ::-1],
+    4: lambda a: a[::-1],
+    5: lambda a: a.swapaxes(0, 1),
+    6: lambda a: np.rot90(a, -1),
+    7: lambda a: a.swapaxes(0, 1)[::-1, ::-1],
     8: lambda a: np.rot90(a, 1),
 }
 
@@ -67,8 +71,7 @@ def _header(path: Path) -> tuple[int, int, int]:
 def check_query_size(width: int, height: int, name: str | Path | None = None) -> None:
     """InLocError for a query image too small to describe (a 1x1 upload, a thumbnail)."""
     if min(width, height) < MIN_SIDE:
-        raise InLocError(f"image too small ({width}x{height}): a query needs at least {MIN_SIDE} px on each side",
-                         name)
+        raise InLocError(f"image too small ({width}x{height}): a query needs at least {MIN_SIDE} px on each side", name)
 
 
 def _read_pil(path: Path) -> np.ndarray:

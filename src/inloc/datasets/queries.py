@@ -18,6 +18,7 @@ layout's / dataset's own cameras, and for plain images EXIF or InLoc's iPhone 7 
 (``inloc.datasets.query_camera``). A query that cannot be read gets ``problem`` set and fails alone. Each
 query's ``camera_source`` says where its camera came from: given | exif | layout | dataset | 7scenes | default.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -39,11 +40,20 @@ class QueryList(list):
         self.skipped = list(skipped or [])
 
 
-def load_queries(path: str | Path, intrinsics: str | None = None, *, frames: str | None = None,
-                 color_intrinsics: str | None = None, depth_intrinsics: str | None = None,
-                 depth_to_color: str | None = None, registered: bool = False, skip_bad: bool = False,
-                 query_camera: QueryCameraConfig | None = None, camera: str | None = None,
-                 recursive: bool = False) -> QueryList:
+def load_queries(
+    path: str | Path,
+    intrinsics: str | None = None,
+    *,
+    frames: str | None = None,
+    color_intrinsics: str | None = None,
+    depth_intrinsics: str | None = None,
+    depth_to_color: str | None = None,
+    registered: bool = False,
+    skip_bad: bool = False,
+    query_camera: QueryCameraConfig | None = None,
+    camera: str | None = None,
+    recursive: bool = False,
+) -> QueryList:
     """The queries at ``path`` (see the module docstring). ``frames`` .. ``skip_bad``, ``camera``: an RGB-D
     frames folder's selection and calibration (as ``inloc.datasets.source.make_spec``; ``intrinsics``, when
     given, is the colour camera's); ``query_camera``: how plain images without intrinsics get a camera;
@@ -60,11 +70,21 @@ def load_queries(path: str | Path, intrinsics: str | None = None, *, frames: str
     elif q.is_dir() and (q / "database" / "cutouts").is_dir():
         return QueryList(_layout_queries(q, intrinsics, query_camera, per_name))
     elif q.is_dir():
-        rgbd = dict(frames=frames, color_intrinsics=color_intrinsics, depth_intrinsics=depth_intrinsics,
-                    depth_to_color=depth_to_color, registered=registered, skip_bad=skip_bad, camera=camera)
+        rgbd = dict(
+            frames=frames,
+            color_intrinsics=color_intrinsics,
+            depth_intrinsics=depth_intrinsics,
+            depth_to_color=depth_to_color,
+            registered=registered,
+            skip_bad=skip_bad,
+            camera=camera,
+        )
         if per_name is not None and _dataset_kind(q) is not None:
-            raise InLocError("hloc intrinsics (one camera per query name) apply to image folders and InLoc "
-                             "layouts, not to a kapture or RGB-D frames folder", intrinsics)
+            raise InLocError(
+                "hloc intrinsics (one camera per query name) apply to image folders and InLoc "
+                "layouts, not to a kapture or RGB-D frames folder",
+                intrinsics,
+            )
         found = _dataset_queries(q, intrinsics, query_camera, rgbd)
         if found is not None:
             return QueryList(found)
@@ -80,8 +100,9 @@ def load_queries(path: str | Path, intrinsics: str | None = None, *, frames: str
     return QueryList(image_queries(files, intrinsics, query_camera, names), skipped)
 
 
-def list_images(folder: Path, recursive: bool = False, _top: Path | None = None
-                ) -> tuple[list[Path], list[tuple[str, str]]]:
+def list_images(
+    folder: Path, recursive: bool = False, _top: Path | None = None
+) -> tuple[list[Path], list[tuple[str, str]]]:
     """(image files, [(entry, reason)] of the others) of ``folder``, sorted by name; subfolders are walked
     with ``recursive``, else each is one skipped entry."""
     top = _top or folder
@@ -102,8 +123,12 @@ def list_images(folder: Path, recursive: bool = False, _top: Path | None = None
     return files, skipped
 
 
-def image_queries(files: list[Path], intrinsics: str | None = None,
-                  query_camera: QueryCameraConfig | None = None, names: list[str] | None = None) -> list[Query]:
+def image_queries(
+    files: list[Path],
+    intrinsics: str | None = None,
+    query_camera: QueryCameraConfig | None = None,
+    names: list[str] | None = None,
+) -> list[Query]:
     """One query per image file, named by its file name (or ``names``); an unreadable image gets a query
     that fails alone (``problem``: the reason) instead of stopping the others."""
     from .query_camera import camera_and_source_for_file
@@ -160,8 +185,10 @@ def hloc_intrinsics(path: str | Path) -> dict[str, Camera | str]:
             raise InLocError(f"line {i}: bad size or NaN/inf parameters: {line.strip()[:80]!r}", p)
         need = {"SIMPLE_PINHOLE": 3, "PINHOLE": 4}.get(model)
         if need is None:
-            out[name] = (f"camera model {model} of {p.name} line {i} has lens distortion: not supported "
-                         f"(only {' / '.join(PINHOLE_MODELS)}; undistort the images first)")
+            out[name] = (
+                f"camera model {model} of {p.name} line {i} has lens distortion: not supported "
+                f"(only {' / '.join(PINHOLE_MODELS)}; undistort the images first)"
+            )
         elif len(params) != need:
             raise InLocError(f"line {i}: {model} takes {need} parameters, got {len(params)}", p)
         elif model == "SIMPLE_PINHOLE":
@@ -181,8 +208,9 @@ def _hloc_lookup(per_name: dict, name: str) -> Camera | str | None:
     return hits[0] if len(hits) == 1 else None
 
 
-def _hloc_image_queries(files: list[Path], names: list[str], per_name: dict,
-                        cfg: QueryCameraConfig | None) -> list[Query]:
+def _hloc_image_queries(
+    files: list[Path], names: list[str], per_name: dict, cfg: QueryCameraConfig | None
+) -> list[Query]:
     out = []
     for f, name in zip(files, names):
         cam = _hloc_lookup(per_name, name)
@@ -193,8 +221,9 @@ def _hloc_image_queries(files: list[Path], names: list[str], per_name: dict,
     return out
 
 
-def _layout_queries(root: Path, intrinsics: str | None, cfg: QueryCameraConfig | None,
-                    per_name: dict | None = None) -> list[Query]:
+def _layout_queries(
+    root: Path, intrinsics: str | None, cfg: QueryCameraConfig | None, per_name: dict | None = None
+) -> list[Query]:
     from . import inloc_layout, rgbd_frames
     from .query_camera import check_intrinsics
 
@@ -230,8 +259,9 @@ def _dataset_kind(root: Path) -> str | None:
         return None
 
 
-def _dataset_queries(root: Path, intrinsics: str | None, cfg: QueryCameraConfig | None,
-                     rgbd: dict) -> list[Query] | None:
+def _dataset_queries(
+    root: Path, intrinsics: str | None, cfg: QueryCameraConfig | None, rgbd: dict
+) -> list[Query] | None:
     """A kapture or RGB-D frames folder's queries; None for a folder of another kind (plain images)."""
     from .source import load_source, make_spec
 
@@ -240,13 +270,22 @@ def _dataset_queries(root: Path, intrinsics: str | None, cfg: QueryCameraConfig 
         from .query_camera import query_camera
 
         qs = load_source(make_spec(root), as_queries=True).queries
-        return [Query(x.name, x.image_path, query_camera(x.camera.width, x.camera.height, intrinsics, cfg=cfg)[0]
-                      if intrinsics else x.camera, camera_source="given" if intrinsics else "dataset") for x in qs]
+        return [
+            Query(
+                x.name,
+                x.image_path,
+                query_camera(x.camera.width, x.camera.height, intrinsics, cfg=cfg)[0] if intrinsics else x.camera,
+                camera_source="given" if intrinsics else "dataset",
+            )
+            for x in qs
+        ]
     if kind == "rgbd":
         spec = make_spec(str(root), **rgbd)
         if intrinsics:
             spec.color_intrinsics = intrinsics
         source = "given" if spec.color_intrinsics else (spec.camera or "7scenes")
-        return [Query(x.name, x.image_path, x.camera, camera_source=source)
-                for x in load_source(spec, as_queries=True).queries]
+        return [
+            Query(x.name, x.image_path, x.camera, camera_source=source)
+            for x in load_source(spec, as_queries=True).queries
+        ]
     return None

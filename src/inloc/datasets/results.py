@@ -1,4 +1,5 @@
 """Results / submission files: one line per query ``name qw qx qy qz tx ty tz`` (world -> camera)."""
+
 from __future__ import annotations
 
 from pathlib import Path

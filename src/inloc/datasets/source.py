@@ -7,6 +7,7 @@ Kinds:
   * ``kapture`` - a kapture dataset with depth maps (``inloc.interchange.kapture_io``), or a folder of them
     (one per floor).
 """
+
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
@@ -24,16 +25,16 @@ from .model import Dataset
 
 @dataclass
 class SourceSpec:
-    kind: str                              # "inloc" | "rgbd" | "kapture"
+    kind: str  # "inloc" | "rgbd" | "kapture"
     root: str
-    frames: str | None = None              # rgbd: "START:STOP:STEP"
-    color_intrinsics: str | None = None    # rgbd: K file or "fx,fy,cx,cy" (default: 7-Scenes Kinect colour)
-    depth_intrinsics: str | None = None    # rgbd: K file or "fx,fy,cx,cy" (default: root's camera-intrinsics.txt)
-    depth_to_color: str | None = None      # rgbd: "tx,ty,tz" metres or a 4x4 file (default: 7-Scenes Kinect)
-    registered: bool = False               # rgbd: depth already in the colour camera
+    frames: str | None = None  # rgbd: "START:STOP:STEP"
+    color_intrinsics: str | None = None  # rgbd: K file or "fx,fy,cx,cy" (default: 7-Scenes Kinect colour)
+    depth_intrinsics: str | None = None  # rgbd: K file or "fx,fy,cx,cy" (default: root's camera-intrinsics.txt)
+    depth_to_color: str | None = None  # rgbd: "tx,ty,tz" metres or a 4x4 file (default: 7-Scenes Kinect)
+    registered: bool = False  # rgbd: depth already in the colour camera
     floor: str = "scene"
-    skip_bad: bool = False                 # leave out bad inputs with a warning (default: list them all, stop)
-    camera: str | None = None              # rgbd: a named calibration ("7scenes") when no colour intrinsics
+    skip_bad: bool = False  # leave out bad inputs with a warning (default: list them all, stop)
+    camera: str | None = None  # rgbd: a named calibration ("7scenes") when no colour intrinsics
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -49,13 +50,17 @@ def detect_kind(root: str | Path) -> str:
     if any(root.glob("frame-*.color.*")) or any((root / "frames").glob("frame-*.color.*")):
         return "rgbd"
     if (root / "sensors" / "sensors.txt").is_file() or (
-            root.is_dir() and any((p / "sensors" / "sensors.txt").is_file() for p in root.iterdir() if p.is_dir())):
+        root.is_dir() and any((p / "sensors" / "sensors.txt").is_file() for p in root.iterdir() if p.is_dir())
+    ):
         return "kapture"
     why = _not_a_map(root)
     if why:
         raise InLocError(why, root)
-    raise InLocError("not a dataset: expected an InLoc layout (database/cutouts/), RGB-D frames "
-                     "(frame-N.color.*, directly or under frames/) or a kapture (sensors/sensors.txt)", root)
+    raise InLocError(
+        "not a dataset: expected an InLoc layout (database/cutouts/), RGB-D frames "
+        "(frame-N.color.*, directly or under frames/) or a kapture (sensors/sensors.txt)",
+        root,
+    )
 
 
 def _not_a_map(root: Path) -> str | None:
@@ -63,20 +68,28 @@ def _not_a_map(root: Path) -> str | None:
     if not root.is_dir():
         return None
     names = {p.name for p in root.iterdir()}
-    colmap = ({"cameras.txt", "images.txt"} <= names or {"cameras.bin", "images.bin"} <= names
-              or (root / "sparse").is_dir() or "database.db" in names)
+    colmap = (
+        {"cameras.txt", "images.txt"} <= names
+        or {"cameras.bin", "images.bin"} <= names
+        or (root / "sparse").is_dir()
+        or "database.db" in names
+    )
     if colmap:
-        return ("a COLMAP model is not a map inloc can build (not supported yet): it has camera poses and sparse "
-                "points but no depth for every database pixel, which dense matching and DensePV need. Give depth "
-                "with the images: a kapture with depth maps (sensors/records_depth.txt), a posed RGB-D recording "
-                "(frame-N.color.* / .depth.png / .pose.txt) or an InLoc layout (database/cutouts/ with .mat 3D)")
+        return (
+            "a COLMAP model is not a map inloc can build (not supported yet): it has camera poses and sparse "
+            "points but no depth for every database pixel, which dense matching and DensePV need. Give depth "
+            "with the images: a kapture with depth maps (sensors/records_depth.txt), a posed RGB-D recording "
+            "(frame-N.color.* / .depth.png / .pose.txt) or an InLoc layout (database/cutouts/ with .mat 3D)"
+        )
     from .imageio import IMAGE_SUFFIXES
 
     if any(p.suffix.lower() in IMAGE_SUFFIXES for p in root.iterdir() if p.is_file()):
-        return ("a folder of photos is not a map: a database needs a pose and depth (3D) for every image. Give a "
-                "posed RGB-D recording (frame-N.color.* / .depth.png / .pose.txt), a kapture with depth maps "
-                "(sensors/records_depth.txt) or an InLoc layout (database/cutouts/ with .mat 3D); photos are "
-                "queries (inloc localize --queries)")
+        return (
+            "a folder of photos is not a map: a database needs a pose and depth (3D) for every image. Give a "
+            "posed RGB-D recording (frame-N.color.* / .depth.png / .pose.txt), a kapture with depth maps "
+            "(sensors/records_depth.txt) or an InLoc layout (database/cutouts/ with .mat 3D); photos are "
+            "queries (inloc localize --queries)"
+        )
     return None
 
 
@@ -91,10 +104,17 @@ def load_source(spec: SourceSpec, as_queries: bool = False) -> Dataset:
         return read_inloc_layout(spec.root, skip_bad=spec.skip_bad)
     if spec.kind == "rgbd":
         color, depth, d2c = _rgbd_calibration(spec)
-        return rf.read_rgbd_frames(spec.root, rf.parse_frame_range(spec.frames), color_camera=color,
-                                   depth_camera=depth, depth_to_color=d2c, registered=spec.registered,
-                                   floor=spec.floor, as_queries=as_queries,
-                                   skip_bad=spec.skip_bad)
+        return rf.read_rgbd_frames(
+            spec.root,
+            rf.parse_frame_range(spec.frames),
+            color_camera=color,
+            depth_camera=depth,
+            depth_to_color=d2c,
+            registered=spec.registered,
+            floor=spec.floor,
+            as_queries=as_queries,
+            skip_bad=spec.skip_bad,
+        )
     if spec.kind == "kapture":
         from ..interchange.kapture_io import read_kapture  # optional: the kapture package
 
@@ -109,13 +129,19 @@ def _rgbd_calibration(spec: SourceSpec):
     if spec.camera not in (None, *NAMED_CAMERAS):
         raise InLocError(f"unknown camera {spec.camera!r}; named cameras: {', '.join(NAMED_CAMERAS)}")
     if not spec.color_intrinsics and not spec.registered and spec.camera is None:
-        raise InLocError("RGB-D frames without colour intrinsics: the colour camera and the depth -> colour "
-                         "extrinsic are unknown. Pass --color-intrinsics (and --depth-to-color), --registered when "
-                         "the depth is registered to the colour image, or --camera 7scenes for the 7-Scenes "
-                         "Kinect calibration", root)
+        raise InLocError(
+            "RGB-D frames without colour intrinsics: the colour camera and the depth -> colour "
+            "extrinsic are unknown. Pass --color-intrinsics (and --depth-to-color), --registered when "
+            "the depth is registered to the colour image, or --camera 7scenes for the 7-Scenes "
+            "Kinect calibration",
+            root,
+        )
     w, h = rf.frame_size(root)
-    color = (rf.parse_intrinsics(spec.color_intrinsics, w, h) if spec.color_intrinsics
-             else rf.SEVEN_SCENES_KINECT.color_camera.scaled(w, h))
+    color = (
+        rf.parse_intrinsics(spec.color_intrinsics, w, h)
+        if spec.color_intrinsics
+        else rf.SEVEN_SCENES_KINECT.color_camera.scaled(w, h)
+    )
     k_file = root / "camera-intrinsics.txt"
     if spec.depth_intrinsics:
         depth = rf.parse_intrinsics(spec.depth_intrinsics, w, h)

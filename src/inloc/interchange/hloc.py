@@ -3,6 +3,7 @@
 The query intrinsics file (``queries_with_intrinsics.txt``) is read by ``inloc.datasets.queries``
 (``hloc_intrinsics``).
 """
+
 from __future__ import annotations
 
 from pathlib import Path

@@ -9,6 +9,7 @@ longest-waiting connection without a request in progress is closed, else 503); r
 results as previews within ``keep_results`` / ``keep_results_mb``; the store read with checked reads and
 watched for changes (503 with the reason). Details: ``inloc.service.app`` and ``inloc.service.guard``.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -43,8 +44,9 @@ def check_port(host: str, port: int) -> None:
         try:
             s.bind(addr)
         except OSError as e:
-            raise InLocError(f"cannot listen on {host}:{port}: {e.strerror or e} (is another server using it? "
-                             "pick another --port)") from None
+            raise InLocError(
+                f"cannot listen on {host}:{port}: {e.strerror or e} (is another server using it? pick another --port)"
+            ) from None
 
 
 def serve(app, host: str, port: int, scfg) -> None:
