@@ -271,7 +271,7 @@ def test_rgbd_build_reports_every_bad_frame_at_once_or_skips_them(tmp_path):
     q = rf.read_rgbd_frames(root, None, cam, dcam, as_queries=True)  # query poses are never needed
     assert len(q.queries) == 5 and q.queries[1].pose is None
     r = subprocess.run(
-        [sys.executable, "-m", "inloc.cli", "build", str(root), "--out", str(tmp_path / "db")],
+        [sys.executable, "-m", "inloc.cli", "build", str(root), "--out", str(tmp_path / "db"), "--camera", "7scenes"],
         capture_output=True,
         text=True,
         timeout=300,

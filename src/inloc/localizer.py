@@ -166,13 +166,22 @@ class Localizer:
             res.camera = query.working_camera(self.config.image.max_side)
         except InLocError:
             res.camera = None
+        res.camera_source = query.camera_source
         return res
+
+    def check_floor(self, floor: str | None) -> None:
+        """InLocError naming the database's floors when ``floor`` is not one of them (None: any floor)."""
+        floors = sorted({str(f) for f in self.floors})
+        if floor is not None and str(floor) not in floors:
+            shown = repr(floor) if len(str(floor)) <= 60 else repr(str(floor)[:60]) + "..."
+            raise InLocError(f"unknown floor {shown}; this database has {floors}")
 
     def _localize(self, query: Query, floor: str | None) -> LocalizationResult:
         """The pipeline, one stage per method; ``QueryState`` carries the typed intermediate results."""
         cfg = self.config
         timer = StageTimer()
         t0 = time.perf_counter()
+        self.check_floor(floor or cfg.retrieval.restrict_to_floor)
         with timer("load"):
             rgb, cam = query.load(cfg.image.max_side)  # size checked against the camera; shrunk to image.max_side
         with timer("features"):

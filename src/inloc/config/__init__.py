@@ -29,7 +29,7 @@ from .pipeline import (
     RetrievalGTConfig,
 )
 from .presets import PRESETS, get_config
-from .root import BUILD_KEYS, REMOVED, Config
+from .root import BUILD_KEYS, REMOVED, Config, build_time_keys
 from .serve import ServeConfig
 
 __all__ = [
@@ -51,5 +51,6 @@ __all__ = [
     "RetrievalConfig",
     "RetrievalGTConfig",
     "ServeConfig",
+    "build_time_keys",
     "get_config",
 ]

@@ -76,6 +76,11 @@ def _drop_removed(d: dict[str, Any]) -> dict[str, Any]:
 BUILD_KEYS = ("retrieval.method", "retrieval.densevlad", "dense", "image")
 
 
+def build_time_keys(keys) -> list[str]:
+    """The keys of ``keys`` (dotted config paths) that are fixed when the database is built (``BUILD_KEYS``)."""
+    return [k for k in keys if any(k == b or k.startswith(b + ".") for b in BUILD_KEYS)]
+
+
 @dataclass
 class Config:
     name: str = "default"  # preset name (logs and reports)

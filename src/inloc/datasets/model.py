@@ -90,6 +90,7 @@ class Query:
     pose: Pose | None = None  # reference pose, if known (never read by the localizer)
     floor: str | None = None
     problem: str | None = None  # why this query cannot be localized, found while listing it (e.g. no header)
+    camera_source: str | None = None  # where ``camera`` came from: given | exif | layout | dataset | default
 
     def load_image(self) -> np.ndarray:
         """The full-size upright RGB image."""
@@ -114,6 +115,7 @@ class Query:
                 "(wrong intrinsics?)",
                 self.image_path,
             )
+        imageio.check_query_size(w, h, self.image_path)
         rgb = imageio.read_rgb(self.image_path, max_side)
         if (rgb.shape[1], rgb.shape[0]) != (cam.width, cam.height):  # cannot happen: one size rule (fit_size)
             raise InLocError(
