@@ -5,6 +5,11 @@ its query finishes, in any order: ``local_backend`` (this process; or this proce
 processes) here, ``inloc.distributed.dask_backend`` on a dask cluster. ``run_batch`` does the rest, the same
 for all of them: queries already in the log are skipped, every result is appended to the log (locked against
 a second writer, ``inloc.runlog``) as it arrives, and the submission file and the config are written at the end.
+
+Before any query runs: every name must be representable in the results file (``encode_name``), the outputs
+must not lie inside a database folder, and a log being resumed must have been made with the same settings
+and database (its header, ``inloc.runlog``). A query whose image file changed since its record (sha256) runs
+again.
 """
 from __future__ import annotations
 
@@ -20,9 +25,10 @@ from tqdm import tqdm
 
 from .config import Config
 from .datasets.model import Dataset, Query
-from .datasets.results import write_results
+from .datasets.results import encode_name, write_results
+from .errors import InLocError
 from .results import LocalizationResult
-from .runlog import TASK_FAILED, RunLog
+from .runlog import TASK_FAILED, RunLog, make_header
 
 if TYPE_CHECKING:  # the Localizer builds on this module (``Localizer.localize_batch``)
     from .localizer import Localizer
@@ -37,23 +43,62 @@ def default_log_path(results_path: str | Path | None, log_path: str | Path | Non
     return Path(results_path).with_suffix(".log.jsonl") if results_path else None
 
 
+def query_sha256(q: Query) -> str | None:
+    """sha256 of the query's image file (of its pixels for an in-memory query); None when it cannot be read
+    (the query then fails on its own when it runs)."""
+    import hashlib
+
+    rgb = getattr(q, "rgb", None)
+    if rgb is not None:
+        return hashlib.sha256(rgb.tobytes()).hexdigest()
+    try:
+        h = hashlib.sha256()
+        with open(q.image_path, "rb") as fh:
+            for block in iter(lambda: fh.read(1 << 22), b""):
+                h.update(block)
+        return h.hexdigest()
+    except (OSError, TypeError):
+        return None
+
+
+def check_outputs(*paths: str | Path | None) -> None:
+    """InLocError when an output path lies inside a database folder (it would overwrite the store's files)."""
+    for p in paths:
+        if p is None:
+            continue
+        for d in Path(p).resolve().parents:
+            if (d / "build.json").is_file() and (d / "names.json").is_file():
+                raise InLocError(f"--out is inside the database folder {d}: it would overwrite the database's "
+                                 "own files; write the results elsewhere", p)
+
+
 def run_batch(queries: Sequence[Query], backend: Backend, config: Config, results_path: str | Path | None = None,
-              log_path: str | Path | None = None, progress: bool = True) -> list[LocalizationResult]:
+              log_path: str | Path | None = None, progress: bool = True,
+              database: dict | None = None) -> list[LocalizationResult]:
     """Results of ``queries`` (in their order) computed by ``backend``; one failure never stops the batch.
 
     Writes the submission file (localized queries only, as the benchmark expects; rewritten whole, atomically,
     at the end) with ``config`` next to it (``.config.json``), and a JSON-lines log of every query's evidence
     (appended and flushed as each query finishes; locked against a second writer). Resumable: queries already
     in the log are not run again (an interrupt loses nothing finished; records of tasks that died are run
-    again). The back-end's iterator is closed on the way out (an interrupt: it cancels its work)."""
+    again). The back-end's iterator is closed on the way out (an interrupt: it cancels its work).
+
+    ``database`` (``Store.identity``) and ``config`` make the log's header: resuming a log made with other
+    settings or another database raises InLocError before any query runs."""
     log_path = default_log_path(results_path, log_path)
-    with (RunLog(log_path) if log_path is not None else contextlib.nullcontext()) as log:
+    for q in queries:
+        encode_name(q.name)  # a name the results file cannot hold stops the batch now, not after it
+    check_outputs(results_path, log_path)
+    header = make_header(config.to_dict(), database)
+    with (RunLog(log_path, header) if log_path is not None else contextlib.nullcontext()) as log:
         done = dict(log.done) if log is not None else {}
-        todo = [q for q in queries if q.name not in done]
+        sha = {q.name: query_sha256(q) for q in queries} if log is not None else {}
+        todo = [q for q in queries if q.name not in done or _changed(done[q.name], sha.get(q.name))]
         bar = tqdm(total=len(todo), desc="localize", disable=not progress)
         results = backend(todo)
         try:
             for r in results:
+                r.query_sha256 = sha.get(r.query)
                 done[r.query] = r
                 if log is not None:
                     log.write(r)
@@ -70,13 +115,21 @@ def run_batch(queries: Sequence[Query], backend: Backend, config: Config, result
     return out
 
 
+def _changed(record: LocalizationResult, sha: str | None) -> bool:
+    """The query's image is not the one its record was computed from (a record without a hash: an older
+    log, taken as it is)."""
+    return record.query_sha256 is not None and record.query_sha256 != sha
+
+
 def localize_batch(localizer: "Localizer", queries: Sequence[Query], results_path: str | Path | None = None,
                    log_path: str | Path | None = None, progress: bool = True,
                    workers: int = 1) -> list[LocalizationResult]:
     """``run_batch`` with ``local_backend(localizer, workers)``: ``workers`` > 1 runs that many streams on
     ``num_threads=1``, this process and ``workers - 1`` local processes with their own Localizer (results
     identical to one process; the log is in completion order)."""
-    return run_batch(queries, local_backend(localizer, workers), localizer.config, results_path, log_path, progress)
+    localizer.store.check_shards()  # a damaged store stops the batch before its first query
+    return run_batch(queries, local_backend(localizer, workers), localizer.config, results_path, log_path, progress,
+                     database=localizer.store.identity())
 
 
 def local_backend(localizer: "Localizer", workers: int = 1) -> Backend:
@@ -145,17 +198,52 @@ def _streams(localizer: "Localizer", queries: Sequence[Query], workers: int) -> 
                     streams -= 1
                 else:
                     yield r
-        finally:  # also when the consumer stops early: no new query starts
+        except BaseException:  # an interrupt (SIGINT, SIGTERM via the cli) or the consumer stopping early
             stop.set()
-            here.join()
+            _end_workers(pool)  # their queries are not waited for: every record that finished is written
+            raise
+        finally:  # no new query starts
+            stop.set()
+        here.join()
+
+
+def _end_workers(pool: ProcessPoolExecutor) -> None:
+    """Stop the pool's worker processes now (terminate, then kill what is left), and the pool with them."""
+    procs = list((getattr(pool, "_processes", None) or {}).values())
+    pool.shutdown(wait=False, cancel_futures=True)
+    for p in procs:
+        with contextlib.suppress(Exception):
+            p.terminate()
+    for p in procs:
+        with contextlib.suppress(Exception):
+            p.join(5)
+            if p.is_alive():
+                p.kill()
+                p.join(5)
 
 
 _WORKER: dict[str, "Localizer"] = {}
 
 
 def _init_worker(localizer_type: type, db_dir: str, config: Config, dataset: Dataset) -> None:
-    """Process-pool initializer: this worker's Localizer (library thread pools pinned by it)."""
+    """Process-pool initializer: this worker's Localizer (library thread pools pinned by it); the worker ends
+    itself when its parent is gone (killed with SIGKILL: nothing else would stop it)."""
+    _watch_parent()
     _WORKER["loc"] = localizer_type(db_dir, config, dataset=dataset)
+
+
+def _watch_parent(period: float = 1.0) -> None:
+    import os
+    import time
+
+    parent = os.getppid()
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(period)
+        os._exit(1)  # orphaned: reparented to init
+
+    threading.Thread(target=watch, daemon=True, name="inloc-parent-watch").start()
 
 
 def _worker_localize(query: Query) -> dict:

@@ -14,7 +14,16 @@ from .errors import InLocError
 
 EXIT_CODES = """exit codes: 0 done (every query localized or rejected); 1 done, but one or more queries failed
 (their reasons are in the log); 2 an error stopped the command (the message names the file and the
-problem); 130 interrupted (everything finished so far is on disk: re-run the same command to resume)"""
+problem); 130 interrupted (Ctrl-C), 143 terminated (SIGTERM): every process the run started is ended, and
+everything finished so far is on disk: re-run the same command to resume"""
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread like Ctrl-C, so the same clean-up runs (workers ended, log closed)."""
+
+
+def _on_sigterm(signum, frame):
+    raise Terminated()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -28,15 +37,25 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    import signal
+    import threading
+
     args = build_parser().parse_args(argv)
+    old = None
+    if threading.current_thread() is threading.main_thread():
+        old = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         return int(args.func(args) or 0)
     except InLocError as e:
         print(f"inloc: error: {e}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("inloc: interrupted; what finished is on disk: re-run the same command to resume", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as e:
+        print("inloc: " + ("terminated" if isinstance(e, Terminated) else "interrupted") + "; what finished is on "
+              "disk: re-run the same command to resume", file=sys.stderr)
+        return 143 if isinstance(e, Terminated) else 130
+    finally:
+        if old is not None:
+            signal.signal(signal.SIGTERM, old)
 
 
 def _cmd_evaluate(sub) -> None:
@@ -337,7 +356,7 @@ def _cmd_export(sub) -> None:
             log = Path(a.log) if a.log else Path(a.results).with_suffix(".log.jsonl")
             if not log.is_file():
                 raise InLocError("no .log.jsonl beside the results file (cameras come from it); pass --log", log)
-            res = read_log(log)
+            res = read_log(log, superseded=False)
             if a.results:
                 from .datasets.results import read_results
 
@@ -377,7 +396,7 @@ def _cmd_report(sub) -> None:
         from .runlog import read_log
 
         ref, floors = load_reference(a.reference, a.frames) if a.reference else ({}, {})
-        out = write_report(read_log(a.log), Localizer(a.db), ref, floors, a.out, max_queries=a.max_queries)
+        out = write_report(read_log(a.log, superseded=False), Localizer(a.db), ref, floors, a.out, max_queries=a.max_queries)
         print(f"report: {out}")
     p.set_defaults(func=run)
 

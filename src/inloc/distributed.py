@@ -147,5 +147,8 @@ def localize_distributed(db_dir: str | Path, queries: Sequence[Query], client, c
     """Localize ``queries`` with one dask task each (``dask_backend``): ``inloc.batch.run_batch``'s log,
     resumption and results file, written by this process; results in query order."""
     loc = Localizer(db_dir, config)  # validates the store here, and gives the effective config
+    loc.store.check_shards()
+    database = loc.store.identity()
     loc.close()
-    return run_batch(queries, dask_backend(client, db_dir, loc.config), loc.config, results_path, log_path, progress)
+    return run_batch(queries, dask_backend(client, db_dir, loc.config), loc.config, results_path, log_path, progress,
+                     database=database)

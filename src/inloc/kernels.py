@@ -20,11 +20,15 @@ the magnitude as ``float32(sqrt(double(x)^2 + double(y)^2))``, which is glibc's 
 ``np.hypot``). So choosing a path changes the speed, never a result. A kernel is compiled on its first call
 (~1.5 s for the five), once per machine (``cache=True``: cached in ``__pycache__`` for later processes).
 ``INLOC_KERNELS=numpy`` (or :func:`use`) selects the numpy path, and it is used when numba is missing.
+Where numba finds no writable cache directory (a read-only install and no writable home: numba raises "no
+locator available"), the kernels are cached in a fresh temporary directory (``NUMBA_CACHE_DIR``), else
+compiled without a cache: a read-only machine costs the compile, never a failed query.
 """
 from __future__ import annotations
 
 import functools
 import os
+import tempfile
 import threading
 from typing import Any, Callable
 
@@ -72,9 +76,27 @@ class _Kernel:
             with _lock:
                 if self._compiled is None:
                     # cache=True: compiled once per machine into __pycache__; nogil: threads run it in parallel
-                    self._compiled = numba.njit(cache=True, nogil=True)(self.py_func)
+                    self._compiled = _njit(numba, self.py_func)
                 f = self._compiled
         return f(*args)
+
+
+def _njit(numba, fn: Callable) -> Callable:
+    """``njit(cache=True)``; with no writable cache location, cached in a temporary directory, else uncached."""
+    try:
+        return numba.njit(cache=True, nogil=True)(fn)
+    except RuntimeError as e:  # "cannot cache function ...: no locator available"
+        if "locator" not in str(e):
+            raise
+    if not numba.config.CACHE_DIR:
+        try:
+            d = tempfile.mkdtemp(prefix="inloc-numba-")
+            os.environ["NUMBA_CACHE_DIR"] = d  # worker processes started from here find it too
+            numba.config.CACHE_DIR = d
+            return numba.njit(cache=True, nogil=True)(fn)
+        except (OSError, RuntimeError):
+            pass
+    return numba.njit(cache=False, nogil=True)(fn)
 
 
 def jit(fn: Callable) -> Callable:

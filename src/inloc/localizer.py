@@ -33,6 +33,7 @@ from .matching.homography import inlier_matches, rerank, verify
 from .pose.pnp import PoseEstimate, estimate_pose, estimate_pose_points
 from .results import CandidateResult, LocalizationResult
 from .retrieval import open_global_describer
+from .runlog import RETRY
 from .retrieval.index import GlobalIndex
 from .search import ProgressiveSearch
 from .store import Store
@@ -41,6 +42,10 @@ from .verify.acceptance import Decision, decide, inlier_spread
 from .verify.points import CandidatePoints
 from .verify.pv import PVResult, dedup_poses, verify_candidates
 from .verify.render import render_camera
+
+
+class _QueryProblem(Exception):
+    """An InLocError of reading the query itself (``args[0]``): its failure record is final."""
 
 
 class StageTimer:
@@ -176,15 +181,22 @@ class Localizer:
 
     # ------------------------------------------------------------------------------ localize
     def localize(self, query: Query, floor: str | None = None) -> LocalizationResult:
-        """Never raises for a bad query: returns a 'failed' result with the reason."""
+        """Never raises for a bad query: returns a 'failed' result with the reason.
+
+        A failure reading the query itself (its image or camera: an InLocError while loading it) is the
+        query's: final. Any other (a store file that cannot be read, numba, memory, a library) is not a verdict
+        on the query: its record has ``evidence["retry"] = True`` (``inloc.runlog.RETRY``) and a resumed batch
+        runs it again."""
         pin_this_thread()  # whichever thread calls (a batch stream, the service): the same sums
         try:
             res = self._localize(query, floor)
+        except _QueryProblem as e:
+            res = LocalizationResult(query.name, "failed", reason=str(e.args[0]))
         except InLocError as e:
-            res = LocalizationResult(query.name, "failed", reason=str(e))
+            res = LocalizationResult(query.name, "failed", reason=str(e), evidence={RETRY: True})
         except Exception as e:  # a bug or a library failure must not kill a batch
             res = LocalizationResult(query.name, "failed", reason=f"{type(e).__name__}: {e}",
-                                     evidence={"traceback": traceback.format_exc(limit=5)})
+                                     evidence={"traceback": traceback.format_exc(limit=5), RETRY: True})
         try:  # the camera of the pixels the pose and inliers refer to (scaled when image.max_side shrank it)
             res.camera = query.working_camera(self.config.image.max_side)
         except InLocError:
@@ -197,7 +209,10 @@ class Localizer:
         timer = StageTimer()
         t0 = time.perf_counter()
         with timer("load"):
-            rgb, cam = query.load(cfg.image.max_side)  # size checked against the camera; shrunk to image.max_side
+            try:
+                rgb, cam = query.load(cfg.image.max_side)  # size checked against the camera; shrunk to max_side
+            except InLocError as e:  # the query's own problem (its file or its camera): final
+                raise _QueryProblem(e) from None
         with timer("features"):
             grids, glob = self._features(rgb)
         with timer("retrieval"):

@@ -63,6 +63,7 @@ class LocalizationResult:
     evidence: dict = field(default_factory=dict)
     timings: dict[str, float] = field(default_factory=dict)
     camera: Camera | None = None                  # the query camera used
+    query_sha256: str | None = None               # sha256 of the query's image file (the run log: resume)
 
     @property
     def localized(self) -> bool:
@@ -76,7 +77,7 @@ class LocalizationResult:
             "inlier_q_xy": None if self.inlier_q_xy is None else np.round(self.inlier_q_xy, 2).tolist(),
             "inlier_db_xy": None if self.inlier_db_xy is None else np.round(self.inlier_db_xy, 2).tolist(),
             "evidence": _jsonable(self.evidence), "timings": self.timings,
-            "camera": None if self.camera is None else asdict(self.camera),
+            "camera": None if self.camera is None else asdict(self.camera), "query_sha256": self.query_sha256,
         }
 
     @classmethod
@@ -91,7 +92,7 @@ class LocalizationResult:
         return cls(d["query"], d["status"], _pose_from_json(d.get("pose")), d.get("db_name"), d.get("reason"),
                    cands, [tuple(x) for x in d.get("shortlist", [])], arr(d.get("inlier_q_xy")),
                    arr(d.get("inlier_db_xy")), d.get("evidence", {}), d.get("timings", {}),
-                   Camera(**d["camera"]) if d.get("camera") else None)
+                   Camera(**d["camera"]) if d.get("camera") else None, d.get("query_sha256"))
 
 
 def _pose_json(p: Pose | None) -> dict | None:

@@ -273,6 +273,35 @@ class Store:
     def read_names(self) -> list[dict]:
         return list(self.read_json(self.names_path))
 
+    def identity(self) -> dict:
+        """What a run log records of this database (``inloc.runlog``): its folder and the sha256 of its
+        config.json, build.json and names.json (a rebuilt or another database has another one)."""
+        h = hashlib.sha256()
+        for p in (self.config_path, self.build_path, self.names_path):
+            try:
+                data = p.read_bytes()
+            except OSError as e:
+                raise InLocError(f"cannot read store file ({e.strerror})", p) from None
+            h.update(p.name.encode() + b"\0" + len(data).to_bytes(8, "little") + data)
+        return {"path": str(self.root.resolve()), "sha256": h.hexdigest()}
+
+    def check_shards(self) -> None:
+        """Before a batch: every feature shard opens and holds its images (``build.json``'s ``n_images`` in
+        shards of ``shard_size``); InLocError naming the first bad shard (truncated, unreadable, short)."""
+        b = self.read_json(self.build_path)
+        n, size = int(b["n_images"]), int(b["shard_size"])
+        for i in range(-(-n // size)):
+            path, want = self.shard_path(i), min(size, n - i * size)
+            try:
+                with h5py.File(path, "r") as f:
+                    got = len(f.keys())
+            except OSError as e:
+                raise InLocError(f"database is damaged: feature shard cannot be read ({e}); delete it and "
+                                 "COMPLETE and run `inloc build` again with the same arguments", path) from None
+            if got != want:
+                raise InLocError(f"database is damaged: feature shard holds {got} images, build.json says "
+                                 f"{want}; delete it and COMPLETE and run `inloc build` again", path)
+
     # feature shards ------------------------------------------------------------------------------
     def write_shard(self, i: int, records: list[tuple]) -> None:
         """records: (image name, dense grids, raw global descriptor[, fine-cell world points]) per image of
