@@ -9,7 +9,6 @@ import signal
 import subprocess
 import sys
 import time
-import warnings
 from pathlib import Path
 
 import numpy as np
@@ -24,7 +23,7 @@ from inloc.datasets.results import decode_name, encode_name, read_results, write
 from inloc.errors import InLocError
 from inloc.geometry import Camera, Pose
 from inloc.results import LocalizationResult
-from inloc.runlog import RETRY, TASK_FAILED, RunLog, read_log, read_log_header
+from inloc.runlog import RETRY, TASK_FAILED, read_log, read_log_header
 
 CAM = Camera(500.0, 500.0, 320.0, 240.0, 640, 480)
 FAST = ["--set", "retrieval.top_k=8", "--set", "homography.rerank_top=3"]

@@ -46,8 +46,10 @@ def test_results_bad_lines_raise(tmp_path, line):
 def test_results_missing_file_and_whitespace_name(tmp_path):
     with pytest.raises(InLocError, match="not found"):
         read_results(tmp_path / "none.txt")
-    with pytest.raises(InLocError):
-        write_results(tmp_path / "r.txt", {"a b": Pose.identity()})
+    write_results(tmp_path / "r.txt", {"a b": Pose.identity()})  # escaped (issue 27): a%20b, read back as "a b"
+    assert (tmp_path / "r.txt").read_text().startswith("a%20b ") and list(read_results(tmp_path / "r.txt")) == ["a b"]
+    with pytest.raises(InLocError, match="empty query name"):
+        write_results(tmp_path / "r.txt", {"": Pose.identity()})
 
 
 # ------------------------------------------------------------------------------- images, formats

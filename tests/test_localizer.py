@@ -232,7 +232,7 @@ def test_batch_on_worker_processes_gives_the_single_process_results(tiny_buildin
     assert [r.query for r in res] == [q.name for q in queries]                         # query order
     assert all(_same_answers(a, b) for a, b in zip(res, tiny_results))
     # bit for bit, whichever stream ran a query (pinned library threads; quaternions kept through JSON)
-    exact = lambda r: {k: v for k, v in r.to_json().items() if k != "timings"}  # noqa: E731
+    exact = lambda r: {k: v for k, v in r.to_json().items() if k not in ("timings", "query_sha256")}  # noqa: E731
     assert [exact(a) for a in res] == [exact(b) for b in tiny_results]
     assert all(_same_answers(a, b) for a, b in zip(first, res[:2]))
     assert len(read_log(log)) == len(queries)                                          # each query once

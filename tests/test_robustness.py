@@ -93,13 +93,13 @@ def test_second_writer_of_a_log_stops_with_a_clear_error(bad_folder_run, tiny_db
     log_path = out.with_suffix(".log.jsonl")
     before = log_path.read_text()
     with RunLog(log_path):  # the first run, still writing
-        assert main(["localize", str(tiny_db), "--queries", str(d / "g_empty.jpg"), "--out", str(out)]) == 2
+        assert main(["localize", str(tiny_db), "--queries", str(d / "g_empty.jpg"), "--out", str(out), *FAST]) == 2
         assert "another run is writing this log" in capsys.readouterr().err
         with pytest.raises(InLocError, match="another run is writing this log"):
             Localizer(tiny_db).localize_batch([], out, progress=False)
     assert log_path.read_text() == before
-    # once released, a second run goes ahead
-    assert main(["localize", str(tiny_db), "--queries", str(d / "g_empty.jpg"), "--out", str(out)]) == 1
+    # once released, a second run (with the log's settings) goes ahead
+    assert main(["localize", str(tiny_db), "--queries", str(d / "g_empty.jpg"), "--out", str(out), *FAST]) == 1
 
 
 def test_a_record_cut_short_by_a_kill_is_dropped_on_resume(tmp_path):

@@ -185,13 +185,13 @@ def _streams(localizer: "Localizer", queries: Sequence[Query], workers: int) -> 
     init = (type(localizer), str(localizer.store.root), cfg, localizer.dataset)
     with ProcessPoolExecutor(n_proc, mp_context=multiprocessing.get_context("spawn"),
                              initializer=_init_worker, initargs=init) as pool:
-        streams = 2 * n_proc  # two queries queued per process: it never waits for the next one
-        for _ in range(streams):
-            submit()
         here = threading.Thread(target=local, daemon=True)
-        here.start()
-        streams += 1
         try:
+            streams = 2 * n_proc  # two queries queued per process: it never waits for the next one
+            for _ in range(streams):
+                submit()
+            here.start()
+            streams += 1
             while streams:
                 r = done.get()
                 if r is None:

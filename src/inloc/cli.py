@@ -212,7 +212,9 @@ def _cmd_localize(sub) -> None:
                        "an RGB-D frames folder (poses in it are never read). A query that cannot be read (not an "
                        "image, empty, truncated, size contradicting its intrinsics) gets a 'failed' record with "
                        "the reason; the others run. Existing files: the log is resumed (queries already in it "
-                       "are not run again; delete it to re-run them), the results file and .config.json are "
+                       "are not run again; delete it to re-run them; a query whose image changed runs again; a "
+                       "log made with other settings or another database is refused: exit 2), the results file "
+                       "and .config.json are "
                        "overwritten (atomically, at the end) with this run's queries. Two runs cannot write the "
                        "same log at once (the second stops with an error).",
                        epilog=EXIT_CODES)
@@ -396,7 +398,8 @@ def _cmd_report(sub) -> None:
         from .runlog import read_log
 
         ref, floors = load_reference(a.reference, a.frames) if a.reference else ({}, {})
-        out = write_report(read_log(a.log, superseded=False), Localizer(a.db), ref, floors, a.out, max_queries=a.max_queries)
+        out = write_report(read_log(a.log, superseded=False), Localizer(a.db), ref, floors, a.out,
+                           max_queries=a.max_queries)
         print(f"report: {out}")
     p.set_defaults(func=run)
 

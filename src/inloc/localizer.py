@@ -33,8 +33,8 @@ from .matching.homography import inlier_matches, rerank, verify
 from .pose.pnp import PoseEstimate, estimate_pose, estimate_pose_points
 from .results import CandidateResult, LocalizationResult
 from .retrieval import open_global_describer
-from .runlog import RETRY
 from .retrieval.index import GlobalIndex
+from .runlog import RETRY
 from .search import ProgressiveSearch
 from .store import Store
 from .threads import pin_library_threads, pin_this_thread, thread_map
