@@ -261,7 +261,10 @@ def _session(sid: int) -> list[int]:
     return out
 
 
-def test_sigterm_ends_every_process_of_the_run(tiny_building, tiny_db, tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGKILL])
+def test_sigterm_ends_every_process_of_the_run(tiny_building, tiny_db, tmp_path, sig):
+    """SIGTERM: the run ends its workers and exits 143; SIGKILL (no clean-up possible): the workers notice
+    their parent is gone and end themselves, and the resource tracker with them."""
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1] / "src"))
     env.pop("INLOC_TEST_NO_SUBPROCESS", None)
     out = tmp_path / "r.txt"
@@ -278,13 +281,13 @@ def test_sigterm_ends_every_process_of_the_run(tiny_building, tiny_db, tmp_path)
             time.sleep(0.2)
         else:
             pytest.fail(f"no worker process started (rc {p.poll()}): {p.stderr.read().decode()[-2000:]}")
-        time.sleep(3.0)  # the worker is building its Localizer (or localizing)
+        time.sleep(1.0)  # the worker is starting (building its Localizer)
         assert p.poll() is None
-        p.send_signal(signal.SIGTERM)
+        p.send_signal(sig)
         rc = p.wait(60)
         err = p.stderr.read().decode()
-        assert rc == 143, err[-2000:]
-        assert "terminated" in err
+        if sig == signal.SIGTERM:
+            assert rc == 143 and "terminated" in err, err[-2000:]
         t0 = time.monotonic()
         while _session(p.pid) and time.monotonic() - t0 < 15:
             time.sleep(0.2)

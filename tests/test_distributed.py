@@ -40,14 +40,15 @@ def test_distributed_build_and_localize_match_single_process(tiny_building, tiny
 
 # ---------------------------------------------------------------------------------- faults and resume
 def _when_logged(log_path, n, action, timeout=300.0):
-    """Run ``action()`` on a thread as soon as the log holds ``n`` records (or give up after ``timeout``)."""
+    """Run ``action()`` on a thread as soon as the log holds ``n`` records (after its header line; or give up after
+    ``timeout``)."""
     import threading
     import time
 
     def watch():
         t0 = time.time()
         while time.time() - t0 < timeout:
-            if log_path.is_file() and log_path.read_text().count("\n") >= n:
+            if log_path.is_file() and log_path.read_text().count("\n") >= n + 1:
                 action()
                 return
             time.sleep(0.05)

@@ -52,7 +52,13 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt as e:
         print("inloc: " + ("terminated" if isinstance(e, Terminated) else "interrupted") + "; what finished is on "
               "disk: re-run the same command to resume", file=sys.stderr)
-        return 143 if isinstance(e, Terminated) else 130
+        code = 143 if isinstance(e, Terminated) else 130
+        if argv is None:  # the `inloc` process itself: end now. A stream thread still inside a query's native
+            # code (the workers are ended, the log is closed) would abort the interpreter's shutdown.
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(code)
+        return code
     finally:
         if old is not None:
             signal.signal(signal.SIGTERM, old)
