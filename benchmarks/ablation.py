@@ -7,6 +7,7 @@ Real RGB-D frames (temporal split: database = one stretch, queries = another):
         --query-frames 700:1000:15 --db /tmp/rk_db --out /tmp/ablation_rk
 Prints the table (also OUT/table.md) and the per-row wall time per query.
 """
+
 from __future__ import annotations
 
 import time
@@ -47,9 +48,10 @@ def main() -> None:
     t = time.perf_counter()
     res = run_ablation(a.db, queries, ref, a.out, cfg, floors, a.rows, dataset=ds, progress=False)
     print(res.table)
-    print(f"\n{len(queries)} queries; build {t_build:.0f} s; ablation {time.perf_counter() - t:.0f} s; "
-          "database-side baselines: " + ", ".join(f"{k} {v:.1f} s" for k, v in res.extra.items()
-                                                   if isinstance(v, float)))
+    print(
+        f"\n{len(queries)} queries; build {t_build:.0f} s; ablation {time.perf_counter() - t:.0f} s; "
+        "database-side baselines: " + ", ".join(f"{k} {v:.1f} s" for k, v in res.extra.items() if isinstance(v, float))
+    )
     for e in res.extra["errors"]:
         print("error:", e)
     print(f"-> {res.out_dir}")

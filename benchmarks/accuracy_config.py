@@ -15,6 +15,7 @@ cutouts, as ``cost.py profile``). Prints per variant: queries within (5 cm, 5 de
 median wall / CPU seconds per query and median shortlisted images verified. ``--out DIR`` keeps each variant's
 per-query answers as JSON.
 """
+
 from __future__ import annotations
 
 import json
@@ -23,8 +24,19 @@ from pathlib import Path
 
 import numpy as np
 
-from common import (KITCHEN, Localizer, add_data, add_preset, get_config, parse_value, parser, query_centres,
-                    real_queries, split_source, synth_subset)
+from common import (
+    KITCHEN,
+    Localizer,
+    add_data,
+    add_preset,
+    get_config,
+    parse_value,
+    parser,
+    query_centres,
+    real_queries,
+    split_source,
+    synth_subset,
+)
 from inloc.geometry import pose_error
 
 
@@ -57,15 +69,24 @@ def main() -> None:
         err = {r.query: pose_error(ref[r.query], r.pose) if r.pose is not None else (np.inf, np.inf) for r in res}
         done = [r for r in res if r.localized]
         within = lambda m, d: sum(err[r.query][0] <= m and err[r.query][1] <= d for r in done)  # noqa: E731
-        print(f"{spec or a.preset}: 5cm5deg {within(0.05, 5)} .25m10deg {within(0.25, 10)} .5m10deg "
-              f"{within(0.5, 10)} localized {len(done)} wrong {len(done) - within(0.5, 10)} / {len(res)} | median "
-              f"wall {np.median([r.timings.get('total', np.nan) for r in res]):.2f} cpu {np.median(cpu):.2f} | "
-              f"verified {np.median([r.evidence.get('n_verified', 0) for r in res]):.0f}", flush=True)
+        print(
+            f"{spec or a.preset}: 5cm5deg {within(0.05, 5)} .25m10deg {within(0.25, 10)} .5m10deg "
+            f"{within(0.5, 10)} localized {len(done)} wrong {len(done) - within(0.5, 10)} / {len(res)} | median "
+            f"wall {np.median([r.timings.get('total', np.nan) for r in res]):.2f} cpu {np.median(cpu):.2f} | "
+            f"verified {np.median([r.evidence.get('n_verified', 0) for r in res]):.0f}",
+            flush=True,
+        )
         if a.out:
             Path(a.out).mkdir(parents=True, exist_ok=True)
             name = (spec or a.preset).replace("=", "-").replace(",", "_").replace("/", "_")
-            json.dump({r.query: [r.status, r.db_name, list(err[r.query]) if r.pose is not None else None, r.reason]
-                       for r in res}, open(Path(a.out) / f"{name}.json", "w"), indent=0)
+            json.dump(
+                {
+                    r.query: [r.status, r.db_name, list(err[r.query]) if r.pose is not None else None, r.reason]
+                    for r in res
+                },
+                open(Path(a.out) / f"{name}.json", "w"),
+                indent=0,
+            )
 
 
 if __name__ == "__main__":

@@ -29,6 +29,7 @@ returned poses are wrong (outside ``--correct``) among the "localized" answers v
 Databases and logs are cached in ``--work`` (a rerun resumes). Times are wall seconds on whatever machine
 runs it: on a shared box they are noisy; medians are printed.
 """
+
 from __future__ import annotations
 
 import json
@@ -37,9 +38,27 @@ from pathlib import Path
 
 import numpy as np
 
-from common import (DB_FRAMES, QUERY_FRAMES, SPLITS, WIDE_STEP, Dataset, Localizer, add_data, add_json,
-                    add_max_queries, add_presets, add_set, add_work, ensure_database, get_config, parse_sets,
-                    parser, read_frames, split_source, spread)
+from common import (
+    DB_FRAMES,
+    QUERY_FRAMES,
+    SPLITS,
+    WIDE_STEP,
+    Dataset,
+    Localizer,
+    add_data,
+    add_json,
+    add_max_queries,
+    add_presets,
+    add_set,
+    add_work,
+    ensure_database,
+    get_config,
+    parse_sets,
+    parser,
+    read_frames,
+    split_source,
+    spread,
+)
 from inloc.evaluation.metrics import evaluate
 from inloc.geometry import pose_error
 
@@ -66,16 +85,23 @@ def summarize(results, queries, correct: tuple[float, float]) -> dict:
     pos_a = np.array([r.position_m for r in anyp.rows])
     rot_a = np.array([r.rotation_deg for r in anyp.rows])
     recall_any = {f"{d:g}m,{a:g}deg": float(np.mean((pos_a <= d) & (rot_a <= a))) for d, a in THRESHOLDS}
-    timings = {s: float(np.median([r.timings.get(s, np.nan) for r in results if r.timings])) for s in STAGES
-               if any(s in r.timings for r in results)}
+    timings = {
+        s: float(np.median([r.timings.get(s, np.nan) for r in results if r.timings]))
+        for s in STAGES
+        if any(s in r.timings for r in results)
+    }
     return {
-        "n": len(results), "localized": st.count("localized"), "rejected": st.count("rejected"),
+        "n": len(results),
+        "localized": st.count("localized"),
+        "rejected": st.count("rejected"),
         "failed": st.count("failed"),
         "localized_wrong": sum(1 for k, s in rows.items() if s == "localized" and not ok[k]),
         "rejected_wrong": sum(1 for k, s in rows.items() if s == "rejected" and not ok[k]),
         "rejected_correct": sum(1 for k, s in rows.items() if s == "rejected" and ok[k]),
-        "recall": recall, "recall_any_pose": recall_any,
-        "median_position_m": rep.overall.median_position_m, "median_rotation_deg": rep.overall.median_rotation_deg,
+        "recall": recall,
+        "recall_any_pose": recall_any,
+        "median_position_m": rep.overall.median_position_m,
+        "median_rotation_deg": rep.overall.median_rotation_deg,
         "median_position_m_localized": rep.overall.median_position_m_localized,
         "median_rotation_deg_localized": rep.overall.median_rotation_deg_localized,
         "timings_median_s": timings,
@@ -87,14 +113,18 @@ def fmt_row(split: str, preset: str, s: dict) -> str:
     r = " / ".join(f"{100 * v:.0f}" for v in s["recall"].values())
     med = s["median_position_m"]
     med_s = "inf" if not np.isfinite(med) else f"{100 * med:.1f} cm {s['median_rotation_deg']:.2f} deg"
-    return (f"| {split} | {preset} | {s['n_db']} | {s['nearest_db_m']:.2f} | {r} | {med_s} | "
-            f"{s['localized']} ({s['localized_wrong']} wrong) | {s['rejected']} ({s['rejected_wrong']} wrong) | "
-            f"{s['failed']} | {s['timings_median_s'].get('total', float('nan')):.1f} |")
+    return (
+        f"| {split} | {preset} | {s['n_db']} | {s['nearest_db_m']:.2f} | {r} | {med_s} | "
+        f"{s['localized']} ({s['localized_wrong']} wrong) | {s['rejected']} ({s['rejected_wrong']} wrong) | "
+        f"{s['failed']} | {s['timings_median_s'].get('total', float('nan')):.1f} |"
+    )
 
 
-HEADER = ("| split | preset | db | nearest db (m, median) | recall 5cm5° / .25m10° / .5m10° / 1m10° (%) | median "
-          "(failures = inf) | localized (wrong) | rejected (wrong) | failed | s/query |\n"
-          "|---|---|---|---|---|---|---|---|---|---|")
+HEADER = (
+    "| split | preset | db | nearest db (m, median) | recall 5cm5° / .25m10° / .5m10° / 1m10° (%) | median "
+    "(failures = inf) | localized (wrong) | rejected (wrong) | failed | s/query |\n"
+    "|---|---|---|---|---|---|---|---|---|---|"
+)
 
 
 def main() -> None:
@@ -110,8 +140,11 @@ def main() -> None:
     p.add_argument("--baselines", default="", help="also run these inloc.baselines.ablation rows (comma list)")
     add_work(p, "/tmp/inloc_real_frames")
     add_json(p)
-    add_set(p, help="config override on every preset (repeatable; VALUE parsed as JSON, else a string), "
-                    "e.g. pnp.input=homography_inliers; query-time keys reuse the cached databases")
+    add_set(
+        p,
+        help="config override on every preset (repeatable; VALUE parsed as JSON, else a string), "
+        "e.g. pnp.input=homography_inliers; query-time keys reuse the cached databases",
+    )
     a = p.parse_args()
     overrides = parse_sets(a.set)
     tag = "".join(f"_{k}={v}" for k, v in overrides.items()).replace("/", "-")  # logs of other settings apart
@@ -136,28 +169,46 @@ def main() -> None:
             t = time.perf_counter()
             res = loc.localize_batch(queries, db_dir / f"results_{len(queries)}q{tag}.txt", progress=False)
             s = summarize(res, queries, correct)
-            s.update(split=split, preset=preset, database=desc, n_db=len(loc.db),
-                     nearest_db_m=nearest_db_distance(loc, qc), build_s=build_s if built_now else None,
-                     build_s_per_image=build_s / len(loc.db) if built_now else None,
-                     run_wall_s=time.perf_counter() - t)
+            s.update(
+                split=split,
+                preset=preset,
+                database=desc,
+                n_db=len(loc.db),
+                nearest_db_m=nearest_db_distance(loc, qc),
+                build_s=build_s if built_now else None,
+                build_s_per_image=build_s / len(loc.db) if built_now else None,
+                run_wall_s=time.perf_counter() - t,
+            )
             out[f"{split}/{preset}"] = s
             lines.append(fmt_row(split, preset, s))
             print(lines[-1], flush=True)
-            print(f"   db: {desc}; stage medians (s): "
-                  + ", ".join(f"{k} {v:.2f}" for k, v in s["timings_median_s"].items())
-                  + (f"; build {s['build_s_per_image']:.2f} s/image" if built_now else "")
-                  + f"; any-pose recall {[round(100 * v) for v in s['recall_any_pose'].values()]}", flush=True)
+            print(
+                f"   db: {desc}; stage medians (s): "
+                + ", ".join(f"{k} {v:.2f}" for k, v in s["timings_median_s"].items())
+                + (f"; build {s['build_s_per_image']:.2f} s/image" if built_now else "")
+                + f"; any-pose recall {[round(100 * v) for v in s['recall_any_pose'].values()]}",
+                flush=True,
+            )
             if a.baselines:
                 from inloc.baselines.ablation import run_ablation
 
-                ab = run_ablation(db_dir, queries, {q.name: q.pose for q in queries},
-                                  out_dir=db_dir / "ablation", config=cfg, rows=a.baselines.split(","),
-                                  dataset=dataset, progress=False)
+                ab = run_ablation(
+                    db_dir,
+                    queries,
+                    {q.name: q.pose for q in queries},
+                    out_dir=db_dir / "ablation",
+                    config=cfg,
+                    rows=a.baselines.split(","),
+                    dataset=dataset,
+                    progress=False,
+                )
                 print(ab.table, flush=True)
                 out[f"{split}/{preset}"]["baselines"] = ab.table
     print("\n" + HEADER + "\n" + "\n".join(lines))
-    print(f"(recall over all {len(queries)} queries; rejected/failed count as misses; wrong = outside "
-          f"{correct[0]} m / {correct[1]} deg)")
+    print(
+        f"(recall over all {len(queries)} queries; rejected/failed count as misses; wrong = outside "
+        f"{correct[0]} m / {correct[1]} deg)"
+    )
     if a.json:
         Path(a.json).write_text(json.dumps(out, indent=1, default=float))
 

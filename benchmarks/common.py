@@ -4,6 +4,7 @@ redkitchen real-frame splits, synthetic building / database caching, measuring h
 The scripts import it as ``from common import ...``: ``python benchmarks/<script>.py`` puts ``benchmarks/`` first
 on ``sys.path``. No script imports another one; anything two scripts need lives here.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -31,14 +32,52 @@ from inloc.datasets.source import SourceSpec
 from inloc.store import Store
 
 __all__ = [
-    "Config", "LocalizationResult", "Localizer", "build_database", "get_config", "read_log",
-    "Dataset", "Query", "SourceSpec", "Store", "KINECT",
-    "KITCHEN", "SUN3D", "DB_FRAMES", "QUERY_FRAMES", "WIDE_STEP", "SPLITS",
-    "parser", "add_data", "add_work", "add_presets", "add_preset", "add_set", "add_json", "add_max_queries",
-    "parse_value", "parse_sets", "apply_sets", "spread",
-    "read_frames", "real_queries", "query_centres", "wide_database", "split_source", "split_dataset",
-    "first_scans", "growing_subset", "synth_subset", "ensure_building", "ensure_database",
-    "median_time", "cpu_s", "maxrss_mib", "dir_bytes", "md_header", "md_row",
+    "Config",
+    "LocalizationResult",
+    "Localizer",
+    "build_database",
+    "get_config",
+    "read_log",
+    "Dataset",
+    "Query",
+    "SourceSpec",
+    "Store",
+    "KINECT",
+    "KITCHEN",
+    "SUN3D",
+    "DB_FRAMES",
+    "QUERY_FRAMES",
+    "WIDE_STEP",
+    "SPLITS",
+    "parser",
+    "add_data",
+    "add_work",
+    "add_presets",
+    "add_preset",
+    "add_set",
+    "add_json",
+    "add_max_queries",
+    "parse_value",
+    "parse_sets",
+    "apply_sets",
+    "spread",
+    "read_frames",
+    "real_queries",
+    "query_centres",
+    "wide_database",
+    "split_source",
+    "split_dataset",
+    "first_scans",
+    "growing_subset",
+    "synth_subset",
+    "ensure_building",
+    "ensure_database",
+    "median_time",
+    "cpu_s",
+    "maxrss_mib",
+    "dir_bytes",
+    "md_header",
+    "md_row",
 ]
 
 # Default data folders of the scripts that have one (the machine these benchmarks were measured on)
@@ -52,8 +91,13 @@ def parser(doc: str | None, **kw) -> argparse.ArgumentParser:
     return argparse.ArgumentParser(description=doc, formatter_class=argparse.RawDescriptionHelpFormatter, **kw)
 
 
-def add_data(p, *aliases: str, required: bool = False, default: str | None = None,
-             help: str = "7-Scenes-style RGB-D frames folder (e.g. 7scenes-redkitchen)") -> None:
+def add_data(
+    p,
+    *aliases: str,
+    required: bool = False,
+    default: str | None = None,
+    help: str = "7-Scenes-style RGB-D frames folder (e.g. 7scenes-redkitchen)",
+) -> None:
     """``--data DIR`` (``a.data``); ``aliases`` keep the older spellings of a script (e.g. ``--rgbd``)."""
     p.add_argument("--data", *aliases, dest="data", required=required, default=default, help=help)
 
@@ -74,8 +118,14 @@ def add_set(p, help: str | None = None, **kw) -> None:
     """``--set KEY=VALUE`` (repeatable) config overrides; read them with ``parse_sets`` / ``apply_sets``."""
     kw.setdefault("action", "append")
     kw.setdefault("default", [])
-    p.add_argument("--set", metavar="KEY=VALUE", help=help or "config override, e.g. pnp.input=homography_inliers "
-                   "(repeatable; VALUE parsed as JSON, inf/-inf as floats, else a string)", **kw)
+    p.add_argument(
+        "--set",
+        metavar="KEY=VALUE",
+        help=help
+        or "config override, e.g. pnp.input=homography_inliers "
+        "(repeatable; VALUE parsed as JSON, inf/-inf as floats, else a string)",
+        **kw,
+    )
 
 
 def add_json(p, help: str = "write every summary here (JSON)") -> None:
@@ -140,8 +190,9 @@ SPLITS = "dense,sparse10,sparse20,wide0.75,wide1.0"
 def read_frames(root: str, frames: str | range, as_queries: bool = False) -> Dataset:
     """RGB-D frames ``frames`` (``START:STOP[:STEP]`` or a range) with the redkitchen (Kinect) calibration."""
     sel = parse_frame_range(frames) if isinstance(frames, str) else frames
-    return read_rgbd_frames(root, sel, KINECT.color_camera, KINECT.depth_camera, KINECT.depth_to_color,
-                            as_queries=as_queries)
+    return read_rgbd_frames(
+        root, sel, KINECT.color_camera, KINECT.depth_camera, KINECT.depth_to_color, as_queries=as_queries
+    )
 
 
 def real_queries(root: str, frames: str = QUERY_FRAMES) -> list[Query]:
@@ -153,8 +204,9 @@ def query_centres(queries) -> np.ndarray:
     return np.array([q.pose.center for q in queries])
 
 
-def wide_database(root: str, centres: np.ndarray, d_min: float, db_frames: str = DB_FRAMES,
-                  step: int = WIDE_STEP) -> tuple[Dataset, list]:
+def wide_database(
+    root: str, centres: np.ndarray, d_min: float, db_frames: str = DB_FRAMES, step: int = WIDE_STEP
+) -> tuple[Dataset, list]:
     """(every ``step``-th frame of ``db_frames``, those of its database images >= ``d_min`` m from every camera
     centre in ``centres``)."""
     sl = parse_frame_range(db_frames)
@@ -164,27 +216,30 @@ def wide_database(root: str, centres: np.ndarray, d_min: float, db_frames: str =
     return ds, [d for d, di in zip(ds.database, dist) if di >= d_min]
 
 
-def split_source(split: str, root: str, db_frames: str = DB_FRAMES, centres: np.ndarray | None = None,
-                 wide_step: int = WIDE_STEP):
+def split_source(
+    split: str, root: str, db_frames: str = DB_FRAMES, centres: np.ndarray | None = None, wide_step: int = WIDE_STEP
+):
     """(SourceSpec | Dataset, description) of one database split. Dense / sparse: a ``SourceSpec`` of the frames;
     wide: an in-memory Dataset (give it to both ``build_database`` and ``Localizer(dataset=...)``); ``centres``:
     the query cameras (default: those of ``real_queries(root)``)."""
     sl = parse_frame_range(db_frames)
     start, stop = sl.start, sl.stop
     if split == "dense" or split.startswith("sparse"):
-        step = 2 if split == "dense" else int(split[len("sparse"):])
+        step = 2 if split == "dense" else int(split[len("sparse") :])
         frames = f"{start}:{stop}:{step}"
         return SourceSpec(kind="rgbd", root=str(Path(root).resolve()), frames=frames), f"frames {frames}"
     if split.startswith("wide"):
-        d_min = float(split[len("wide"):])
+        d_min = float(split[len("wide") :])
         if centres is None:
             centres = query_centres(real_queries(root))
         ds, keep = wide_database(root, centres, d_min, db_frames, wide_step)
         if not keep:
             raise SystemExit(f"{split}: no database frame is >= {d_min} m from every query")
         scans = {d.scan: ds.scans[d.scan] for d in keep}
-        return (Dataset(ds.name, keep, [], scans, ds.query_floors),
-                f"frames {start}:{stop}:{wide_step} >= {d_min} m from every query ({len(keep)} of {len(ds.database)})")
+        return (
+            Dataset(ds.name, keep, [], scans, ds.query_floors),
+            f"frames {start}:{stop}:{wide_step} >= {d_min} m from every query ({len(keep)} of {len(ds.database)})",
+        )
     raise SystemExit(f"unknown split {split!r}")
 
 
@@ -228,8 +283,13 @@ def synth_subset(building: str, db_limit: int | None, n_queries: int | None) -> 
         db = [d for d in ds.database if d.scan in keep][:db_limit]
         floors = {d.floor for d in db}
         qs = [q for q in ds.queries if q.floor in floors]
-        ds = Dataset(ds.name, db, qs, {s: ds.scans[s] for s in keep if s in ds.scans},
-                     tuple(f for f in ds.query_floors if f in floors))
+        ds = Dataset(
+            ds.name,
+            db,
+            qs,
+            {s: ds.scans[s] for s in keep if s in ds.scans},
+            tuple(f for f in ds.query_floors if f in floors),
+        )
     return ds, spread(ds.queries, n_queries)
 
 

@@ -69,6 +69,7 @@ each, written through InLocWriter into a scratch folder that is deleted) and que
 per-item medians are extrapolated to the whole preset. Timings are wall-clock on whatever the machine has free
 (noisy when shared).
 """
+
 from __future__ import annotations
 
 import argparse
@@ -86,12 +87,44 @@ from pathlib import Path
 
 import numpy as np
 
-from common import (Localizer, Query, Store, add_data, add_json, add_preset, add_presets, add_work, cpu_s,
-                    ensure_database, get_config, maxrss_mib, md_header, parser, read_frames, real_queries,
-                    split_dataset, spread, synth_subset)
+from common import (
+    Localizer,
+    Query,
+    Store,
+    add_data,
+    add_json,
+    add_preset,
+    add_presets,
+    add_work,
+    cpu_s,
+    ensure_database,
+    get_config,
+    maxrss_mib,
+    md_header,
+    parser,
+    read_frames,
+    real_queries,
+    split_dataset,
+    spread,
+    synth_subset,
+)
 
-STAGES = ("load", "features", "dense_grids", "retrieval", "matching", "grid_io", "homography", "pnp", "pv",
-          "points", "render", "pv_sift", "total", "cpu")
+STAGES = (
+    "load",
+    "features",
+    "dense_grids",
+    "retrieval",
+    "matching",
+    "grid_io",
+    "homography",
+    "pnp",
+    "pv",
+    "points",
+    "render",
+    "pv_sift",
+    "total",
+    "cpu",
+)
 ACC: dict[str, float] = defaultdict(float)
 
 
@@ -173,6 +206,7 @@ def steal_pct(before: tuple[int, int] | None, after: tuple[int, int] | None) -> 
         return None
     return 100.0 * (after[0] - before[0]) / (after[1] - before[1])
 
+
 # -------------------------------------------------------------------------------------------- profile
 PROFILE_STAGES = STAGES
 
@@ -206,7 +240,10 @@ def run_one(a) -> dict:
         ds, queries = synth_subset(a.building, limit, nq)
     else:
         ds, queries = real_data(a.data, limit, nq, a.real_split)
-    db_dir = Path(a.work) / f"{a.dataset}{'_' + a.real_split if a.dataset == 'real' and a.real_split else ''}_{a.preset}_{len(ds.database)}"
+    db_dir = (
+        Path(a.work)
+        / f"{a.dataset}{'_' + a.real_split if a.dataset == 'real' and a.real_split else ''}_{a.preset}_{len(ds.database)}"
+    )
     if a.dataset == "synth" and a.preset == "default" and a.db_default:
         db_dir, ds, queries = Path(a.db_default), *synth_subset(a.building, None, nq)
     if a.dataset == "real" and a.real_db and Store(a.real_db.format(preset=a.preset)).is_complete:
@@ -229,12 +266,25 @@ def run_one(a) -> dict:
     steal = steal_pct(jiffies, cpu_jiffies())
     med = {s: float(np.median([t.get(s, 0.0) for t in per_q])) for s in STAGES}
     top = max((s for s in ("features", "retrieval", "matching", "homography", "pnp", "pv")), key=med.get)
-    return {"dataset": a.dataset, "preset": a.preset, "n_db": len(loc.db), "n_queries": len(queries),
-            "top_k": loc.config.retrieval.top_k, "rerank_top": loc.config.homography.rerank_top,
-            "build_s_per_image": None if build_s is None else build_s / len(loc.db),
-            "rss_build_mib": rss_build, "rss_peak_mib": maxrss_mib(), "median_s": med, "top_cost": top,
-            "statuses": statuses, "note": note, "db_dir": str(db_dir), "box_ms": box, "box_ms_after": box_ms(),
-            "steal_pct": steal}
+    return {
+        "dataset": a.dataset,
+        "preset": a.preset,
+        "n_db": len(loc.db),
+        "n_queries": len(queries),
+        "top_k": loc.config.retrieval.top_k,
+        "rerank_top": loc.config.homography.rerank_top,
+        "build_s_per_image": None if build_s is None else build_s / len(loc.db),
+        "rss_build_mib": rss_build,
+        "rss_peak_mib": maxrss_mib(),
+        "median_s": med,
+        "top_cost": top,
+        "statuses": statuses,
+        "note": note,
+        "db_dir": str(db_dir),
+        "box_ms": box,
+        "box_ms_after": box_ms(),
+        "steal_pct": steal,
+    }
 
 
 def cmd_profile(a) -> None:
@@ -256,9 +306,11 @@ def cmd_profile(a) -> None:
             for run in range(max(1, a.repeat)):
                 for code, src in trees:  # old and new back to back: the same machine state for both
                     cmd = [sys.executable, __file__, "profile", "--one", ds, preset] + [
-                        x for k, v in vars(a).items()
+                        x
+                        for k, v in vars(a).items()
                         if k not in ("cmd", "func", "one", "presets", "json", "old_tree", "repeat") and v is not None
-                        for x in (f"--{k.replace('_', '-')}", str(v))]
+                        for x in (f"--{k.replace('_', '-')}", str(v))
+                    ]
                     env = {**os.environ, "PYTHONPATH": src + os.pathsep + os.environ.get("PYTHONPATH", "")}
                     t = time.perf_counter()
                     proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
@@ -266,24 +318,42 @@ def cmd_profile(a) -> None:
                     if proc.returncode != 0 or not line:
                         print(f"{ds}/{preset}/{code}: FAILED (rc {proc.returncode})\n{proc.stderr[-2000:]}", flush=True)
                         continue
-                    r = json.loads(line[0][len("RESULT "):])
+                    r = json.loads(line[0][len("RESULT ") :])
                     r["wall_s"], r["code"], r["run"] = time.perf_counter() - t, code, run
                     rows.append(r)
                     m = r["median_s"]
-                    print(f"{ds}/{preset}/{code} (run {run + 1}, box {r['box_ms']:.0f} / {r['box_ms_after']:.0f} ms, "
-                          f"steal {_pct(r.get('steal_pct'))}): "
-                          f"db {r['n_db']}, {r['n_queries']} queries, top-k {r['top_k']}, top cost {r['top_cost']}, "
-                          f"peak {r['rss_peak_mib']:.0f} MiB; " +
-                          ", ".join(f"{s} {m[s]:.2f}" for s in STAGES) + (f" [{r['note']}]" if r["note"] else ""),
-                          flush=True)
-    print("\n" + md_header("dataset", "preset", "code", "db / queries", *STAGES, "top cost", "build s/img",
-                           "RSS after build / peak (MiB)", "box ms", "steal"))
+                    print(
+                        f"{ds}/{preset}/{code} (run {run + 1}, box {r['box_ms']:.0f} / {r['box_ms_after']:.0f} ms, "
+                        f"steal {_pct(r.get('steal_pct'))}): "
+                        f"db {r['n_db']}, {r['n_queries']} queries, top-k {r['top_k']}, top cost {r['top_cost']}, "
+                        f"peak {r['rss_peak_mib']:.0f} MiB; "
+                        + ", ".join(f"{s} {m[s]:.2f}" for s in STAGES)
+                        + (f" [{r['note']}]" if r["note"] else ""),
+                        flush=True,
+                    )
+    print(
+        "\n"
+        + md_header(
+            "dataset",
+            "preset",
+            "code",
+            "db / queries",
+            *STAGES,
+            "top cost",
+            "build s/img",
+            "RSS after build / peak (MiB)",
+            "box ms",
+            "steal",
+        )
+    )
     for r in rows:
         b = "reused" if r["build_s_per_image"] is None else f"{r['build_s_per_image']:.2f}"
-        print(f"| {r['dataset']} | {r['preset']} | {r['code']} | {r['n_db']} / {r['n_queries']} | " +
-              " | ".join(f"{r['median_s'][s]:.2f}" for s in STAGES) +
-              f" | {r['top_cost']} | {b} | {r['rss_build_mib']:.0f} / {r['rss_peak_mib']:.0f} | "
-              f"{r['box_ms']:.0f} / {r['box_ms_after']:.0f} | {_pct(r.get('steal_pct'))} |")
+        print(
+            f"| {r['dataset']} | {r['preset']} | {r['code']} | {r['n_db']} / {r['n_queries']} | "
+            + " | ".join(f"{r['median_s'][s]:.2f}" for s in STAGES)
+            + f" | {r['top_cost']} | {b} | {r['rss_build_mib']:.0f} / {r['rss_peak_mib']:.0f} | "
+            f"{r['box_ms']:.0f} / {r['box_ms_after']:.0f} | {_pct(r.get('steal_pct'))} |"
+        )
     if a.repeat > 1:
         _summary(rows)
     if a.json:
@@ -296,21 +366,32 @@ def _pct(v: float | None) -> str:
 
 def _summary(rows: list[dict]) -> None:
     """Per (dataset, preset): median total / cpu over the runs per code, and each run's old / new ratio."""
-    print("\n" + md_header("dataset", "preset", "code", "runs", "total: median (min-max)", "cpu: median",
-                           "old / new total per run"))
+    print(
+        "\n"
+        + md_header(
+            "dataset", "preset", "code", "runs", "total: median (min-max)", "cpu: median", "old / new total per run"
+        )
+    )
     for key in dict.fromkeys((r["dataset"], r["preset"]) for r in rows):
         mine = [r for r in rows if (r["dataset"], r["preset"]) == key]
         by = {c: {r["run"]: r for r in mine if r["code"] == c} for c in ("old", "new")}
-        ratios = [by["old"][k]["median_s"]["total"] / by["new"][k]["median_s"]["total"]
-                  for k in by["new"] if k in by["old"]]
+        ratios = [
+            by["old"][k]["median_s"]["total"] / by["new"][k]["median_s"]["total"] for k in by["new"] if k in by["old"]
+        ]
         for code, runs in by.items():
             if not runs:
                 continue
             tot = [r["median_s"]["total"] for r in runs.values()]
             cpu = [r["median_s"]["cpu"] for r in runs.values()]
-            rat = ", ".join(f"{x:.2f}" for x in ratios) + f" (median {np.median(ratios):.2f})" if ratios and code == "new" else ""
-            print(f"| {key[0]} | {key[1]} | {code} | {len(runs)} | {np.median(tot):.2f} ({min(tot):.2f}-{max(tot):.2f}) | "
-                  f"{np.median(cpu):.2f} | {rat} |")
+            rat = (
+                ", ".join(f"{x:.2f}" for x in ratios) + f" (median {np.median(ratios):.2f})"
+                if ratios and code == "new"
+                else ""
+            )
+            print(
+                f"| {key[0]} | {key[1]} | {code} | {len(runs)} | {np.median(tot):.2f} ({min(tot):.2f}-{max(tot):.2f}) | "
+                f"{np.median(cpu):.2f} | {rat} |"
+            )
 
 
 # ------------------------------------------------------------------------------------------------ cpu
@@ -319,10 +400,18 @@ CPU_STAGES = ("features", "verify_shortlist", "fine_matches", "c2f", "grid_io", 
 
 def _answer(q, r) -> dict:
     arr = lambda p, f: None if p is None else np.asarray(getattr(p, f)).tolist()  # noqa: E731
-    return dict(name=q.name, status=r.status, db=r.db_name, R=arr(r.pose, "R"), t=arr(r.pose, "t"),
-                cands=[(c.db_name, c.n_tentatives, c.n_homography_inliers, c.n_inliers, c.pv_score,
-                        arr(c.pose, "t")) for c in r.candidates],
-                shortlist=[s[0] for s in r.shortlist])
+    return dict(
+        name=q.name,
+        status=r.status,
+        db=r.db_name,
+        R=arr(r.pose, "R"),
+        t=arr(r.pose, "t"),
+        cands=[
+            (c.db_name, c.n_tentatives, c.n_homography_inliers, c.n_inliers, c.pv_score, arr(c.pose, "t"))
+            for c in r.candidates
+        ],
+        shortlist=[s[0] for s in r.shortlist],
+    )
 
 
 def cmd_cpu(a) -> None:
@@ -330,10 +419,15 @@ def cmd_cpu(a) -> None:
 
     L = _localizer_module()
     acc: dict[str, float] = defaultdict(float)
-    for owner, name, key in ((Localizer, "_features", "features"), (Localizer, "_verify_shortlist",
-                             "verify_shortlist"), (Localizer, "_fine_matches", "fine_matches"),
-                             (Localizer, "_poses", "pnp"), (Localizer, "_densepv", "pv"),
-                             (Store, "read_grids", "grid_io"), (L, "match_coarse_to_fine", "c2f")):
+    for owner, name, key in (
+        (Localizer, "_features", "features"),
+        (Localizer, "_verify_shortlist", "verify_shortlist"),
+        (Localizer, "_fine_matches", "fine_matches"),
+        (Localizer, "_poses", "pnp"),
+        (Localizer, "_densepv", "pv"),
+        (Store, "read_grids", "grid_io"),
+        (L, "match_coarse_to_fine", "c2f"),
+    ):
         _wrap(owner, name, key, clock=time.process_time, acc=acc)  # CPU seconds
     if a.building:
         ds, qs = synth_subset(a.building, None, a.queries)
@@ -383,23 +477,32 @@ def cmd_throughput(a) -> None:
         if first is None:
             first = res
         else:
-            agree = sum((x.status, x.db_name) == (y.status, y.db_name) and
-                        (x.pose is None or pose_error(x.pose, y.pose)[0] < 1e-6) for x, y in zip(res, first))
+            agree = sum(
+                (x.status, x.db_name) == (y.status, y.db_name)
+                and (x.pose is None or pose_error(x.pose, y.pose)[0] < 1e-6)
+                for x, y in zip(res, first)
+            )
             same = f"; {agree}/{len(res)} answers identical to workers={a.workers.split(',')[0]}"
         med = np.median([r.timings.get("total", np.nan) for r in res])
-        print(f"workers {w}: {len(res)} queries in {wall:.1f} s = {len(res) / wall:.2f} queries/s "
-              f"(median per-query latency {med:.2f} s; {cpu / len(res):.2f} CPU s per query, all processes){same}",
-              flush=True)
+        print(
+            f"workers {w}: {len(res)} queries in {wall:.1f} s = {len(res) / wall:.2f} queries/s "
+            f"(median per-query latency {med:.2f} s; {cpu / len(res):.2f} CPU s per query, all processes){same}",
+            flush=True,
+        )
 
 
 # ----------------------------------------------------------------------------------------- huge-image
 SRC = str(Path(__file__).resolve().parents[1] / "src")
 # VmHWM, not ru_maxrss: Linux carries the parent's ru_maxrss over fork + exec
 PEAK = "[int(l.split()[1]) // 1024 for l in open('/proc/self/status') if l.startswith('VmHWM')][0]"
-READ = ("import sys, time; sys.path.insert(0, {src!r}); from inloc.datasets.imageio import read_rgb; "
-        "t = time.perf_counter(); img = read_rgb({path!r}, {max_side}); "
-        "print(img.shape[1], img.shape[0], round(time.perf_counter() - t, 2), " + PEAK + ")")
-BASE = "import sys; sys.path.insert(0, {src!r}); import numpy, cv2, PIL.Image, inloc.datasets.imageio; print(" + PEAK + ")"
+READ = (
+    "import sys, time; sys.path.insert(0, {src!r}); from inloc.datasets.imageio import read_rgb; "
+    "t = time.perf_counter(); img = read_rgb({path!r}, {max_side}); "
+    "print(img.shape[1], img.shape[0], round(time.perf_counter() - t, 2), " + PEAK + ")"
+)
+BASE = (
+    "import sys; sys.path.insert(0, {src!r}); import numpy, cv2, PIL.Image, inloc.datasets.imageio; print(" + PEAK + ")"
+)
 
 
 def cmd_huge_image(a) -> None:
@@ -415,18 +518,20 @@ def cmd_huge_image(a) -> None:
         base = int(subprocess.check_output([sys.executable, "-c", BASE.format(src=SRC)], text=True))
         print(f"{w}x{h} JPEG; import baseline peak RSS {base} MB")
         for ms in (a.max_side, None):
-            out = subprocess.check_output([sys.executable, "-c", READ.format(src=SRC, path=path, max_side=ms)],
-                                          text=True).split()
-            print(f"max_side={ms}: decoded {out[0]}x{out[1]} in {out[2]} s, peak RSS {out[3]} MB "
-                  f"(+{int(out[3]) - base} MB)")
+            out = subprocess.check_output(
+                [sys.executable, "-c", READ.format(src=SRC, path=path, max_side=ms)], text=True
+            ).split()
+            print(
+                f"max_side={ms}: decoded {out[0]}x{out[1]} in {out[2]} s, peak RSS {out[3]} MB "
+                f"(+{int(out[3]) - base} MB)"
+            )
 
 
 # ------------------------------------------------------------------------------------------- generate
 def cmd_generate(a) -> None:
     from inloc.datasets.inloc_layout import InLocWriter
     from inloc.datasets.panorama import cutout_camera, panorama_to_cutouts
-    from inloc.datasets.synthetic import (build_building, generate, get_preset, make_query_specs, render_query,
-                                          scan_pano)
+    from inloc.datasets.synthetic import build_building, generate, get_preset, make_query_specs, render_query, scan_pano
     from inloc.datasets.synthetic.generate import encode_jpeg, pano_xyz, scan_cloud
     from inloc.geometry import Pose
 
@@ -436,9 +541,11 @@ def cmd_generate(a) -> None:
         generate(cfg, a.seed, a.out, overwrite=True, progress=False)
         dt, dc = time.perf_counter() - t, time.process_time() - c
         n_db = sum(1 for _ in Path(a.out, "database/cutouts").rglob("*.jpg"))
-        size = sum(p.stat().st_size for p in Path(a.out).rglob("*") if p.is_file()) / 2 ** 20
-        print(f"{a.preset}: {n_db} cutouts + {cfg.n_queries} queries in {dt:.1f} s wall, {dc:.1f} s CPU "
-              f"(all threads), {size:.0f} MiB")
+        size = sum(p.stat().st_size for p in Path(a.out).rglob("*") if p.is_file()) / 2**20
+        print(
+            f"{a.preset}: {n_db} cutouts + {cfg.n_queries} queries in {dt:.1f} s wall, {dc:.1f} s CPU "
+            f"(all threads), {size:.0f} MiB"
+        )
         return
     if not a.scans:
         raise SystemExit("give --out (full generation) or --scans N (a fraction, extrapolated)")
@@ -464,8 +571,11 @@ def cmd_generate(a) -> None:
                 per_scan.append(time.perf_counter() - t0)
                 cpu_scan.append(time.process_time() - c0)
         t0 = time.perf_counter()
-        specs = make_query_specs(b.__class__(b.config.replace(n_queries=a.queries), b.seed, b.materials,
-                                             b.mat_index, b.floors, b.query_furniture))
+        specs = make_query_specs(
+            b.__class__(
+                b.config.replace(n_queries=a.queries), b.seed, b.materials, b.mat_index, b.floors, b.query_furniture
+            )
+        )
         t_place = (time.perf_counter() - t0) / a.queries
         per_q = []
         for s in specs:
@@ -477,15 +587,20 @@ def cmd_generate(a) -> None:
     ms, mr, mq = statistics.median(per_scan), statistics.median(per_render), statistics.median(per_q)
     mc = statistics.median(cpu_scan)
     total = t_build + len(scans) * ms + cfg.n_queries * (mq + t_place)
-    print(f"{a.preset}: {len(b.floors)} floors, {len(scans)} scans = {36 * len(scans)} cutouts, "
-          f"{cfg.n_queries} queries; geometry {t_build:.1f} s")
-    print(f"  per scan (median of {len(per_scan)}): {ms:.2f} s total, {mr:.2f} s panorama render "
-          f"({cfg.pano_width}x{cfg.pano_width // 2}), rest = cutouts + .mat/.jpg writes (1 thread); "
-          f"{mc:.2f} s CPU")
+    print(
+        f"{a.preset}: {len(b.floors)} floors, {len(scans)} scans = {36 * len(scans)} cutouts, "
+        f"{cfg.n_queries} queries; geometry {t_build:.1f} s"
+    )
+    print(
+        f"  per scan (median of {len(per_scan)}): {ms:.2f} s total, {mr:.2f} s panorama render "
+        f"({cfg.pano_width}x{cfg.pano_width // 2}), rest = cutouts + .mat/.jpg writes (1 thread); "
+        f"{mc:.2f} s CPU"
+    )
     print(f"  per query (median of {len(per_q)}): {mq:.2f} s render + {t_place:.2f} s placement")
-    print(f"  extrapolated single-threaded total: {total / 60:.1f} min wall here; scans alone "
-          f"{len(scans) * mc / 60:.1f} min of CPU")
-
+    print(
+        f"  extrapolated single-threaded total: {total / 60:.1f} min wall here; scans alone "
+        f"{len(scans) * mc / 60:.1f} min of CPU"
+    )
 
 
 # ----------------------------------------------------------------------------------------------- main
@@ -497,8 +612,11 @@ def main() -> None:
     s.add_argument("--building", help="synthetic building (InLoc layout)")
     s.add_argument("--db-default", help="an already built default-preset database of --building (reused)")
     add_data(s, "--rgbd")
-    s.add_argument("--real-db", help="reuse built databases of the real frames: a path with {preset}, e.g. "
-                   "/tmp/inloc_real_frames/sparse20_{preset} (their frames must match --db-limit's)")
+    s.add_argument(
+        "--real-db",
+        help="reuse built databases of the real frames: a path with {preset}, e.g. "
+        "/tmp/inloc_real_frames/sparse20_{preset} (their frames must match --db-limit's)",
+    )
     add_presets(s, "default,fast,paper")
     s.add_argument("--queries", type=int, default=5)
     s.add_argument("--db-limit", type=int, default=None, help="database subset size (whole scans)")
@@ -508,8 +626,13 @@ def main() -> None:
     add_json(s)
     s.add_argument("--real-split", default=None, help="a real-frame split (common.py), e.g. wide0.75")
     s.add_argument("--old-tree", default=None, help="worktree of an earlier commit: run its src too (old vs new)")
-    s.add_argument("--repeat", type=int, default=1, help="run every (dataset, preset, code) this many times, "
-                   "old and new alternating: medians over the runs and the per-run old / new ratios are printed")
+    s.add_argument(
+        "--repeat",
+        type=int,
+        default=1,
+        help="run every (dataset, preset, code) this many times, "
+        "old and new alternating: medians over the runs and the per-run old / new ratios are printed",
+    )
     s.add_argument("--one", nargs=2, metavar=("DATASET", "PRESET"), help=argparse.SUPPRESS)
     s.set_defaults(func=cmd_profile)
 

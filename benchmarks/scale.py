@@ -21,6 +21,7 @@ queries, median. Retrieval recall@N: ``inloc.retrieval.evaluate.retrieval_recall
 over those queries (``--recall-all``: all queries of the first floor, retrieval only). Query cost must grow sub-linearly with database size (retrieval index + fixed top-k
 shortlist); the plot (PNG) shows it against the linear trend through the smallest size.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -31,8 +32,20 @@ from pathlib import Path
 
 import numpy as np
 
-from common import (Config, Dataset, Localizer, Store, add_json, add_work, build_database, dir_bytes,
-                    ensure_building, ensure_database, growing_subset, parser)
+from common import (
+    Config,
+    Dataset,
+    Localizer,
+    Store,
+    add_json,
+    add_work,
+    build_database,
+    dir_bytes,
+    ensure_building,
+    ensure_database,
+    growing_subset,
+    parser,
+)
 
 STAGES = ("features", "retrieval", "matching", "homography", "pnp", "pv", "total", "cpu")  # cpu: process CPU s
 
@@ -146,14 +159,20 @@ def sweep_reuse(a) -> list[dict]:
         loc = Localizer(out, qcfg, dataset=sub)
         med, shortlists = measure(loc, queries, rqueries)
         rr = recall_at(shortlists, positives, {d.name for d in sub.database}, (1, 5, 10, 20, 50, 100))
-        row = {"n_db": len(sub.database), "floors": sorted({d.floor for d in sub.database}),
-               "dtype": cfg.dense.storage_dtype,
-               "disk_float_mib": dir_bytes(out / "features") / 2**20,
-               "disk_binary_mib": dir_bytes(bdir / "features") / 2**20,
-               "disk_total_float_mib": dir_bytes(out) / 2**20,
-               "assemble_s": assemble_s, "query_median_s": med,
-               "recall": {str(k): v for k, v in rr["recall"].items()}, "n_queries_eval": rr["n_queries"],
-               "n_queries": len(queries), "n_recall_queries": len(rqueries)}
+        row = {
+            "n_db": len(sub.database),
+            "floors": sorted({d.floor for d in sub.database}),
+            "dtype": cfg.dense.storage_dtype,
+            "disk_float_mib": dir_bytes(out / "features") / 2**20,
+            "disk_binary_mib": dir_bytes(bdir / "features") / 2**20,
+            "disk_total_float_mib": dir_bytes(out) / 2**20,
+            "assemble_s": assemble_s,
+            "query_median_s": med,
+            "recall": {str(k): v for k, v in rr["recall"].items()},
+            "n_queries_eval": rr["n_queries"],
+            "n_queries": len(queries),
+            "n_recall_queries": len(rqueries),
+        }
         rows.append(row)
         print(json.dumps(row), flush=True)
         loc.store.close()
@@ -164,8 +183,12 @@ def sweep_reuse(a) -> list[dict]:
         t = time.perf_counter()
         build_database(sub, cfg, out, shard_size=shard_size, progress=False)
         s = time.perf_counter() - t
-        print(json.dumps({"fresh_build_images": len(sub.database), "build_s": s,
-                          "build_s_per_image": s / len(sub.database)}), flush=True)
+        print(
+            json.dumps(
+                {"fresh_build_images": len(sub.database), "build_s": s, "build_s_per_image": s / len(sub.database)}
+            ),
+            flush=True,
+        )
         for r in rows:
             r["build_s_per_image"] = s / len(sub.database)
     return rows
@@ -178,9 +201,16 @@ def sweep_generate(a) -> list[dict]:
         bdir = ensure_building(Path(a.work) / f"{a.generate}_{nf}f", a.generate, seed=0, n_query_floors=nf)
         full = Path(a.work) / f"{a.generate}_{nf}f_db"
         bs = ensure_database(bdir, "default", full)  # None: reused (no build time)
-        sub = argparse.Namespace(**{**vars(a), "building": str(bdir), "full_db": str(full),
-                                    "sizes": "100000000", "fresh_build": None,
-                                    "work": str(Path(a.work) / f"sweep_{nf}f")})
+        sub = argparse.Namespace(
+            **{
+                **vars(a),
+                "building": str(bdir),
+                "full_db": str(full),
+                "sizes": "100000000",
+                "fresh_build": None,
+                "work": str(Path(a.work) / f"sweep_{nf}f"),
+            }
+        )
         r = sweep_reuse(sub)[0]
         r["build_s_per_image"] = None if bs is None else bs / r["n_db"]
         rows.append(r)
@@ -226,10 +256,17 @@ def main() -> None:
     p.add_argument("--generate", help="synthetic preset to generate one building per --floors count")
     p.add_argument("--floors", default="1,2")
     p.add_argument("--queries", type=int, default=5)
-    p.add_argument("--top-k", type=int, default=None, help="retrieval shortlist for the query timing "
-                   "(default: the full database's config)")
-    p.add_argument("--recall-all", action="store_true", help="retrieval recall over ALL queries of the first "
-                   "floor (retrieval only for those not timed)")
+    p.add_argument(
+        "--top-k",
+        type=int,
+        default=None,
+        help="retrieval shortlist for the query timing (default: the full database's config)",
+    )
+    p.add_argument(
+        "--recall-all",
+        action="store_true",
+        help="retrieval recall over ALL queries of the first floor (retrieval only for those not timed)",
+    )
     p.add_argument("--fresh-build", type=int, default=None, help="time one real build of this many images")
     add_work(p, "/tmp/inloc_scale")
     p.add_argument("--plot", default=str(Path(__file__).parent / "scale.png"))
@@ -244,31 +281,40 @@ def main() -> None:
         rows = sweep_reuse(a)
     else:
         raise SystemExit("give --building and --full-db, or --generate PRESET --floors ...")
-    print("\n| db images | floors | build s/img | dense features float16/32 / binarized (MiB) | MiB/img float / bin "
-          "| query s (median) | query CPU s | retrieval s | matching s | recall@1/5/10/20 (%) | queries with a positive |")
+    print(
+        "\n| db images | floors | build s/img | dense features float16/32 / binarized (MiB) | MiB/img float / bin "
+        "| query s (median) | query CPU s | retrieval s | matching s | recall@1/5/10/20 (%) | queries with a positive |"
+    )
     print("|---|---|---|---|---|---|---|---|---|---|---|")
     for r in rows:
         b = r.get("build_s_per_image")
         rc = r["recall"]
-        print(f"| {r['n_db']} | {','.join(r['floors'])} | {'-' if b is None else f'{b:.2f}'} | "
-              f"{r['disk_float_mib']:.0f} / {r['disk_binary_mib']:.0f} | "
-              f"{r['disk_float_mib'] / r['n_db']:.2f} / {r['disk_binary_mib'] / r['n_db']:.3f} | "
-              f"{r['query_median_s']['total']:.2f} | {r['query_median_s'].get('cpu', float('nan')):.2f} | "
-              f"{r['query_median_s']['retrieval']:.4f} | "
-              f"{r['query_median_s']['matching']:.2f} | "
-              + " / ".join(f"{100 * rc.get(k, 0):.0f}" for k in ("1", "5", "10", "20"))
-              + f" | {r['n_queries_eval']} |")
+        print(
+            f"| {r['n_db']} | {','.join(r['floors'])} | {'-' if b is None else f'{b:.2f}'} | "
+            f"{r['disk_float_mib']:.0f} / {r['disk_binary_mib']:.0f} | "
+            f"{r['disk_float_mib'] / r['n_db']:.2f} / {r['disk_binary_mib'] / r['n_db']:.3f} | "
+            f"{r['query_median_s']['total']:.2f} | {r['query_median_s'].get('cpu', float('nan')):.2f} | "
+            f"{r['query_median_s']['retrieval']:.4f} | "
+            f"{r['query_median_s']['matching']:.2f} | "
+            + " / ".join(f"{100 * rc.get(k, 0):.0f}" for k in ("1", "5", "10", "20"))
+            + f" | {r['n_queries_eval']} |"
+        )
     if len(rows) >= 2:
         n0, n1 = rows[0]["n_db"], rows[-1]["n_db"]
         q0, q1 = rows[0]["query_median_s"]["total"], rows[-1]["query_median_s"]["total"]
         e = np.log(q1 / q0) / np.log(n1 / n0) if q0 > 0 and n1 > n0 else float("nan")
         print(f"query time x{q1 / q0:.2f} for database x{n1 / n0:.1f}: growth exponent {e:.2f} (1 = linear)")
         ex = 10_080
-        print(f"extrapolated to InLoc's {ex} cutouts (NOT measured): dense features "
-              f"{rows[-1]['disk_float_mib'] / n1 * ex / 1024:.1f} GiB float, "
-              f"{rows[-1]['disk_binary_mib'] / n1 * ex / 1024:.2f} GiB binarized"
-              + (f", build {rows[-1]['build_s_per_image'] * ex / 3600:.1f} h single-process"
-                 if rows[-1].get("build_s_per_image") else ""))
+        print(
+            f"extrapolated to InLoc's {ex} cutouts (NOT measured): dense features "
+            f"{rows[-1]['disk_float_mib'] / n1 * ex / 1024:.1f} GiB float, "
+            f"{rows[-1]['disk_binary_mib'] / n1 * ex / 1024:.2f} GiB binarized"
+            + (
+                f", build {rows[-1]['build_s_per_image'] * ex / 3600:.1f} h single-process"
+                if rows[-1].get("build_s_per_image")
+                else ""
+            )
+        )
         plot(rows, a.plot)
     if a.json:
         Path(a.json).write_text(json.dumps(rows, indent=1))

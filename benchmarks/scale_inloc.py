@@ -16,6 +16,7 @@ the stage times are printed with the per-candidate costs (matching + homography 
 DensePV per pose candidate), from which a top-100 -> 10 query at full scale is extrapolated for ``paper``
 (whose fine matching runs on all 100); ``default`` matches coarse-only for 90 of them (see RESULTS.md).
 """
+
 from __future__ import annotations
 
 import resource
@@ -75,8 +76,10 @@ def main() -> None:
     data = out / "InLoc"
     write_layout(data, a.images, a.pano_width)
     src_bytes = dir_bytes(data / "database/cutouts") / a.images
-    print(f"{a.images} cutouts 1600x1200 in the authors' format: {src_bytes / 2**20:.1f} MiB per cutout on disk "
-          f"(jpg + .jpg.mat with double XYZcut, uncompressed)")
+    print(
+        f"{a.images} cutouts 1600x1200 in the authors' format: {src_bytes / 2**20:.1f} MiB per cutout on disk "
+        f"(jpg + .jpg.mat with double XYZcut, uncompressed)"
+    )
     for preset in a.presets.split(","):
         cfg = get_config(preset)
         if preset == "paper":
@@ -95,13 +98,17 @@ def main() -> None:
         feat = dir_bytes(db / "features") / a.images
         pts = dir_bytes(db / "points")
         rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20  # KiB -> GiB (Linux)
-        print(f"[{preset}] per 1600x1200 cutout: {c_img:.2f} CPU s, {t_img:.2f} wall s (shared machine); "
-              f"features {feat / 2**20:.1f} MiB; one-off (vocabulary etc.) {c_once:.1f} CPU s; "
-              f"scan points stored {pts / 2**20:.1f} MiB for 1 scan; peak RSS so far {rss:.2f} GiB")
-        print(f"[{preset}] extrapolated to {N_CUTOUTS} cutouts: {c_img * N_CUTOUTS / 3600:.1f} CPU hours, "
-              f"features {feat * N_CUTOUTS / 2**30:.0f} GiB; scan points at pv.max_points "
-              f"({cfg.pv.max_points:,}, 15 B each) x {N_SCANS} scans = "
-              f"{cfg.pv.max_points * 15 * N_SCANS / 2**30:.1f} GiB")
+        print(
+            f"[{preset}] per 1600x1200 cutout: {c_img:.2f} CPU s, {t_img:.2f} wall s (shared machine); "
+            f"features {feat / 2**20:.1f} MiB; one-off (vocabulary etc.) {c_once:.1f} CPU s; "
+            f"scan points stored {pts / 2**20:.1f} MiB for 1 scan; peak RSS so far {rss:.2f} GiB"
+        )
+        print(
+            f"[{preset}] extrapolated to {N_CUTOUTS} cutouts: {c_img * N_CUTOUTS / 3600:.1f} CPU hours, "
+            f"features {feat * N_CUTOUTS / 2**30:.0f} GiB; scan points at pv.max_points "
+            f"({cfg.pv.max_points:,}, 15 B each) x {N_SCANS} scans = "
+            f"{cfg.pv.max_points * 15 * N_SCANS / 2**30:.1f} GiB"
+        )
         loc = Localizer(db)
         q = read_inloc_layout(data).queries[0]
         c0 = cpu()
@@ -109,11 +116,13 @@ def main() -> None:
         T, n = r.timings, max(1, len(r.shortlist))
         per_pair = (T.get("matching", 0) + T.get("homography", 0)) / n
         per_pose = (T.get("pnp", 0) + T.get("pv", 0)) / max(1, len(r.candidates))
-        print(f"[{preset}] 4032x3024 query vs {n} images: {r.status}; {cpu() - c0:.1f} CPU s; stages (wall s) "
-              + ", ".join(f"{k} {v:.2f}" for k, v in T.items())
-              + f"; per shortlisted image {per_pair:.2f} s, per pose candidate {per_pose:.2f} s; "
-              f"top-{cfg.retrieval.top_k} -> {cfg.homography.rerank_top} at this per-pair cost: "
-              f"{T.get('load', 0) + T.get('features', 0) + cfg.retrieval.top_k * per_pair + cfg.homography.rerank_top * per_pose:.0f} s")
+        print(
+            f"[{preset}] 4032x3024 query vs {n} images: {r.status}; {cpu() - c0:.1f} CPU s; stages (wall s) "
+            + ", ".join(f"{k} {v:.2f}" for k, v in T.items())
+            + f"; per shortlisted image {per_pair:.2f} s, per pose candidate {per_pose:.2f} s; "
+            f"top-{cfg.retrieval.top_k} -> {cfg.homography.rerank_top} at this per-pair cost: "
+            f"{T.get('load', 0) + T.get('features', 0) + cfg.retrieval.top_k * per_pair + cfg.homography.rerank_top * per_pose:.0f} s"
+        )
         loc.store.close()
 
 

@@ -5,6 +5,7 @@ warm caches. Prints a markdown table.
 
     nice -n 10 python benchmarks/service.py --db DB --queries BUILDING [--n 4] [--rounds 2]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -42,6 +43,7 @@ def main() -> None:
         loc.localize(qs[0])  # warm-up (untimed): first-query caches (scan points, shards) for both paths
         rows = []
         for i, q in enumerate(qs):
+
             def inproc():
                 t = time.perf_counter()
                 r = loc.localize(q)
@@ -61,9 +63,11 @@ def main() -> None:
             print(f"| {n} | {t1:.2f} | {t2:.2f} | {ts:.2f} | {t2 - t1:+.2f} | {same} |")
         d = [t2 - t1 for _, t1, t2, _, _ in rows]
         o = [t2 - ts for _, _, t2, ts, _ in rows]
-        print(f"\nmedian HTTP - in-process {statistics.median(d):+.3f} s (run-to-run noise of one localization "
-              f"included); median client - server-side time {statistics.median(o) * 1e3:.1f} ms; "
-              f"GET /health {t_health * 1e3:.1f} ms; refused upload of {len(bad) // 1024} KiB {t_reject * 1e3:.1f} ms\n")
+        print(
+            f"\nmedian HTTP - in-process {statistics.median(d):+.3f} s (run-to-run noise of one localization "
+            f"included); median client - server-side time {statistics.median(o) * 1e3:.1f} ms; "
+            f"GET /health {t_health * 1e3:.1f} ms; refused upload of {len(bad) // 1024} KiB {t_reject * 1e3:.1f} ms\n"
+        )
 
         print(md_header("clients", "requests", "wall s", "requests/s", "mean latency s", "503s"))
         for k in a.clients:
@@ -74,8 +78,11 @@ def main() -> None:
                     for r in range(a.rounds):
                         q = qs[(j + r * k) % len(qs)]
                         t = time.perf_counter()
-                        resp = cc.post(url + "/localize", files={"image": (q.name, q.image_path.read_bytes())},
-                                       data={"intrinsics": intr[q.name]})
+                        resp = cc.post(
+                            url + "/localize",
+                            files={"image": (q.name, q.image_path.read_bytes())},
+                            data={"intrinsics": intr[q.name]},
+                        )
                         with lock:
                             lat.append(time.perf_counter() - t)
                             codes.append(resp.status_code)
@@ -87,8 +94,11 @@ def main() -> None:
             for th in ths:
                 th.join(900)
             wall = time.perf_counter() - t0
-            print(f"| {k} | {len(codes)} | {wall:.1f} | {len(codes) / wall:.3f} | {statistics.mean(lat):.2f} | "
-                  f"{sum(x == 503 for x in codes)} |")
+            print(
+                f"| {k} | {len(codes)} | {wall:.1f} | {len(codes) / wall:.3f} | {statistics.mean(lat):.2f} | "
+                f"{sum(x == 503 for x in codes)} |"
+            )
+
 
 if __name__ == "__main__":
     main()

@@ -16,6 +16,7 @@ whether the server is alive. Needs a database: --db, or one built into --work (`
 
     python benchmarks/service_abuse.py [--db DB] [--work /tmp/inloc-abuse] [--slow-s 15]
 """
+
 from __future__ import annotations
 
 import argparse
@@ -38,8 +39,10 @@ CLI = "import sys; from inloc.cli import main; sys.exit(main(sys.argv[1:]))"
 
 
 def _env() -> dict:
-    return {**os.environ, "PYTHONPATH": os.pathsep.join(p for p in (str(REPO / "src"), os.environ.get("PYTHONPATH"))
-                                                        if p)}
+    return {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join(p for p in (str(REPO / "src"), os.environ.get("PYTHONPATH")) if p),
+    }
 
 
 def _inloc(*args: str, **kw) -> subprocess.CompletedProcess:
@@ -110,7 +113,7 @@ class HealthProbe:
     benchmark's own threads and GIL do not inflate the figures); latencies in ms, non-200 answers counted."""
 
     def __init__(self, url: str, work: Path, period_s: float = 0.025) -> None:
-        host, port = url[len("http://"):].split(":")
+        host, port = url[len("http://") :].split(":")
         self.out = work / "health-probe.txt"
         self.args = [sys.executable, "-c", PROBE, host, port, str(period_s), str(self.out)]
         self.lat: list[float] = []
@@ -134,8 +137,10 @@ class HealthProbe:
             return "no probes"
         a = np.array(self.lat)
         fail = (", failures " + dict(self.failures).__repr__()) if self.failures else ", no failures"
-        return (f"{len(a)} probes: p50 {np.percentile(a, 50):.1f} ms, p99 {np.percentile(a, 99):.1f} ms, "
-                f"max {a.max():.1f} ms{fail}")
+        return (
+            f"{len(a)} probes: p50 {np.percentile(a, 50):.1f} ms, p99 {np.percentile(a, 99):.1f} ms, "
+            f"max {a.max():.1f} ms{fail}"
+        )
 
 
 def _detail(r: httpx.Response) -> str:
@@ -181,8 +186,11 @@ def case_paths(url: str, work: Path, image: bytes) -> list[str]:
     lines, leaks = [], 0
     for p in paths:
         for field in ("intrinsics", "floor", "name", "filename", "unknown-field"):
-            form = {field: p} if field in ("intrinsics", "floor", "name") else ({"path": p} if field == "unknown-field"
-                                                                               else {})
+            form = (
+                {field: p}
+                if field in ("intrinsics", "floor", "name")
+                else ({"path": p} if field == "unknown-field" else {})
+            )
             r = post(url, image, p if field == "filename" else "q.jpg", form)
             leak = any(s in r.text for s in ("root:x", "PATH=", "no such", "not a numeric matrix"))
             leaks += leak
@@ -212,12 +220,14 @@ def case_bombs(url: str, bomb: bytes) -> list[str]:
     answers = concurrent(10, lambda i: post(url, bomb, f"bomb{i}.png"))
     dt = time.perf_counter() - t
     sample = next((a for a in answers if isinstance(a, httpx.Response) and a.status_code == 200), answers[0])
-    return [f"  10 PNGs of {len(bomb) / 1024:.0f} KB declaring 6000x6000: {counts(answers)} in {dt:.1f} s",
-            f"  e.g. {sample.status_code}: {_detail(sample) if isinstance(sample, httpx.Response) else sample}"]
+    return [
+        f"  10 PNGs of {len(bomb) / 1024:.0f} KB declaring 6000x6000: {counts(answers)} in {dt:.1f} s",
+        f"  e.g. {sample.status_code}: {_detail(sample) if isinstance(sample, httpx.Response) else sample}",
+    ]
 
 
 def case_slow(url: str, image: bytes, slow_s: float, n: int = 70) -> list[str]:
-    host, port = url[len("http://"):].split(":")
+    host, port = url[len("http://") :].split(":")
     request = b"GET /health HTTP/1.1\r\nHost: 127.0.0.1\r\nUser-Agent: " + b"s" * 200 + b"\r\n\r\n"
     ends: collections.Counter = collections.Counter()
     lifetimes: list[float] = []
@@ -235,7 +245,7 @@ def case_slow(url: str, image: bytes, slow_s: float, n: int = 70) -> list[str]:
         end = "still open at the end"
         for k in range(int(slow_s)):
             try:
-                s.send(request[k:k + 1])
+                s.send(request[k : k + 1])
             except OSError:
                 end = "closed by the server"
                 break
@@ -267,10 +277,12 @@ def case_slow(url: str, image: bytes, slow_s: float, n: int = 70) -> list[str]:
     for th in ths:
         th.join(slow_s + 30)
     lt = np.array(lifetimes) if lifetimes else np.zeros(1)
-    return [f"  {n} clients sending headers at 1 byte/s for up to {slow_s:.0f} s: "
-            + ", ".join(f"{k}: {v}" for k, v in sorted(ends.items())),
-            f"  their connection lifetimes: median {np.median(lt):.1f} s, max {lt.max():.1f} s",
-            f"  a /localize sent meanwhile: {r.status_code} ({_detail(r)}) in {t_loc:.1f} s"]
+    return [
+        f"  {n} clients sending headers at 1 byte/s for up to {slow_s:.0f} s: "
+        + ", ".join(f"{k}: {v}" for k, v in sorted(ends.items())),
+        f"  their connection lifetimes: median {np.median(lt):.1f} s, max {lt.max():.1f} s",
+        f"  a /localize sent meanwhile: {r.status_code} ({_detail(r)}) in {t_loc:.1f} s",
+    ]
 
 
 def case_burst(url: str, image: bytes, intr: str | None) -> list[str]:
@@ -280,8 +292,10 @@ def case_burst(url: str, image: bytes, intr: str | None) -> list[str]:
     ok = [a for a in answers if isinstance(a, httpx.Response) and a.status_code == 200]
     busy = [a for a in answers if isinstance(a, httpx.Response) and a.status_code == 503]
     st = collections.Counter(a.json()["status"] for a in ok)
-    return [f"  50 concurrent /localize: {counts(answers)} in {dt:.1f} s; the 200s: {dict(st)}",
-            f"  e.g. 503: {_detail(busy[0]) if busy else '-'}"]
+    return [
+        f"  50 concurrent /localize: {counts(answers)} in {dt:.1f} s; the 200s: {dict(st)}",
+        f"  e.g. 503: {_detail(busy[0]) if busy else '-'}",
+    ]
 
 
 def case_shard(url: str, db: Path, image: bytes, intr: str | None) -> list[str]:
@@ -302,10 +316,12 @@ def case_shard(url: str, db: Path, image: bytes, intr: str | None) -> list[str]:
     os.replace(tmp, shards[0])
     later = post(url, image, "later.jpg", form)
     d = res.get("during")
-    return [f"  {len(shards)} shard(s) truncated in place to 4 KB while a request ran: that request -> "
-            f"{d.status_code if d is not None else '-'} ({_detail(d) if d is not None else 'no answer'})",
-            f"  3 requests after: {counts(after)}: {_detail(after[0])}",
-            f"  after replacing shard_00000.h5 by another file: {later.status_code}"]
+    return [
+        f"  {len(shards)} shard(s) truncated in place to 4 KB while a request ran: that request -> "
+        f"{d.status_code if d is not None else '-'} ({_detail(d) if d is not None else 'no answer'})",
+        f"  3 requests after: {counts(after)}: {_detail(after[0])}",
+        f"  after replacing shard_00000.h5 by another file: {later.status_code}",
+    ]
 
 
 def main() -> int:
@@ -325,8 +341,12 @@ def main() -> int:
     port = free_port()
     url = f"http://127.0.0.1:{port}"
     log = open(work / "server.log", "w")
-    proc = subprocess.Popen([sys.executable, "-c", CLI, "serve", str(served), "--host", "127.0.0.1", "--port",
-                             str(port)], env=_env(), stdout=log, stderr=subprocess.STDOUT)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", CLI, "serve", str(served), "--host", "127.0.0.1", "--port", str(port)],
+        env=_env(),
+        stdout=log,
+        stderr=subprocess.STDOUT,
+    )
     try:
         deadline = time.monotonic() + 120
         while True:
@@ -340,13 +360,19 @@ def main() -> int:
                 return 1
             time.sleep(0.2)
         m = httpx.get(url + "/map", timeout=30).json()
-        print(f"inloc serve on {url}: database {src_db} ({m['n_images']} images, preset {m['preset']}), "
-              f"limits {m['limits']}")
+        print(
+            f"inloc serve on {url}: database {src_db} ({m['n_images']} images, preset {m['preset']}), "
+            f"limits {m['limits']}"
+        )
         post(url, image, "warmup.jpg", {"intrinsics": intr} if intr else None)  # first-query caches
         bomb = _bomb()
-        cases = {"paths": lambda: case_paths(url, work, image), "bombs": lambda: case_bombs(url, bomb),
-                 "slow": lambda: case_slow(url, image, a.slow_s), "burst": lambda: case_burst(url, image, intr),
-                 "shard": lambda: case_shard(url, served, image, intr)}
+        cases = {
+            "paths": lambda: case_paths(url, work, image),
+            "bombs": lambda: case_bombs(url, bomb),
+            "slow": lambda: case_slow(url, image, a.slow_s),
+            "burst": lambda: case_burst(url, image, intr),
+            "shard": lambda: case_shard(url, served, image, intr),
+        }
         worst_p99 = 0.0
         for name in a.cases:
             before = rss_mb(proc.pid)
@@ -363,8 +389,14 @@ def main() -> int:
             print(f"  server RSS: {before[0]:.0f} MB before, {after[0]:.0f} MB after (peak so far {after[1]:.0f} MB)")
         alive = proc.poll() is None
         h = httpx.get(url + "/health", timeout=10).json() if alive else None
-        print(f"\nserver alive at the end: {alive}" + (f" (/health: status {h['status']}, database ok "
-                                                      f"{h['database']['ok']})" if h else f", exit code {proc.returncode}"))
+        print(
+            f"\nserver alive at the end: {alive}"
+            + (
+                f" (/health: status {h['status']}, database ok {h['database']['ok']})"
+                if h
+                else f", exit code {proc.returncode}"
+            )
+        )
         print(f"worst /health p99 over the cases: {worst_p99:.1f} ms")
         return 0 if alive else 1
     finally:

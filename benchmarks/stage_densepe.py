@@ -19,6 +19,7 @@ shortlist = the 10 same-floor cutouts covering most of the query (GT), one PnP e
 vs the top 10 by GT co-visibility (share of good views, pose recall with one PnP per candidate).
 Timings on a shared 2-core CPU are noisy: medians are printed.
 """
+
 from __future__ import annotations
 
 import json
@@ -43,8 +44,11 @@ SETTINGS = {  # parabola2 and fine_subsample rows: options removed in issue 25 (
     "16/8+parabola binary": (dict(G168, binarize=True), {"refine": "parabola"}, {}),
     "16/8 binary": (dict(G168, binarize=True), {"refine": "none"}, {}),
     "24x16/6x4": ({"coarse_bin": 24, "coarse_stride": 16, "fine_bin": 6, "fine_stride": 4}, {"refine": "none"}, {}),
-    "24x16/6x4+parabola": ({"coarse_bin": 24, "coarse_stride": 16, "fine_bin": 6, "fine_stride": 4},
-                           {"refine": "parabola"}, {}),
+    "24x16/6x4+parabola": (
+        {"coarse_bin": 24, "coarse_stride": 16, "fine_bin": 6, "fine_stride": 4},
+        {"refine": "parabola"},
+        {},
+    ),
 }
 
 
@@ -100,12 +104,14 @@ def cmd_timing(a) -> None:
             tq.append(time.perf_counter() - t0)
             cpu.append(time.process_time() - c0)
         g = grids[0]
-        print(f"{'binary' if binary else 'float '}: query grids {np.median(t_ext) * 1e3:.0f} ms, "
-              f"pair (match+H) {np.median(t_pair) * 1e3:.1f} ms, PnP {np.median(t_pnp) * 1e3:.1f} ms, "
-              f"query ({len(grids)} pairs -> {a.pnps} PnPs) {np.median(tq):.2f} s wall, {np.median(cpu):.2f} s CPU; "
-              f"grids of one db image "
-              f"{g.nbytes() / 1e6:.2f} MB (descriptors {(g.coarse.nbytes + g.fine.nbytes) / 1e6:.3f} MB; "
-              f"{len(g.coarse)} coarse + {len(g.fine)} fine cells)")
+        print(
+            f"{'binary' if binary else 'float '}: query grids {np.median(t_ext) * 1e3:.0f} ms, "
+            f"pair (match+H) {np.median(t_pair) * 1e3:.1f} ms, PnP {np.median(t_pnp) * 1e3:.1f} ms, "
+            f"query ({len(grids)} pairs -> {a.pnps} PnPs) {np.median(tq):.2f} s wall, {np.median(cpu):.2f} s CPU; "
+            f"grids of one db image "
+            f"{g.nbytes() / 1e6:.2f} MB (descriptors {(g.coarse.nbytes + g.fine.nbytes) / 1e6:.3f} MB; "
+            f"{len(g.coarse)} coarse + {len(g.fine)} fine cells)"
+        )
 
 
 # ------------------------------------------------------------------------------------------ kitchen
@@ -115,15 +121,18 @@ def covisibility(q_xyz: np.ndarray, db) -> np.ndarray:
     out = np.zeros(len(db))
     for i, d in enumerate(db):
         uv, z = d.camera.project(d.pose.transform(X))
-        out[i] = np.mean((z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < d.camera.width) & (uv[:, 1] >= 0)
-                         & (uv[:, 1] < d.camera.height))
+        out[i] = np.mean(
+            (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < d.camera.width) & (uv[:, 1] >= 0) & (uv[:, 1] < d.camera.height)
+        )
     return out
 
 
 def cmd_kitchen(a) -> None:
     queries = kitchen(a.root, range(300, 450, 5))
     ds_all, db = wide_split(a.root, a.min_dist)
-    print(f"{len(queries)} queries, {len(db)}/{len(ds_all.database)} database frames >= {a.min_dist} m from every query")
+    print(
+        f"{len(queries)} queries, {len(db)}/{len(ds_all.database)} database frames >= {a.min_dist} m from every query"
+    )
     shortlist = {}
     for q in queries:
         cov = covisibility(q.load_xyz(), db)
@@ -154,14 +163,22 @@ def cmd_kitchen(a) -> None:
             n_inl.append(best.n_inliers)
             ratios.append(best.inlier_ratio)
         E = np.array(errs)
-        r = {"recall_0.10": float(np.mean(E[:, 0] <= 0.10)), "recall_0.25": float(np.mean(E[:, 0] <= 0.25)),
-             "median_pos_m": float(np.median(E[:, 0])), "median_rot_deg": float(np.median(E[:, 1])),
-             "median_s_per_query": float(np.median(times)), "median_inliers": float(np.median(n_inl or [0])),
-             "errors": E.tolist()}
+        r = {
+            "recall_0.10": float(np.mean(E[:, 0] <= 0.10)),
+            "recall_0.25": float(np.mean(E[:, 0] <= 0.25)),
+            "median_pos_m": float(np.median(E[:, 0])),
+            "median_rot_deg": float(np.median(E[:, 1])),
+            "median_s_per_query": float(np.median(times)),
+            "median_inliers": float(np.median(n_inl or [0])),
+            "errors": E.tolist(),
+        }
         results[name] = r
-        print(f"{name:28s} <=0.10 m {100 * r['recall_0.10']:5.1f} %  <=0.25 m {100 * r['recall_0.25']:5.1f} %  "
-              f"median {100 * r['median_pos_m']:.1f} cm / {r['median_rot_deg']:.2f} deg  "
-              f"{r['median_s_per_query']:.2f} s/query ({len(shortlist[queries[0].name])} PnPs)", flush=True)
+        print(
+            f"{name:28s} <=0.10 m {100 * r['recall_0.10']:5.1f} %  <=0.25 m {100 * r['recall_0.25']:5.1f} %  "
+            f"median {100 * r['median_pos_m']:.1f} cm / {r['median_rot_deg']:.2f} deg  "
+            f"{r['median_s_per_query']:.2f} s/query ({len(shortlist[queries[0].name])} PnPs)",
+            flush=True,
+        )
     if a.out:
         Path(a.out).parent.mkdir(parents=True, exist_ok=True)
         Path(a.out).write_text(json.dumps(results, indent=1))
@@ -171,7 +188,7 @@ def cmd_rerank(a) -> None:
     """Homography re-ranking: all wide-split database frames -> top 10 by inliers, vs the GT top 10."""
     queries = kitchen(a.root, range(300, 450, 5 * a.every))
     _, db = wide_split(a.root, a.min_dist)
-    cfg = make_config("16/8")   # (the setting the measurement below was made with)
+    cfg = make_config("16/8")  # (the setting the measurement below was made with)
     gdb = [extract_grids(d.load_image(), cfg.dense) for d in db]
     xyz: dict[int, np.ndarray] = {}
     rows = []
@@ -195,15 +212,18 @@ def cmd_rerank(a) -> None:
                 if e.ok and (best is None or e.n_inliers > best.n_inliers):
                     best = e
             res[name] = pose_error(q.pose, best.pose)[0] if best else np.inf
-        rows.append((cov[top_h].mean(), cov[top_gt].mean(), np.mean(cov > 0.3), np.mean(cov[top_h] > 0.3),
-                     res["H"], res["GT"]))
+        rows.append(
+            (cov[top_h].mean(), cov[top_gt].mean(), np.mean(cov > 0.3), np.mean(cov[top_h] > 0.3), res["H"], res["GT"])
+        )
         print(q.name, " ".join(f"{v:.3f}" for v in rows[-1]), flush=True)
     R = np.array(rows)
-    print(f"{len(rows)} queries x {len(db)} database frames: mean GT co-visibility of the top 10 by homography "
-          f"inliers {R[:, 0].mean():.3f} vs GT top 10 {R[:, 1].mean():.3f}; share with co-visibility > 0.3: "
-          f"top-10 H {R[:, 3].mean():.2f} vs all frames {R[:, 2].mean():.2f}; pose recall <=0.25 m with the H "
-          f"top 10 {np.mean(R[:, 4] <= 0.25):.2f} vs GT top 10 {np.mean(R[:, 5] <= 0.25):.2f} "
-          f"(<=0.10 m {np.mean(R[:, 4] <= 0.10):.2f} vs {np.mean(R[:, 5] <= 0.10):.2f})")
+    print(
+        f"{len(rows)} queries x {len(db)} database frames: mean GT co-visibility of the top 10 by homography "
+        f"inliers {R[:, 0].mean():.3f} vs GT top 10 {R[:, 1].mean():.3f}; share with co-visibility > 0.3: "
+        f"top-10 H {R[:, 3].mean():.2f} vs all frames {R[:, 2].mean():.2f}; pose recall <=0.25 m with the H "
+        f"top 10 {np.mean(R[:, 4] <= 0.25):.2f} vs GT top 10 {np.mean(R[:, 5] <= 0.25):.2f} "
+        f"(<=0.10 m {np.mean(R[:, 4] <= 0.10):.2f} vs {np.mean(R[:, 5] <= 0.10):.2f})"
+    )
 
 
 def cmd_layout(a) -> None:
@@ -218,16 +238,26 @@ def cmd_layout(a) -> None:
         errs, times = [], []
         for q in queries:
             # oracle shortlist: same floor, within 4 m, facing alike, ranked by GT coverage of the query
-            near = [d for d in ds.database if d.floor == q.floor and d.pose.R[2] @ q.pose.R[2] > 0.3
-                    and np.linalg.norm(d.pose.center - q.pose.center) < 4.0]
+            near = [
+                d
+                for d in ds.database
+                if d.floor == q.floor
+                and d.pose.R[2] @ q.pose.R[2] > 0.3
+                and np.linalg.norm(d.pose.center - q.pose.center) < 4.0
+            ]
             cov, xyzs = [], []
             for d in near:
                 X = d.load_xyz()
                 P = X[::8, ::8].reshape(-1, 3)
                 P = P[np.isfinite(P).all(1)]
                 uv, z = project_points(q.pose, q.camera, P)
-                ok = (z > 0) & (uv[:, 0] >= 0) & (uv[:, 0] < q.camera.width) & (uv[:, 1] >= 0) \
+                ok = (
+                    (z > 0)
+                    & (uv[:, 0] >= 0)
+                    & (uv[:, 0] < q.camera.width)
+                    & (uv[:, 1] >= 0)
                     & (uv[:, 1] < q.camera.height)
+                )
                 cov.append(len(np.unique((uv[ok, 1] // 32) * 10_000 + uv[ok, 0] // 32)))
                 xyzs.append(X)
             top = np.argsort(-np.array(cov))[: a.top]
@@ -235,7 +265,7 @@ def cmd_layout(a) -> None:
             gq = extract_grids(q.load_image(), cfg.dense)
             best = None
             for i in top:
-                g = extract_grids(near[i].load_image(), cfg.dense)   # (stored at build time in the pipeline)
+                g = extract_grids(near[i].load_image(), cfg.dense)  # (stored at build time in the pipeline)
                 m = match_coarse_to_fine(gq, g, cfg.matching)
                 e = estimate_pose(m.q_xy, m.db_xy, xyzs[i], q.camera, cfg.pnp)
                 if e.ok and (best is None or e.n_inliers > best.n_inliers):
@@ -243,10 +273,13 @@ def cmd_layout(a) -> None:
             times.append(time.perf_counter() - t0)
             errs.append(pose_error(q.pose, best.pose) if best else (np.inf, np.inf))
         E = np.array(errs)
-        print(f"{name:24s} {len(E)} queries: within 0.10 / 0.25 / 0.5 m (and 10 deg) "
-              + " / ".join(f"{100 * np.mean((E[:, 0] <= t) & (E[:, 1] <= 10)):.1f} %" for t in (0.10, 0.25, 0.5))
-              + f"; median {100 * np.median(E[:, 0]):.1f} cm / {np.median(E[:, 1]):.2f} deg; "
-              f"{np.median(times):.2f} s/query wall incl. db grids", flush=True)
+        print(
+            f"{name:24s} {len(E)} queries: within 0.10 / 0.25 / 0.5 m (and 10 deg) "
+            + " / ".join(f"{100 * np.mean((E[:, 0] <= t) & (E[:, 1] <= 10)):.1f} %" for t in (0.10, 0.25, 0.5))
+            + f"; median {100 * np.median(E[:, 0]):.1f} cm / {np.median(E[:, 1]):.2f} deg; "
+            f"{np.median(times):.2f} s/query wall incl. db grids",
+            flush=True,
+        )
 
 
 def main() -> None:
@@ -278,7 +311,7 @@ def main() -> None:
     torch.set_num_threads(a.threads)
     import faiss
 
-    faiss.omp_set_num_threads(a.threads)   # else faiss' OpenMP pool spins against torch's on a busy box
+    faiss.omp_set_num_threads(a.threads)  # else faiss' OpenMP pool spins against torch's on a busy box
     {"timing": cmd_timing, "kitchen": cmd_kitchen, "rerank": cmd_rerank, "layout": cmd_layout}[a.cmd](a)
 
 

@@ -14,6 +14,7 @@ every candidate's evidence (pose, inliers, ratio, PV score) with the reference p
 the selection (inliers = DensePE alone, PV score = DensePE + DensePV) and acceptance rules on them.
 Timings on a shared 2-core CPU are noisy: medians are printed.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -51,8 +52,7 @@ def kitchen_split(ds: Dataset, split: str, min_dist: float = 0.75) -> tuple[list
     elif split == "wide":
         qs = [by_n[n] for n in range(700, 800, 5)]
         qc = np.array([q.pose.center for q in qs])
-        far = [d for n, d in sorted(by_n.items())
-               if np.linalg.norm(qc - d.pose.center, axis=1).min() >= min_dist]
+        far = [d for n, d in sorted(by_n.items()) if np.linalg.norm(qc - d.pose.center, axis=1).min() >= min_dist]
         db = far[::8]
     else:
         raise SystemExit(f"unknown split {split!r}")
@@ -94,14 +94,29 @@ class MiniPE:
         for k in order:
             d = self.db[idx[k]]
             est = estimate_pose(ms[k].q_xy, ms[k].db_xy, d.load_xyz(), cam, cfg.pnp)
-            out.append({"db": d.name, "db_index": int(idx[k]), "n_h": int(nh[k]), "pose": est.pose,
-                        "n_inliers": int(est.n_inliers), "ratio": float(est.inlier_ratio)})
+            out.append(
+                {
+                    "db": d.name,
+                    "db_index": int(idx[k]),
+                    "n_h": int(nh[k]),
+                    "pose": est.pose,
+                    "n_inliers": int(est.n_inliers),
+                    "ratio": float(est.inlier_ratio),
+                }
+            )
         T["pnp"] = time.perf_counter() - t
         return out, T
 
 
-def run(ds: Dataset, db: list[DatabaseImage], queries: list[Query], cfg: Config, out: Path,
-        shortlists: dict[str, list[int]] | None = None, split: str | None = None) -> None:
+def run(
+    ds: Dataset,
+    db: list[DatabaseImage],
+    queries: list[Query],
+    cfg: Config,
+    out: Path,
+    shortlists: dict[str, list[int]] | None = None,
+    split: str | None = None,
+) -> None:
     pe = MiniPE(db, cfg)
     by_name = {d.name: d for d in db}
     cache = _candidate_points(ds, db, cfg)
@@ -123,11 +138,19 @@ def run(ds: Dataset, db: list[DatabaseImage], queries: list[Query], cfg: Config,
             c["err"] = None if p is None else list(pose_error(q.pose, p))
         recs.append({"query": q.name, "floor": q.floor, "candidates": cands, "timings": T})
         best = max(cands, key=lambda c: c["pv_scan"]) if cands else None
-        print(f"  [{qi + 1}/{len(queries)}] {q.name}: PV best err {best and best['err']} "
-              f"t={ {k: round(v, 2) for k, v in T.items()} }", flush=True)
+        print(
+            f"  [{qi + 1}/{len(queries)}] {q.name}: PV best err {best and best['err']} "
+            f"t={ {k: round(v, 2) for k, v in T.items()} }",
+            flush=True,
+        )
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"config": cfg.name, "split": split, "pv": cfg.to_dict()["pv"], "records": recs},
-                              indent=1, default=lambda o: o.item() if hasattr(o, "item") else str(o)))
+    out.write_text(
+        json.dumps(
+            {"config": cfg.name, "split": split, "pv": cfg.to_dict()["pv"], "records": recs},
+            indent=1,
+            default=lambda o: o.item() if hasattr(o, "item") else str(o),
+        )
+    )
     print(f"wrote {out}")
 
 
@@ -144,8 +167,7 @@ def _points_fn(src: str, by_name, cands, poses, points: CandidatePoints):
     return lambda i: points(by_name[cands[i]["db"]], poses[i])
 
 
-def rescore(ds: Dataset, db: list[DatabaseImage], queries: list[Query], cfg: Config, src_json: Path,
-            out: Path) -> None:
+def rescore(ds: Dataset, db: list[DatabaseImage], queries: list[Query], cfg: Config, src_json: Path, out: Path) -> None:
     """DensePV again on the candidate poses stored by ``run`` (other PV settings, same DensePE)."""
     data = json.loads(src_json.read_text())
     by_name, qby = {d.name: d for d in db}, {q.name: q for q in queries}
@@ -184,8 +206,10 @@ def recall(errs: list, thr=(0.25, 0.5, 1.0), deg=10.0) -> dict:
 
 
 def evidence(rec: dict, src: str) -> list[CandidateEvidence]:
-    return [CandidateEvidence(_pose(c["pose"]), c["n_inliers"], c["ratio"], c[f"pv_{src}"], 0.0, c["db"])
-            for c in rec["candidates"]]
+    return [
+        CandidateEvidence(_pose(c["pose"]), c["n_inliers"], c["ratio"], c[f"pv_{src}"], 0.0, c["db"])
+        for c in rec["candidates"]
+    ]
 
 
 def analyse(paths: list[str], correct=(0.5, 10.0)) -> None:
@@ -221,17 +245,20 @@ def analyse(paths: list[str], correct=(0.5, 10.0)) -> None:
                 ok = [c for c in r["candidates"] if c["pose"] is not None]
                 pv.append(max(ok, key=lambda c: c[f"pv_{src}"])["err"] if ok else None)
             print(f"  DensePE + DensePV ({src:6s}):    {_fmt(recall(pv))}")
-        oracle = [min((c["err"] for c in r["candidates"] if c["err"]), key=lambda e: e[0], default=None)
-                  for r in recs]
+        oracle = [min((c["err"] for c in r["candidates"] if c["err"]), key=lambda e: e[0], default=None) for r in recs]
         print(f"  oracle (best of top-10):       {_fmt(recall(oracle))}")
         for src in ("nearby", "scan"):
-            print(f"  acceptance (PV {src}; correct = {correct[0]} m & {correct[1]} deg). As run: kept correct / "
-                  "correct, rejected wrong / wrong. 'Unmapped': the query's correct candidates removed (its place "
-                  "is not in the map), every answer is wrong: rejected / queries")
+            print(
+                f"  acceptance (PV {src}; correct = {correct[0]} m & {correct[1]} deg). As run: kept correct / "
+                "correct, rejected wrong / wrong. 'Unmapped': the query's correct candidates removed (its place "
+                "is not in the map), every answer is wrong: rejected / queries"
+            )
             for name, rule in rules.items():
                 (kc, c_all, rw, w_all), (ru, n_u) = acceptance_counts(recs, rule, src, correct)
-                print(f"    {name:26s} kept {kc:3d}/{c_all:<3d} rejected {rw:3d}/{w_all:<3d}  unmapped: rejected "
-                      f"{ru:3d}/{n_u}")
+                print(
+                    f"    {name:26s} kept {kc:3d}/{c_all:<3d} rejected {rw:3d}/{w_all:<3d}  unmapped: rejected "
+                    f"{ru:3d}/{n_u}"
+                )
         tim = {k: float(np.median([r["timings"][k] for r in recs])) for k in recs[0]["timings"]}
         print("  median timings (s): " + ", ".join(f"{k} {v:.2f}" for k, v in tim.items()))
 
@@ -258,8 +285,10 @@ def acceptance_counts(recs: list, rule: AcceptanceConfig, src: str, correct) -> 
 
 
 def _fmt(r: dict) -> str:
-    return (f"{r['0.25m']:5.1f} / {r['0.5m']:5.1f} / {r['1.0m']:5.1f} %  median {100 * r['med_m']:.1f} cm "
-            f"{r['med_deg']:.2f} deg  ({r['n_pose']}/{r['n']} with a pose)")
+    return (
+        f"{r['0.25m']:5.1f} / {r['0.5m']:5.1f} / {r['1.0m']:5.1f} %  median {100 * r['med_m']:.1f} cm "
+        f"{r['med_deg']:.2f} deg  ({r['n_pose']}/{r['n']} with a pose)"
+    )
 
 
 # ---------------------------------------------------------------------------------------- timing
@@ -274,6 +303,7 @@ def timing(root: str, repeats: int) -> None:
     big_cam = q.camera.scaled(4032, 3024)
     big = cv2.resize(img, (4032, 3024), interpolation=cv2.INTER_CUBIC)
     print(f"points rendered per candidate: {len(xyz)} (8 fused RGB-D frames)")
+
     def clock(f) -> tuple[float, float]:
         w, c = time.perf_counter(), time.process_time()
         f()
@@ -287,7 +317,8 @@ def timing(root: str, repeats: int) -> None:
             rows["render"].append(clock(lambda: render_points(xyz, rgb, q.pose, rc)))
             rows["1 candidate"].append(clock(lambda: verify_candidates(im, cam, poses[:1], [(xyz, rgb)], cfg)))
             rows["query, 10 candidates"].append(
-                clock(lambda: verify_candidates(im, cam, poses, [(xyz, rgb)] * 10, cfg)))
+                clock(lambda: verify_candidates(im, cam, poses, [(xyz, rgb)] * 10, cfg))
+            )
         print(f"query {name} -> render {rc.width}x{rc.height} (median of {repeats}; wall s / CPU s):")
         for k, v in rows.items():
             a = np.array(v)
@@ -306,8 +337,13 @@ def main() -> None:
     ap.add_argument("--max-queries", type=int, default=None)
     ap.add_argument("--store", default=None, help="layout: reuse the DenseVLAD of this built database")
     ap.add_argument("--repeats", type=int, default=5)
-    ap.add_argument("--set", nargs="*", default=[], metavar="KEY=VALUE",
-                    help="config overrides key=value (JSON value), several after one --set")
+    ap.add_argument(
+        "--set",
+        nargs="*",
+        default=[],
+        metavar="KEY=VALUE",
+        help="config overrides key=value (JSON value), several after one --set",
+    )
     a = ap.parse_args()
     cfg = apply_sets(get_config(a.config), a.set)
     if a.mode == "timing":
@@ -330,9 +366,11 @@ def main() -> None:
         ds = kitchen_dataset(a.paths[0])
         db, qs = kitchen_split(ds, a.split)
         qs = qs[: a.max_queries]
-        print(f"kitchen {a.split}: {len(db)} database frames, {len(qs)} queries; nearest database camera "
-              f"{np.median([min(np.linalg.norm(q.pose.center - d.pose.center) for d in db) for q in qs]):.2f} m "
-              "(median)")
+        print(
+            f"kitchen {a.split}: {len(db)} database frames, {len(qs)} queries; nearest database camera "
+            f"{np.median([min(np.linalg.norm(q.pose.center - d.pose.center) for d in db) for q in qs]):.2f} m "
+            "(median)"
+        )
         run(ds, db, qs, cfg, Path(a.out), split=a.split)
     else:
         from inloc.datasets.inloc_layout import read_inloc_layout

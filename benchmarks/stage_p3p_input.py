@@ -9,6 +9,7 @@ database: a query-time switch) and prints, per setting, how many localized answe
 (localized or rejected) are within (5 cm, 5 deg) / (0.25 m, 10 deg) / (0.5 m, 10 deg) of the reference.
 Logs go to ``--work`` (a rerun resumes).
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -34,16 +35,23 @@ def main() -> None:
     work.mkdir(parents=True, exist_ok=True)
     for value in ("tentatives", "homography_inliers"):
         loc = Localizer(a.db, get_config("default").replace(**{"pnp.input": value}))
-        res = loc.localize_batch([Query(q.name, q.image_path, q.camera) for q in qs], work / f"{value}.txt",
-                                 work / f"{value}.log.jsonl", progress=False)
-        err = {r.query: pose_error(ref[r.query], r.pose) if r.pose is not None else (float("inf"), 180.0)
-               for r in res}
+        res = loc.localize_batch(
+            [Query(q.name, q.image_path, q.camera) for q in qs],
+            work / f"{value}.txt",
+            work / f"{value}.log.jsonl",
+            progress=False,
+        )
+        err = {r.query: pose_error(ref[r.query], r.pose) if r.pose is not None else (float("inf"), 180.0) for r in res}
         within = lambda m, d, only_loc: sum(  # noqa: E731
-            1 for r in res if (r.localized or not only_loc) and err[r.query][0] <= m and err[r.query][1] <= d)
-        print(f"{value}: {len(res)} queries; localized {sum(r.localized for r in res)}, rejected "
-              f"{sum(r.status == 'rejected' for r in res)}, failed {sum(r.status == 'failed' for r in res)}; "
-              f"localized within {[within(m, d, True) for m, d in BOUNDS]}, any best pose within "
-              f"{[within(m, d, False) for m, d in BOUNDS]} of (5cm,5deg), (.25m,10deg), (.5m,10deg)", flush=True)
+            1 for r in res if (r.localized or not only_loc) and err[r.query][0] <= m and err[r.query][1] <= d
+        )
+        print(
+            f"{value}: {len(res)} queries; localized {sum(r.localized for r in res)}, rejected "
+            f"{sum(r.status == 'rejected' for r in res)}, failed {sum(r.status == 'failed' for r in res)}; "
+            f"localized within {[within(m, d, True) for m, d in BOUNDS]}, any best pose within "
+            f"{[within(m, d, False) for m, d in BOUNDS]} of (5cm,5deg), (.25m,10deg), (.5m,10deg)",
+            flush=True,
+        )
 
 
 if __name__ == "__main__":

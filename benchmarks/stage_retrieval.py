@@ -10,6 +10,7 @@ NetVLAD timings use RANDOM weights (no weights can be downloaded here): the spee
 network, the descriptors are not; the channels_last ranking check therefore only shows whether it perturbs the
 ranking of a VGG16-NetVLAD, not the recall of the trained model. Timings are medians of a few runs.
 """
+
 from __future__ import annotations
 
 import os
@@ -40,8 +41,7 @@ def _frames(frames_dir: str | None, n: int, size: tuple[int, int]) -> list[np.nd
         imgs = [read_rgb(os.path.join(frames_dir, f)) for f in files]
     else:
         rng = np.random.default_rng(0)
-        imgs = [cv2.GaussianBlur(rng.integers(0, 255, (480, 640, 3)).astype(np.uint8), (0, 0), 2)
-                for _ in range(n)]
+        imgs = [cv2.GaussianBlur(rng.integers(0, 255, (480, 640, 3)).astype(np.uint8), (0, 0), 2) for _ in range(n)]
     return [cv2.resize(im, size, interpolation=cv2.INTER_LINEAR) if im.shape[1::-1] != size else im for im in imgs]
 
 
@@ -55,10 +55,12 @@ def cmd_speed(a) -> None:
     _set_threads(a.threads)
     sizes = [tuple(int(v) for v in s.split("x")) for s in a.sizes.split(",")]
     torch.manual_seed(0)
-    net = VGG16NetVLAD()   # full size, random init (PyTorch default init), WPCA 32768 -> 4096
+    net = VGG16NetVLAD()  # full size, random init (PyTorch default init), WPCA 32768 -> 4096
     mean, one = np.array([123.7, 116.8, 103.9], np.float32), np.ones(3, np.float32)
-    variants = {"fp32": NetVLADModel(net, "matlab", mean, one, 1.0),
-                "fp32+channels_last": NetVLADModel(VGG16NetVLAD(), "matlab", mean, one, 1.0, channels_last=True)}
+    variants = {
+        "fp32": NetVLADModel(net, "matlab", mean, one, 1.0),
+        "fp32+channels_last": NetVLADModel(VGG16NetVLAD(), "matlab", mean, one, 1.0, channels_last=True),
+    }
     variants["fp32+channels_last"].net.load_state_dict(net.state_dict())
     print(f"threads={a.threads} (torch/faiss/cv2)")
     for w, h in sizes:
@@ -76,15 +78,18 @@ def cmd_speed(a) -> None:
         overlap = np.mean([len(set(r1) & set(r2)) / 10 for r1, r2 in zip(ref, rk)])
         top1 = np.mean(ref[:, 0] == rk[:, 0])
         cos = np.mean(np.sum(G[n] * G["fp32"], axis=1))
-        print(f"{n:20s} vs fp32 on {len(imgs)} frames: top-10 overlap {overlap:.3f}, top-1 same {top1:.3f}, "
-              f"cos {cos:.5f}")
-    dv = DenseVLAD(DenseVLADConfig()).fit(imgs[:8])   # a vocabulary, so describe runs end to end
+        print(
+            f"{n:20s} vs fp32 on {len(imgs)} frames: top-10 overlap {overlap:.3f}, top-1 same {top1:.3f}, cos {cos:.5f}"
+        )
+    dv = DenseVLAD(DenseVLADConfig()).fit(imgs[:8])  # a vocabulary, so describe runs end to end
     for w, h in sizes:
         img = _frames(a.frames, 1, (w, h))[0]
         for nt in sorted({1, a.threads}):
             _set_threads(nt)
-            print(f"DenseVLAD default {w}x{h} ({nt} thread{'s' if nt > 1 else ''}): "
-                  f"{median_time(lambda: dv.describe(img), a.reps):6.3f} s/image")
+            print(
+                f"DenseVLAD default {w}x{h} ({nt} thread{'s' if nt > 1 else ''}): "
+                f"{median_time(lambda: dv.describe(img), a.reps):6.3f} s/image"
+            )
     _set_threads(a.threads)
 
 
@@ -103,8 +108,10 @@ def cmd_search(a) -> None:
         allowed = rng.random(a.n_db) < 0.2
         tr = median_time(lambda: idx.search(qq, 100, allowed), 5)
         kind = "binary (Hamming)" if binary else "float (inner product)"
-        print(f"search {kind:22s} {a.n_q} queries x {a.n_db} x {a.dim}-D, top-100: {t * 1000:7.1f} ms "
-              f"({t / a.n_q * 1000:.2f} ms/query); restricted to 20 %: {tr * 1000:7.1f} ms")
+        print(
+            f"search {kind:22s} {a.n_q} queries x {a.n_db} x {a.dim}-D, top-100: {t * 1000:7.1f} ms "
+            f"({t / a.n_q * 1000:.2f} ms/query); restricted to 20 %: {tr * 1000:7.1f} ms"
+        )
 
 
 VARIANTS = {  # name: DenseVLADConfig overrides
@@ -123,8 +130,9 @@ def _run_recall(ds, variants: list[str], threads: int, restrict: bool = False) -
     _set_threads(threads)
     t = time.perf_counter()
     gt = CovisibilityGT(ds, get_config().retrieval.gt)
-    print(f"ground truth: {len(ds.database)} database images, {len(ds.queries)} queries "
-          f"({time.perf_counter() - t:.1f} s)")
+    print(
+        f"ground truth: {len(ds.database)} database images, {len(ds.queries)} queries ({time.perf_counter() - t:.1f} s)"
+    )
     for name in variants:
         cfg = get_config().replace(**{f"retrieval.densevlad.{k}": v for k, v in VARIANTS[name].items()})
         t = time.perf_counter()
@@ -132,10 +140,14 @@ def _run_recall(ds, variants: list[str], threads: int, restrict: bool = False) -
         secs = time.perf_counter() - t
         r = retrieval_recall(short, ds, gt=gt)
         n_img = len(ds.database) + len(ds.queries)
-        print(f"DenseVLAD {name:14s} recall@" + " ".join(f"{N}:{v:.3f}" for N, v in r["recall"].items())
-              + " | random@" + " ".join(f"{N}:{v:.3f}" for N, v in r["random"].items())
-              + f" | {r['n_queries']} queries ({r['n_no_positive']} without positive) | "
-                f"{secs:.0f} s total, {secs / n_img:.3f} s/image incl. fit")
+        print(
+            f"DenseVLAD {name:14s} recall@"
+            + " ".join(f"{N}:{v:.3f}" for N, v in r["recall"].items())
+            + " | random@"
+            + " ".join(f"{N}:{v:.3f}" for N, v in r["random"].items())
+            + f" | {r['n_queries']} queries ({r['n_no_positive']} without positive) | "
+            f"{secs:.0f} s total, {secs / n_img:.3f} s/image incl. fit"
+        )
 
 
 def _variants(spec: str | None) -> list[str]:

@@ -10,6 +10,7 @@ Variants: 'same-pixel-585' (colour treated as the depth camera, 3D read at the s
   * valid: fraction of colour pixels with 3D; ms: load_xyz time.
 Usage: python benchmarks/stage_rgbd_registration.py /work/shared/data/7scenes-redkitchen --frames 300:1000:35 --gap 5
 """
+
 from __future__ import annotations
 
 import time
@@ -51,8 +52,9 @@ def main() -> None:
         "same-pixel-585": dict(color_camera=depth_cam, depth_camera=depth_cam, registered=True),
         "intrinsics-only": dict(color_camera=kin.color_camera, depth_camera=depth_cam, depth_to_color=None),
         "kinect": dict(color_camera=kin.color_camera, depth_camera=depth_cam, depth_to_color=kin.depth_to_color),
-        "kinect-opposite": dict(color_camera=kin.color_camera, depth_camera=depth_cam,
-                               depth_to_color=Pose(np.eye(3), -kin.depth_to_color.t)),
+        "kinect-opposite": dict(
+            color_camera=kin.color_camera, depth_camera=depth_cam, depth_to_color=Pose(np.eye(3), -kin.depth_to_color.t)
+        ),
     }
     sel = rf.parse_frame_range(a.frames)
     all_frames = rf.list_frames(a.root)
@@ -71,16 +73,17 @@ def main() -> None:
             edge.append(edge_distance(zc, rgb))
             if n + a.gap not in all_frames:
                 continue
-            partner = rf.read_rgbd_frames(a.root, range(n + a.gap, n + a.gap + 1), as_queries=True,
-                                          **kw).queries[0]
+            partner = rf.read_rgbd_frames(a.root, range(n + a.gap, n + a.gap + 1), as_queries=True, **kw).queries[0]
             ok = np.isfinite(xyz[..., 0])
             uv, zz = project_points(partner.pose, partner.camera, xyz[ok])
             inb = np.all((uv >= 0) & (uv <= [w - 1, h - 1]), axis=1) & (zz > 0)
             g_j = grey(partner.load_image())
             vals = map_coordinates(g_j, [uv[inb, 1], uv[inb, 0]], order=1)
             photo.append(float(np.median(np.abs(vals - grey(rgb)[ok][inb]))))
-        print(f"{vname:16s} {np.median(edge):8.2f} {np.median(photo):7.2f} {np.median(valid):6.3f} "
-              f"{np.median(ms):6.1f}  ({len(ds.database)} frames)")
+        print(
+            f"{vname:16s} {np.median(edge):8.2f} {np.median(photo):7.2f} {np.median(valid):6.3f} "
+            f"{np.median(ms):6.1f}  ({len(ds.database)} frames)"
+        )
 
 
 if __name__ == "__main__":

@@ -30,6 +30,7 @@ reference poses are cached in ``--work`` (a rerun resumes). ``table`` / ``sweep`
 from the logs (``CandidateResult.evidence`` -> ``inloc.verify.acceptance.decide``): any threshold costs nothing.
 Correct = within 0.5 m / 10 deg of the reference (mapped queries); unmapped answers are wrong by construction.
 """
+
 from __future__ import annotations
 
 import json
@@ -39,14 +40,34 @@ from pathlib import Path
 
 import numpy as np
 
-from common import (KITCHEN, QUERY_FRAMES, SUN3D, Config, Dataset, LocalizationResult, Localizer, SourceSpec,
-                    Store, add_max_queries, add_preset, add_work, apply_sets, ensure_building, ensure_database,
-                    get_config, parser, query_centres, read_frames, read_log, split_source)
+from common import (
+    KITCHEN,
+    QUERY_FRAMES,
+    SUN3D,
+    Config,
+    Dataset,
+    LocalizationResult,
+    Localizer,
+    SourceSpec,
+    Store,
+    add_max_queries,
+    add_preset,
+    add_work,
+    apply_sets,
+    ensure_building,
+    ensure_database,
+    get_config,
+    parser,
+    query_centres,
+    read_frames,
+    read_log,
+    split_source,
+)
 from inloc.datasets.source import load_source, make_spec
 from inloc.geometry import Pose, pose_error
 from inloc.verify.acceptance import decide
 
-RF_QUERIES = QUERY_FRAMES        # the real-frame splits' queries (common.py; mapped, report)
+RF_QUERIES = QUERY_FRAMES  # the real-frame splits' queries (common.py; mapped, report)
 TUNE_DB, TUNE_QUERIES = "300:600:6", "600:1000:16"
 CORRECT = (0.5, 10.0)
 
@@ -54,16 +75,27 @@ CORRECT = (0.5, 10.0)
 @dataclass(frozen=True)
 class Case:
     name: str
-    db: str            # key of DATABASES
-    queries: str       # key of QUERY_SETS
+    db: str  # key of DATABASES
+    queries: str  # key of QUERY_SETS
     mapped: bool
-    role: str          # "tune" | "report"
-    limit: int | None = None   # evenly spread subset of the queries (CPU budget of a shared 2-core box)
-    lookalike: bool = False    # unmapped, but the database shows the same objects (``lookalike``): kept apart in totals
+    role: str  # "tune" | "report"
+    limit: int | None = None  # evenly spread subset of the queries (CPU budget of a shared 2-core box)
+    lookalike: bool = False  # unmapped, but the database shows the same objects (``lookalike``): kept apart in totals
 
 
-DATABASES = ("kitchen_s20", "kitchen_s10", "kitchen_d2", "kitchen_w0.75", "kitchen_tune", "sun3d",
-             "tiny", "tiny_noF2", "demo", "demo_noF2", "demoU_noF2")
+DATABASES = (
+    "kitchen_s20",
+    "kitchen_s10",
+    "kitchen_d2",
+    "kitchen_w0.75",
+    "kitchen_tune",
+    "sun3d",
+    "tiny",
+    "tiny_noF2",
+    "demo",
+    "demo_noF2",
+    "demoU_noF2",
+)
 CASES = [
     Case("tiny/mapped", "tiny", "tiny", True, "tune"),
     Case("tiny/unmapped F2", "tiny_noF2", "tiny_F2", False, "tune"),
@@ -91,8 +123,9 @@ def slug(s: str) -> str:
 # ------------------------------------------------------------------------------------ data
 def sun3d_spec(root: str) -> SourceSpec:
     k = str(Path(root).resolve() / "camera-intrinsics.txt")  # one K for colour and registered depth
-    return SourceSpec(kind="rgbd", root=str(Path(root).resolve()), color_intrinsics=k, depth_intrinsics=k,
-                      registered=True)
+    return SourceSpec(
+        kind="rgbd", root=str(Path(root).resolve()), color_intrinsics=k, depth_intrinsics=k, registered=True
+    )
 
 
 # synthetic buildings (seed 0): key -> (preset, SynthConfig overrides). "demoU": the demo building with its own
@@ -107,8 +140,13 @@ def synthetic_building(work: Path, key: str) -> Path:
 
 def without_floor(ds: Dataset, floor: str) -> Dataset:
     keep = [d for d in ds.database if d.floor != floor]
-    return Dataset(f"{ds.name}-no{floor}", keep, [], {k: s for k, s in ds.scans.items() if s.floor != floor},
-                   tuple(f for f in ds.query_floors if f != floor))
+    return Dataset(
+        f"{ds.name}-no{floor}",
+        keep,
+        [],
+        {k: s for k, s in ds.scans.items() if s.floor != floor},
+        tuple(f for f in ds.query_floors if f != floor),
+    )
 
 
 def query_set(key: str, a) -> list:
@@ -172,8 +210,11 @@ def run(a) -> None:
             loc.localize_batch(queries[: i + 5], None, log_path=log, progress=False)
             print(f"   {min(i + 5, len(queries))}/{len(queries)} ({time.perf_counter() - t:.0f} s)", flush=True)
         res = read_log(log)
-        print(f"[{time.strftime('%H:%M:%S')}] {c.name}: done, {sum(r.localized for r in res)} localized "
-              f"(was {done} in the log), {time.perf_counter() - t:.0f} s", flush=True)
+        print(
+            f"[{time.strftime('%H:%M:%S')}] {c.name}: done, {sum(r.localized for r in res)} localized "
+            f"(was {done} in the log), {time.perf_counter() - t:.0f} s",
+            flush=True,
+        )
 
 
 # ---------------------------------------------------------------------------------- replay
@@ -208,8 +249,17 @@ def dump(a) -> None:
     """One row per logged query: the best candidate's evidence under the replayed rule (for choosing rules)."""
     work = Path(a.work)
     cfg = config_from(a)
-    keys = ("n_inliers", "inlier_ratio", "pv_score", "pv_margin", "n_agreeing", "n_agreeing_views", "coverage",
-            "hull", "pv_mask_fraction")
+    keys = (
+        "n_inliers",
+        "inlier_ratio",
+        "pv_score",
+        "pv_margin",
+        "n_agreeing",
+        "n_agreeing_views",
+        "coverage",
+        "hull",
+        "pv_mask_fraction",
+    )
     print("case\tquery\tright\taccepted\t" + "\t".join(keys))
     for c in CASES:
         got = load_case(work, c)
@@ -227,8 +277,10 @@ def dump(a) -> None:
                 dt, dr = pose_error(ref[r.query], r.candidates[d.best_index].pose)
                 ok = dt <= CORRECT[0] and dr <= CORRECT[1]
             vals = [d.evidence.get(k) for k in keys]
-            print(f"{c.name}\t{r.query}\t{int(ok)}\t{int(d.accepted)}\t"
-                  + "\t".join("nan" if v is None else f"{v:.4g}" for v in vals))
+            print(
+                f"{c.name}\t{r.query}\t{int(ok)}\t{int(d.accepted)}\t"
+                + "\t".join("nan" if v is None else f"{v:.4g}" for v in vals)
+            )
 
 
 def lookalike(a) -> None:
@@ -236,10 +288,9 @@ def lookalike(a) -> None:
     query's (known) scene at its reference pose, land on which textures, and does the database show those
     textures too? A texture that the database floors also carry (``shared``) is an identical object (the
     same print, door, books, carpet pattern): matches on it are the matches a right answer would have."""
+    from inloc.datasets.inloc_layout import read_inloc_layout
     from inloc.datasets.synthetic.generate import load_building
     from inloc.datasets.synthetic.render import cast
-
-    from inloc.datasets.inloc_layout import read_inloc_layout
 
     work = Path(a.work)
     cfg = config_from(a)
@@ -274,8 +325,12 @@ def lookalike(a) -> None:
             n_acc += 1
             n_shared += shared.mean() >= 0.9
             print(f"{c.name}\t{r.query}\t{len(mat)} inliers\t{shared.mean():.0%} on textures the database shows\t{top}")
-            tiles.append([(queries[r.query].load_image(), f"{floor} query {r.query}"),
-                          (db_images[r.db_name].load_image(), f"accepted: {r.db_name.split('/')[-1]}")])
+            tiles.append(
+                [
+                    (queries[r.query].load_image(), f"{floor} query {r.query}"),
+                    (db_images[r.db_name].load_image(), f"accepted: {r.db_name.split('/')[-1]}"),
+                ]
+            )
         print(f"{c.name}: {n_acc} accepted, {n_shared} of them with >= 90 % of the inliers on shared textures")
     if a.plot and tiles:  # query | accepted database image, two pairs a row
         import cv2
@@ -288,8 +343,15 @@ def lookalike(a) -> None:
 
         pairs = [np.hstack([tile(*p[0]), np.full((180, 4, 3), 255, np.uint8), tile(*p[1])]) for p in tiles]
         pairs += [np.full_like(pairs[0], 255)] * (len(pairs) % 2)
-        rows = [np.vstack([np.hstack([pairs[i], np.full((180, 12, 3), 255, np.uint8), pairs[i + 1]]),
-                           np.full((6, 2 * pairs[0].shape[1] + 12, 3), 255, np.uint8)]) for i in range(0, len(pairs), 2)]
+        rows = [
+            np.vstack(
+                [
+                    np.hstack([pairs[i], np.full((180, 12, 3), 255, np.uint8), pairs[i + 1]]),
+                    np.full((6, 2 * pairs[0].shape[1] + 12, 3), 255, np.uint8),
+                ]
+            )
+            for i in range(0, len(pairs), 2)
+        ]
         cv2.imwrite(a.plot, np.vstack(rows), [cv2.IMWRITE_JPEG_QUALITY, 85])
         print(f"figure: {a.plot}")
 
@@ -329,13 +391,17 @@ def evidence(a) -> None:
             cand = r.candidates[d.best_index] if d.accepted else None
             if cand is None or r.inlier_q_xy is None or cand.db_name != r.db_name or r.query not in queries:
                 continue
-            ok = c.mapped and r.query in ref and \
-                all(e <= b for e, b in zip(pose_error(ref[r.query], cand.pose), CORRECT))
+            ok = (
+                c.mapped
+                and r.query in ref
+                and all(e <= b for e, b in zip(pose_error(ref[r.query], cand.pose), CORRECT))
+            )
             rgb, cam = queries[r.query].load(cfg.image.max_side)
             rc = render_camera(cam, cfg.pv)
             gray = to_gray(_resize_to(rgb, rc.width, rc.height))
-            ren = _prepare(render_points(*loc.points_for(db[cand.db_name], cand.pose), cand.pose, rc, cfg.pv.splat),
-                           cfg.pv)
+            ren = _prepare(
+                render_points(*loc.points_for(db[cand.db_name], cand.pose), cand.pose, rc, cfg.pv.splat), cfg.pv
+            )
             dr = pv_descriptors(normalize_masked(to_gray(ren.rgb), ren.mask), cfg.pv)
             dq = pv_descriptors(normalize_masked(gray, ren.mask), cfg.pv)
             inside = ren.mask[np.rint(dr.ys).astype(int)[:, None], np.rint(dr.xs).astype(int)[None, :]]
@@ -346,21 +412,30 @@ def evidence(a) -> None:
             rendered = np.bincount(cell[inside], minlength=gx * gy) / np.bincount(cell.ravel(), minlength=gx * gy)
             q = r.inlier_q_xy
             inl = np.zeros(gx * gy, bool)
-            inl[np.clip(((q[:, 1] + .5) * gy / r.camera.height).astype(int), 0, gy - 1) * gx
-                + np.clip(((q[:, 0] + .5) * gx / r.camera.width).astype(int), 0, gx - 1)] = True
+            inl[
+                np.clip(((q[:, 1] + 0.5) * gy / r.camera.height).astype(int), 0, gy - 1) * gx
+                + np.clip(((q[:, 0] + 0.5) * gx / r.camera.width).astype(int), 0, gx - 1)
+            ] = True
             e_in, e_out = err[inside & inl[cell]], err[inside & ~inl[cell]]
             sup = set(agreeing(ev, d.best_index, cfg.acceptance))
             rival = max([e.n_inliers for i, e in enumerate(ev) if e.pose is not None and i not in sup], default=0)
-            rows["right" if ok else "wrong"].append((
-                float(np.mean(inside & (err < EXPLAINED_DIST))), float(np.mean(rendered >= 0.1)),
-                float(np.median(e_out) / np.median(e_in)) if len(e_in) and len(e_out) else float("nan"),
-                cand.n_inliers / max(rival, 1)))
+            rows["right" if ok else "wrong"].append(
+                (
+                    float(np.mean(inside & (err < EXPLAINED_DIST))),
+                    float(np.mean(rendered >= 0.1)),
+                    float(np.median(e_out) / np.median(e_in)) if len(e_in) and len(e_out) else float("nan"),
+                    cand.n_inliers / max(rival, 1),
+                )
+            )
         loc.close()
         for k, v in rows.items():
             if v:
                 v = np.array(v)
-                print(f"{c.name}\t{len(v)} {k}\t" + "\t".join(
-                    f"{np.nanmin(v[:, j]):.2f}-{np.nanmax(v[:, j]):.2f}" for j in range(4)), flush=True)
+                print(
+                    f"{c.name}\t{len(v)} {k}\t"
+                    + "\t".join(f"{np.nanmin(v[:, j]):.2f}-{np.nanmax(v[:, j]):.2f}" for j in range(4)),
+                    flush=True,
+                )
 
 
 EXPLAINED_DIST = 0.5  # ``evidence``: a DensePV descriptor distance below this "explains" the query cell
@@ -386,8 +461,9 @@ def import_log(a) -> None:
             d = db[cand.db_name]
             cand.db_pose, cand.db_floor, cand.db_scan = d.pose, d.floor, d.scan
             if cand.db_name == r.db_name and r.inlier_q_xy is not None and r.camera is not None:
-                cand.inlier_coverage, cand.inlier_hull = inlier_spread(r.inlier_q_xy, r.camera.width, r.camera.height,
-                                                                       cfg.acceptance.coverage_grid)
+                cand.inlier_coverage, cand.inlier_hull = inlier_spread(
+                    r.inlier_q_xy, r.camera.width, r.camera.height, cfg.acceptance.coverage_grid
+                )
         out.append(r)
     names = {r.query for r in out}
     ref = {q.name: {"q": q.pose.quaternion.tolist(), "t": q.pose.t.tolist()} for q in queries if q.name in names}
@@ -409,22 +485,26 @@ def table(a) -> None:
     work = Path(a.work)
     cfg = config_from(a)
     old = cfg.replace(**OLD_RULE)
-    print("| case | role | queries | before: right kept / wrong accepted | now: right kept / wrong accepted |\n"
-          "|---|---|---|---|---|")
+    print(
+        "| case | role | queries | before: right kept / wrong accepted | now: right kept / wrong accepted |\n"
+        "|---|---|---|---|---|"
+    )
     for c in CASES:
         got = load_case(work, c)
         if got is None:
             continue
         o, s = replay(*got, c.mapped, old), replay(*got, c.mapped, cfg)
-        cell = lambda x: (f"{x['right']} / {x['wrong']}" if c.mapped else f"- / **{x['wrong']}**")  # noqa: E731
+        cell = lambda x: f"{x['right']} / {x['wrong']}" if c.mapped else f"- / **{x['wrong']}**"  # noqa: E731
         what = "" if c.mapped else " (unmapped, look-alike decor)" if c.lookalike else " (unmapped)"
         print(f"| {c.name}{what} | {c.role} | {s['n']} | {cell(o)} | {cell(s)} |")
     for role in ("tune", "report"):
         t_old, t = totals(work, old, role), totals(work, cfg, role)
-        print(f"| **all {role}**{' (without the look-alike case)' if role == 'report' else ''} | | "
-              f"{t['mapped']} mapped + {t['unmapped']} unmapped | "
-              f"{t_old['right']} / {t_old['wrong_mapped'] + t_old['wrong_unmapped']} | "
-              f"{t['right']} / {t['wrong_mapped'] + t['wrong_unmapped']} |")
+        print(
+            f"| **all {role}**{' (without the look-alike case)' if role == 'report' else ''} | | "
+            f"{t['mapped']} mapped + {t['unmapped']} unmapped | "
+            f"{t_old['right']} / {t_old['wrong_mapped'] + t_old['wrong_unmapped']} | "
+            f"{t['right']} / {t['wrong_mapped'] + t['wrong_unmapped']} |"
+        )
 
 
 def main() -> None:
@@ -442,13 +522,23 @@ def main() -> None:
     p.add_argument("--plot", default=None)
     p.add_argument("--role", default="report", choices=("tune", "report"), help="sweep: which cases")
     a = p.parse_args()
-    {"run": run, "table": table, "sweep": lambda a: sweep(a), "dump": dump,
-     "import": import_log, "lookalike": lookalike, "evidence": evidence}[a.command](a)
+    {
+        "run": run,
+        "table": table,
+        "sweep": lambda a: sweep(a),
+        "dump": dump,
+        "import": import_log,
+        "lookalike": lookalike,
+        "evidence": evidence,
+    }[a.command](a)
 
 
 # knobs swept one at a time around a rule (the others at that rule's values): (label, rule overrides, key, values)
-OLD_RULE = {"acceptance.distinct_views": "image", "acceptance.min_coverage": 0.0,
-            "acceptance.strong_coverage": float("inf")}   # = the defaults before issue 17
+OLD_RULE = {
+    "acceptance.distinct_views": "image",
+    "acceptance.min_coverage": 0.0,
+    "acceptance.strong_coverage": float("inf"),
+}  # = the defaults before issue 17
 RATIOS = [0, 0.02, 0.04, 0.05, 0.06, 0.07, 0.08, 0.09, 0.1, 0.12, 0.15, 0.2, 0.25, 0.3, 0.4]
 COVERAGES = [0, 0.02, 0.04, 0.06, 0.08, 0.09, 0.1, 0.11, 0.12, 0.13, 0.15, 0.2, 0.25, 0.3, 0.4]
 MARGINS = [1.0, 1.02, 1.05, 1.1, 1.15, 1.2, 1.3, 1.4, 1.6, 2.0]
@@ -503,9 +593,15 @@ def sweep(a) -> None:
             cfg = base.replace(**{**over, key: v})
             t = {k: totals(work, cfg, a.role, k) for k in kinds}
             pts.append((v, t))
-            print(f"{label} = {v:g}: " + "; ".join(
-                f"{k}: kept right {x['right']}/{x['mapped']}, accepted wrong {x['wrong_unmapped']}/{x['unmapped']} "
-                f"unmapped + {x['wrong_mapped']} mapped" for k, x in t.items()), flush=True)
+            print(
+                f"{label} = {v:g}: "
+                + "; ".join(
+                    f"{k}: kept right {x['right']}/{x['mapped']}, accepted wrong {x['wrong_unmapped']}/{x['unmapped']} "
+                    f"unmapped + {x['wrong_mapped']} mapped"
+                    for k, x in t.items()
+                ),
+                flush=True,
+            )
         curves.append((label, pts))
     chosen = {k: totals(work, base, a.role, k) for k in kinds}
     if a.plot:
@@ -518,15 +614,25 @@ def sweep(a) -> None:
             """(accepted wrong, % mapped kept right, unmapped n, mapped n); the look-alike case has no mapped
             queries of its own: its panel pairs it with the synthetic mapped ones."""
             m = t["synthetic" if kind == "look-alike" else kind]
-            return (t[kind]["wrong_unmapped"] + m["wrong_mapped"], 100 * m["right"] / max(m["mapped"], 1),
-                    t[kind]["unmapped"], m["mapped"])
+            return (
+                t[kind]["wrong_unmapped"] + m["wrong_mapped"],
+                100 * m["right"] / max(m["mapped"], 1),
+                t[kind]["unmapped"],
+                m["mapped"],
+            )
 
         fig, axes = plt.subplots(1, 3, figsize=(18, 4.8))
         for ax, kind in zip(axes, kinds):
             for j, (label, pts) in enumerate(curves):
                 xy = np.array([point(t, kind)[:2] for _, t in pts])
-                ax.plot(xy[:, 0] + 0.06 * (j - 2), xy[:, 1], "o-" if label.startswith("now") else "s--", ms=3,
-                        label=label, alpha=0.8)
+                ax.plot(
+                    xy[:, 0] + 0.06 * (j - 2),
+                    xy[:, 1],
+                    "o-" if label.startswith("now") else "s--",
+                    ms=3,
+                    label=label,
+                    alpha=0.8,
+                )
             x, y, n_u, n_m = point(chosen, kind)
             ax.plot([x], [y], "k*", ms=14, label="chosen defaults")
             ax.set_xlabel(f"accepted wrong answers (of {n_u} unmapped + {n_m} mapped queries)")

@@ -2,6 +2,7 @@
 test session into a temporary folder; returns the Path of its InLoc layout (read it with
 ``inloc.datasets.inloc_layout.read_inloc_layout``; rebuild the scene with
 ``inloc.datasets.synthetic.load_building`` to render arbitrary views)."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -27,9 +28,9 @@ def tiny_db(tiny_building, tmp_path_factory) -> Path:
 @pytest.fixture(scope="session")
 def tiny_results(tiny_building, tiny_db):
     """Default-preset localization results of every tiny query (query order)."""
+    from inloc import Localizer
     from inloc.datasets.inloc_layout import read_inloc_layout
     from inloc.datasets.model import Query
-    from inloc import Localizer
 
     ds = read_inloc_layout(tiny_building)
     loc = Localizer(tiny_db)

@@ -3,6 +3,7 @@
 The localization tests use the pitch-0 cutouts of the ``tiny`` synthetic building (72 of 216 images: the
 queries are near-level, and the smaller database keeps the file well under a minute on a shared CPU).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -13,9 +14,18 @@ import pytest
 
 from inloc.baselines.bow import BoWRetriever
 from inloc.baselines.direct_2d3d import Direct2D3D
-from inloc.baselines.sparse_pe import (SparseFeatures, extract_database_features, extract_sparse,
-                                       features_signature, load_features, match_descriptors, rootsift,
-                                       save_features, sparse_pe, spatial_verify)
+from inloc.baselines.sparse_pe import (
+    SparseFeatures,
+    extract_database_features,
+    extract_sparse,
+    features_signature,
+    load_features,
+    match_descriptors,
+    rootsift,
+    save_features,
+    sparse_pe,
+    spatial_verify,
+)
 from inloc.config import get_config
 from inloc.datasets.inloc_layout import read_inloc_layout
 from inloc.errors import InLocError
@@ -24,9 +34,9 @@ from inloc.geometry import pose_error
 
 def _cfg():
     # a small vocabulary: the tiny database has ~10k descriptors
-    return get_config("default").replace(**{"baselines.bow_vocab_size": 256,
-                                            "baselines.bow_train_descriptors": 20_000,
-                                            "baselines.bow_kmeans_iters": 10})
+    return get_config("default").replace(
+        **{"baselines.bow_vocab_size": 256, "baselines.bow_train_descriptors": 20_000, "baselines.bow_kmeans_iters": 10}
+    )
 
 
 @pytest.fixture(scope="module")
@@ -54,7 +64,7 @@ def test_rootsift_is_sqrt_of_l1_normalised():
     rng = np.random.default_rng(0)
     d = rng.uniform(0, 255, (5, 128)).astype(np.float32)
     r = rootsift(d)
-    np.testing.assert_allclose(r ** 2, d / d.sum(1, keepdims=True), rtol=1e-5)
+    np.testing.assert_allclose(r**2, d / d.sum(1, keepdims=True), rtol=1e-5)
     np.testing.assert_allclose(np.linalg.norm(r, axis=1), 1.0, rtol=1e-5)
 
 
@@ -151,8 +161,7 @@ def test_bow_retrieves_itself_and_the_query_floor(tiny):
     hits = 0
     for q, qf in zip(queries, tiny["qfeats"]):
         idx, _ = bow.search(qf.desc, 5)
-        hits += any(db[j].floor == q.floor and np.linalg.norm(db[j].pose.center - q.pose.center) < 2.5
-                    for j in idx)
+        hits += any(db[j].floor == q.floor and np.linalg.norm(db[j].pose.center - q.pose.center) < 2.5 for j in idx)
     assert hits >= len(queries) // 2
 
 
@@ -222,10 +231,19 @@ def test_ablation_command_writes_every_row(tiny, tiny_building, tiny_db, tmp_pat
     cache.parent.mkdir()
     shutil.copy(tiny["cache"], cache)  # computed once by the fixture: the ablation must reuse it as is
     stamp = cache.stat().st_mtime_ns
-    small = ["--set", "baselines.bow_vocab_size=128", "--set", "baselines.bow_train_descriptors=10000",
-             "--set", "retrieval.top_k=5", "--set", "homography.rerank_top=3", "--set", "baselines.pose_top=3"]
-    assert main(["ablation", str(db), "--queries", str(tiny_building), "--out", str(out), "--limit", "1",
-                 *small]) == 0
+    small = [
+        "--set",
+        "baselines.bow_vocab_size=128",
+        "--set",
+        "baselines.bow_train_descriptors=10000",
+        "--set",
+        "retrieval.top_k=5",
+        "--set",
+        "homography.rerank_top=3",
+        "--set",
+        "baselines.pose_top=3",
+    ]
+    assert main(["ablation", str(db), "--queries", str(tiny_building), "--out", str(out), "--limit", "1", *small]) == 0
     assert cache.stat().st_mtime_ns == stamp
     table = (out / "table.md").read_text()
     cfg = get_config()

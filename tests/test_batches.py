@@ -1,5 +1,6 @@
 """Batches as users run them (issue 27): names the results file must escape, provenance of a resumed log,
 which failures are retried, and interrupts that end every process of the run."""
+
 from __future__ import annotations
 
 import json
@@ -52,16 +53,28 @@ class Backend:
     def __call__(self, todo):
         self.runs.append([q.name for q in todo])
         for q in todo:
-            yield LocalizationResult(q.name, self.status, pose=_pose(1.0 + len(self.runs)), db_name="db",
-                                     evidence=dict(self.evidence))
+            yield LocalizationResult(
+                q.name, self.status, pose=_pose(1.0 + len(self.runs)), db_name="db", evidence=dict(self.evidence)
+            )
 
 
 DB = {"path": "/db", "sha256": "a" * 64}
 
 
 # ------------------------------------------------------------------------------- 1. names
-@pytest.mark.parametrize("name", ["mein foto.jpg", "IMG_0001 (1).jpg", "100%.jpg", "a%20b.jpg", "#1.jpg",
-                                  "tab\there.png", "ü ß.jpg", "bad\udcffbyte.jpg"])
+@pytest.mark.parametrize(
+    "name",
+    [
+        "mein foto.jpg",
+        "IMG_0001 (1).jpg",
+        "100%.jpg",
+        "a%20b.jpg",
+        "#1.jpg",
+        "tab\there.png",
+        "ü ß.jpg",
+        "bad\udcffbyte.jpg",
+    ],
+)
 def test_results_file_escapes_names_reversibly(tmp_path, name):
     enc = encode_name(name)
     assert len(enc.split()) == 1 and not enc.startswith("#") and decode_name(enc) == name
@@ -103,8 +116,11 @@ def test_resuming_with_other_settings_or_database_is_refused(tmp_path):
     cfg_before = out.with_suffix(".config.json").read_text()
     be = Backend()
     other = Config().replace(**{"retrieval.top_k": 7})
-    with pytest.raises(InLocError, match=r"this log was made with other settings: retrieval.top_k: log \d+, now 7\. "
-                                         r"Delete r.log.jsonl .* or use another --out"):
+    with pytest.raises(
+        InLocError,
+        match=r"this log was made with other settings: retrieval.top_k: log \d+, now 7\. "
+        r"Delete r.log.jsonl .* or use another --out",
+    ):
         run_batch(qs, be, other, out, progress=False, database=DB)
     floor = Config().replace(**{"retrieval.restrict_to_floor": "f2"})
     with pytest.raises(InLocError, match=r"--floor \(retrieval.restrict_to_floor\): log None, now 'f2'"):
@@ -123,8 +139,18 @@ def test_cli_resume_with_another_set_exits_2(tiny_building, tiny_db, tmp_path, c
     d.mkdir()
     shutil.copy(q.image_path, d / q.image_path.name)
     c = q.camera
-    args = ["localize", str(tiny_db), "--queries", str(d), "--out", str(tmp_path / "r.txt"),
-            "--intrinsics", f"{c.fx},{c.fy},{c.cx},{c.cy}", "--workers", "1"]
+    args = [
+        "localize",
+        str(tiny_db),
+        "--queries",
+        str(d),
+        "--out",
+        str(tmp_path / "r.txt"),
+        "--intrinsics",
+        f"{c.fx},{c.fy},{c.cx},{c.cy}",
+        "--workers",
+        "1",
+    ]
     assert main(args + FAST) in (0, 1)
     log = (tmp_path / "r.log.jsonl").read_text()
     assert main(args + FAST + ["--set", "acceptance.min_inliers=1000"]) == 2
@@ -171,8 +197,21 @@ def test_out_inside_a_database_folder_is_refused(tiny_db, tmp_path):
         with pytest.raises(InLocError, match="inside the database folder"):
             run_batch(qs, Backend(), Config(), out, progress=False)
     assert (db / "config.json").read_bytes() == before and not (db / "config.log.jsonl").exists()
-    assert main(["localize", str(tiny_db), "--queries", str(tmp_path / "q"), "--out",
-                 str(tiny_db / "config.json"), "--workers", "1"]) == 2
+    assert (
+        main(
+            [
+                "localize",
+                str(tiny_db),
+                "--queries",
+                str(tmp_path / "q"),
+                "--out",
+                str(tiny_db / "config.json"),
+                "--workers",
+                "1",
+            ]
+        )
+        == 2
+    )
     assert json.loads((tiny_db / "config.json").read_text()) and not (tiny_db / "config.log.jsonl").exists()
 
 
@@ -185,6 +224,7 @@ def test_retry_records_run_again_and_the_querys_own_failures_do_not(tmp_path):
         yield LocalizationResult("a.jpg", "failed", reason="store", evidence={RETRY: True})
         yield LocalizationResult("b.jpg", "failed", reason="lost", evidence={TASK_FAILED: True})
         yield LocalizationResult("c.jpg", "failed", reason="not an image")
+
     run_batch(qs, first, Config(), out, progress=False)
     be = Backend()
     res = run_batch(qs, be, Config(), out, progress=False)
@@ -199,6 +239,7 @@ def test_localize_classifies_store_failures_as_retry(tiny_building, tiny_db, tmp
 
     def broken(*a, **k):
         raise OSError(5, "Input/output error")
+
     good = Query(q.name, q.image_path, q.camera)
     loc.store.read_grids = broken
     r = loc.localize(good)
@@ -218,8 +259,20 @@ def test_a_truncated_shard_stops_the_batch_before_its_first_query(tiny_building,
     shard.write_bytes(data[: len(data) // 2])
     q = read_inloc_layout(tiny_building).queries[0]
     c = q.camera
-    rc = main(["localize", str(db), "--queries", str(q.image_path), "--out", str(tmp_path / "r.txt"),
-               "--intrinsics", f"{c.fx},{c.fy},{c.cx},{c.cy}", "--workers", "1"])
+    rc = main(
+        [
+            "localize",
+            str(db),
+            "--queries",
+            str(q.image_path),
+            "--out",
+            str(tmp_path / "r.txt"),
+            "--intrinsics",
+            f"{c.fx},{c.fy},{c.cx},{c.cy}",
+            "--workers",
+            "1",
+        ]
+    )
     assert rc == 2
     err = capsys.readouterr().err
     assert "database is damaged: feature shard cannot be read" in err and shard.name in err
@@ -238,7 +291,8 @@ def test_kernels_fall_back_when_numba_has_no_writable_cache(tmp_path):
         "@kernels.jit\n"
         "def twice(x):\n"
         "    return 2 * x\n"
-        "print(twice(21), bool(os.environ.get('NUMBA_CACHE_DIR')))\n")
+        "print(twice(21), bool(os.environ.get('NUMBA_CACHE_DIR')))\n"
+    )
     env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
     env["PYTHONPATH"] = str(Path(__file__).resolve().parents[1] / "src")
     r = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, env=env, timeout=120)
@@ -268,9 +322,23 @@ def test_sigterm_ends_every_process_of_the_run(tiny_building, tiny_db, tmp_path,
     env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1] / "src"))
     env.pop("INLOC_TEST_NO_SUBPROCESS", None)
     out = tmp_path / "r.txt"
-    p = subprocess.Popen([sys.executable, "-m", "inloc.cli", "localize", str(tiny_db), "--queries",
-                          str(tiny_building), "--out", str(out)],  # default --workers
-                         env=env, start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    p = subprocess.Popen(
+        [
+            sys.executable,
+            "-m",
+            "inloc.cli",
+            "localize",
+            str(tiny_db),
+            "--queries",
+            str(tiny_building),
+            "--out",
+            str(out),
+        ],  # default --workers
+        env=env,
+        start_new_session=True,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+    )
     try:
         t0 = time.monotonic()
         while time.monotonic() - t0 < 120 and p.poll() is None:

@@ -1,4 +1,5 @@
 """Config validation at load time: choices, ranges, types, unknown keys, --set parsing, no mutation."""
+
 from __future__ import annotations
 
 import json
@@ -17,20 +18,27 @@ def test_presets_validate_and_round_trip(name, tmp_path):
     assert Config.load(tmp_path / "c.json") == cfg
 
 
-@pytest.mark.parametrize("key, value, match", [
-    ("pv.point_source", "scna", r"pv.point_source: 'scna' is not allowed; choose one of 'scan', 'nearby' "
-                                r"\(did you mean 'scan'\?\)"),
-    ("retrieval.method", "NetVLAD", "one of 'densevlad', 'netvlad'"),
-    ("retrieval.top_k", 0, "retrieval.top_k: must be >= 1"),
-    ("pnp.confidence", 1.5, "pnp.confidence: must be <= 1"),
-    ("pv.render_scale", -0.5, "pv.render_scale"),
-    ("homography.threshold_rel", 0.0, "must be > 0"),
-    ("retrieval.top_k", 2.5, "expected an integer"),
-    ("homography.enabled", "yes", "expected true or false"),
-    ("retrieval.densevlad.bin_sizes", [4, 0], r"bin_sizes\[1\]: must be >= 1"),
-    ("evaluation.fine_threshold", [0.05], "expected 2 values"),
-    ("pnp.threshold_deg", float("nan"), "NaN"),
-])
+@pytest.mark.parametrize(
+    "key, value, match",
+    [
+        (
+            "pv.point_source",
+            "scna",
+            r"pv.point_source: 'scna' is not allowed; choose one of 'scan', 'nearby' "
+            r"\(did you mean 'scan'\?\)",
+        ),
+        ("retrieval.method", "NetVLAD", "one of 'densevlad', 'netvlad'"),
+        ("retrieval.top_k", 0, "retrieval.top_k: must be >= 1"),
+        ("pnp.confidence", 1.5, "pnp.confidence: must be <= 1"),
+        ("pv.render_scale", -0.5, "pv.render_scale"),
+        ("homography.threshold_rel", 0.0, "must be > 0"),
+        ("retrieval.top_k", 2.5, "expected an integer"),
+        ("homography.enabled", "yes", "expected true or false"),
+        ("retrieval.densevlad.bin_sizes", [4, 0], r"bin_sizes\[1\]: must be >= 1"),
+        ("evaluation.fine_threshold", [0.05], "expected 2 values"),
+        ("pnp.threshold_deg", float("nan"), "NaN"),
+    ],
+)
 def test_bad_values_rejected_naming_the_key(key, value, match):
     with pytest.raises(InLocError, match=match):
         get_config().replace(**{key: value})
@@ -49,15 +57,16 @@ def test_unknown_keys_suggest_the_close_one(tmp_path):
 
 
 def test_valid_values_are_converted_to_the_field_type():
-    cfg = get_config().replace(**{"retrieval.densevlad.bin_sizes": [3, 5], "pv.nearby_radius_m": 2,
-                                  "baselines.match_ratio": None})
+    cfg = get_config().replace(
+        **{"retrieval.densevlad.bin_sizes": [3, 5], "pv.nearby_radius_m": 2, "baselines.match_ratio": None}
+    )
     assert cfg.retrieval.densevlad.bin_sizes == (3, 5)
     assert isinstance(cfg.pv.nearby_radius_m, float) and cfg.pv.nearby_radius_m == 2.0
     assert cfg.baselines.match_ratio is None
 
 
 def test_off_values_of_acceptance_thresholds_load(tmp_path):
-    """"off" is inf for the strong_* fallbacks (the rule before issue 17): such a config, e.g. the one a
+    """ "off" is inf for the strong_* fallbacks (the rule before issue 17): such a config, e.g. the one a
     database stored at build time, must load and replay (it once failed the Fraction range check)."""
     cfg = get_config().replace(**{"acceptance.strong_coverage": float("inf"), "acceptance.distinct_views": "image"})
     cfg.save(tmp_path / "c.json")
@@ -70,21 +79,32 @@ def test_off_values_of_acceptance_thresholds_load(tmp_path):
 
 
 def test_set_strings_parsed_to_the_field_type():
-    cfg = get_config().replace_text({
-        "retrieval.top_k": "7", "pv.render_scale": "0.25", "homography.enabled": "false",
-        "pv.fill_holes": "TRUE", "retrieval.restrict_to_floor": "none", "acceptance.strong_pv_score": "inf",
-        "retrieval.densevlad.bin_sizes": "4,6,8", "evaluation.thresholds_m": "[0.1, 0.2]",
-        "pv.point_source": "scan", "retrieval.netvlad_weights": "/x/w.pth"})
+    cfg = get_config().replace_text(
+        {
+            "retrieval.top_k": "7",
+            "pv.render_scale": "0.25",
+            "homography.enabled": "false",
+            "pv.fill_holes": "TRUE",
+            "retrieval.restrict_to_floor": "none",
+            "acceptance.strong_pv_score": "inf",
+            "retrieval.densevlad.bin_sizes": "4,6,8",
+            "evaluation.thresholds_m": "[0.1, 0.2]",
+            "pv.point_source": "scan",
+            "retrieval.netvlad_weights": "/x/w.pth",
+        }
+    )
     assert cfg.retrieval.top_k == 7 and cfg.pv.render_scale == 0.25
     assert cfg.homography.enabled is False and cfg.pv.fill_holes is True
     assert cfg.retrieval.restrict_to_floor is None and cfg.acceptance.strong_pv_score == float("inf")
     assert cfg.retrieval.densevlad.bin_sizes == (4, 6, 8) and cfg.evaluation.thresholds_m == (0.1, 0.2)
     assert cfg.pv.point_source == "scan" and cfg.retrieval.netvlad_weights == "/x/w.pth"
     assert get_config().replace_text({"pv.render_scale": "none"}).pv.render_scale is None
-    for k, v, match in [("retrieval.top_k", "ten", "expected int >= 1, got 'ten'"),
-                        ("homography.enabled", "maybe", "expected true or false"),
-                        ("dense.kind", "sift", "choose one of 'rootsift', 'vgg16'"),
-                        ("pv.render_scale", "big", "expected float > 0 or none")]:
+    for k, v, match in [
+        ("retrieval.top_k", "ten", "expected int >= 1, got 'ten'"),
+        ("homography.enabled", "maybe", "expected true or false"),
+        ("dense.kind", "sift", "choose one of 'rootsift', 'vgg16'"),
+        ("pv.render_scale", "big", "expected float > 0 or none"),
+    ]:
         with pytest.raises(InLocError, match=match):
             get_config().replace_text({k: v})
 
@@ -106,15 +126,15 @@ def test_replace_never_mutates_the_original():
 
 
 def test_localizer_and_ablation_do_not_mutate_the_callers_config(tiny_db, tiny_building):
+    from inloc import Localizer
     from inloc.baselines.ablation import run_ablation
     from inloc.datasets.inloc_layout import read_inloc_layout
-    from inloc import Localizer
 
     cfg = get_config("fast").replace(**{"retrieval.top_k": 5})
     before = cfg.to_dict()
     loc = Localizer(tiny_db, cfg)
     assert loc.config.dense == Localizer(tiny_db).config.dense  # the built feature settings are used...
-    assert cfg.to_dict() == before                                # ...in a new Config
+    assert cfg.to_dict() == before  # ...in a new Config
     assert loc.config.retrieval.top_k == 5
     ds = read_inloc_layout(tiny_building)
     q = ds.queries[:1]
@@ -134,8 +154,12 @@ def test_config_files_with_removed_options_still_load(tmp_path):
     assert json.dumps(old, sort_keys=True) == snapshot
     (tmp_path / "c.json").write_text(json.dumps(old))
     assert Config.load(tmp_path / "c.json") == get_config()
-    for key, value in (("matching.fine_gemm", "torch"), ("matching.fine_subsample", 2),
-                       ("pv.shared_query_grid", True), ("retrieval.netvlad_bf16", True)):
+    for key, value in (
+        ("matching.fine_gemm", "torch"),
+        ("matching.fine_subsample", 2),
+        ("pv.shared_query_grid", True),
+        ("retrieval.netvlad_bf16", True),
+    ):
         section, leaf = key.split(".")
         bad = get_config().to_dict()
         bad[section][leaf] = value

@@ -1,5 +1,6 @@
 """Readers/writers: results files, InLoc layout round trip, panorama cutouts of a known geometry,
 RGB-D frames with depth -> colour registration, and bad inputs."""
+
 from pathlib import Path
 
 import cv2
@@ -11,8 +12,7 @@ from scipy.spatial.transform import Rotation
 from inloc.datasets import rgbd_frames as rf
 from inloc.datasets.imageio import read_rgb, write_rgb
 from inloc.datasets.inloc_layout import InLocWriter, export_dataset, read_inloc_layout
-from inloc.datasets.panorama import (cutout_camera, cutout_rotation,
-                                     pano_bearings, panorama_to_cutouts)
+from inloc.datasets.panorama import cutout_camera, cutout_rotation, pano_bearings, panorama_to_cutouts
 from inloc.datasets.results import read_results, write_results
 from inloc.errors import InLocError
 from inloc.geometry import Camera, Pose, project_points
@@ -34,8 +34,9 @@ def test_results_round_trip(tmp_path):
         np.testing.assert_allclose(back[k].t, p.t, atol=1e-12)
 
 
-@pytest.mark.parametrize("line", ["q 1 0 0 0 0 nan 0", "q 1 0 0 0 0 inf 0", "q 1 0 0 0 0 0",
-                                  "q 1 0 0 0 0 x 0", "q 0 0 0 0 0 0 0"])
+@pytest.mark.parametrize(
+    "line", ["q 1 0 0 0 0 nan 0", "q 1 0 0 0 0 inf 0", "q 1 0 0 0 0 0", "q 1 0 0 0 0 x 0", "q 0 0 0 0 0 0 0"]
+)
 def test_results_bad_lines_raise(tmp_path, line):
     p = tmp_path / "r.txt"
     p.write_text("ok 1 0 0 0 0 0 0\n" + line + "\n")
@@ -118,8 +119,17 @@ def test_wrong_shape_xyzcut_raises(tmp_path):
     cam = Camera(70.0, 70.0, 31.5, 23.5, 64, 48)
     with InLocWriter(tmp_path / "L") as w:
         w.add_scan("F1", "F1", "001", np.eye(4))
-        w.add_cutout("F1", "F1", "001", 0, 0, np.zeros((48, 64, 3), np.uint8),
-                     np.zeros((48, 64, 3), np.float32), cam, Pose.identity())
+        w.add_cutout(
+            "F1",
+            "F1",
+            "001",
+            0,
+            0,
+            np.zeros((48, 64, 3), np.uint8),
+            np.zeros((48, 64, 3), np.float32),
+            cam,
+            Pose.identity(),
+        )
     (d,) = read_inloc_layout(tmp_path / "L").database
     mat = str(d.image_path) + ".mat"
     scipy.io.savemat(mat, {"RGBcut": np.zeros((48, 64, 3), np.uint8), "XYZcut": np.zeros((48, 64))})
@@ -198,7 +208,7 @@ def test_layout_cutout_pose_reprojects_xyzcut(tmp_path, box_pano):
     assert len(ds.database) == len(cuts[::5])
     # a ray off by dtheta moves a pixel by <= f*dtheta*(1 + rho^2) (rho = normalised radius)
     xn = (cam.pixel_grid().reshape(-1, 2) - [cam.cx, cam.cy]) / cam.fx
-    px_bound = 1.05 * cam.fx * np.tan(dtheta) * (1 + np.sum(xn ** 2, axis=1))
+    px_bound = 1.05 * cam.fx * np.tan(dtheta) * (1 + np.sum(xn**2, axis=1))
     for d in ds.database:
         assert d.camera == cam
         xyz = d.load_xyz().reshape(-1, 3)

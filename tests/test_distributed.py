@@ -1,4 +1,5 @@
 """dask.distributed execution gives the single-process results (LocalCluster of 2 workers)."""
+
 from __future__ import annotations
 
 import h5py
@@ -7,12 +8,12 @@ import pytest
 
 pytest.importorskip("dask.distributed")
 
+from inloc import build_database  # noqa: E402
 from inloc.config import get_config  # noqa: E402
 from inloc.datasets.inloc_layout import read_inloc_layout  # noqa: E402
 from inloc.datasets.model import Dataset, Query  # noqa: E402
 from inloc.distributed import build_database_distributed, client_for, localize_distributed  # noqa: E402
 from inloc.geometry import pose_error  # noqa: E402
-from inloc import build_database  # noqa: E402
 
 
 def test_distributed_build_and_localize_match_single_process(tiny_building, tiny_db, tiny_results, tmp_path):
@@ -82,14 +83,13 @@ def _same_results(res, ref):
             assert dp < 0.02 and dr < 0.5
 
 
-def test_distributed_localize_survives_a_lost_worker_and_an_interrupt(tiny_building, tiny_db, tiny_results,
-                                                                       tmp_path):
+def test_distributed_localize_survives_a_lost_worker_and_an_interrupt(tiny_building, tiny_db, tiny_results, tmp_path):
     import _thread
 
     import dask
 
-    from inloc.runlog import TASK_FAILED
     from inloc import read_log
+    from inloc.runlog import TASK_FAILED
 
     ds = read_inloc_layout(tiny_building)
     queries = [Query(q.name, q.image_path, q.camera) for q in ds.queries[:4]]

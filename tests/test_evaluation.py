@@ -1,4 +1,5 @@
 """Metrics on hand-computed cases, failures as misses, plots, and the `inloc evaluate` command."""
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -22,8 +23,14 @@ def perturbed(ref: Pose, dist_m: float, deg: float) -> Pose:
 def case():
     rng = np.random.default_rng(0)
     ref = {f"q{i}": Pose(Rotation.random(random_state=rng).as_matrix(), rng.normal(size=3)) for i in range(1, 6)}
-    est = {"q1": ref["q1"], "q2": perturbed(ref["q2"], 0.30, 2.0), "q3": perturbed(ref["q3"], 0.10, 12.0),
-           "q4": perturbed(ref["q4"], 0.04, 4.0), "q5": None, "extra": ref["q1"]}
+    est = {
+        "q1": ref["q1"],
+        "q2": perturbed(ref["q2"], 0.30, 2.0),
+        "q3": perturbed(ref["q3"], 0.10, 12.0),
+        "q4": perturbed(ref["q4"], 0.04, 4.0),
+        "q5": None,
+        "extra": ref["q1"],
+    }
     floors = {"q1": "A", "q2": "A", "q3": "B", "q4": "B", "q5": "B"}
     return est, ref, floors
 
@@ -105,15 +112,33 @@ def test_cli_evaluate_with_layout_folder(case, tmp_path, capsys):
     (tmp_path / "D/query").mkdir(parents=True)
     write_results(tmp_path / "D/query/reference_poses.txt", ref)
     (tmp_path / "D/query/floors.txt").write_text("".join(f"{k} {v}\n" for k, v in floors.items()))
-    rc = main(["evaluate", "--results", str(tmp_path / "R.txt"), "--reference", str(tmp_path / "D"),
-               "--plot", str(tmp_path / "p.png")])
+    rc = main(
+        [
+            "evaluate",
+            "--results",
+            str(tmp_path / "R.txt"),
+            "--reference",
+            str(tmp_path / "D"),
+            "--plot",
+            str(tmp_path / "p.png"),
+        ]
+    )
     out = capsys.readouterr().out
     assert rc == 0 and (tmp_path / "p.png").is_file()
     rows = {ln.split()[0]: ln.split() for ln in out.splitlines() if ln.split()}
     assert rows["all"][1:4] == ["5", "80.0", "40.0"] and rows["A"][1] == "2" and rows["B"][1] == "3"
     # a results-format reference file, with a separate floors file
-    rc = main(["evaluate", "--results", str(tmp_path / "R.txt"), "--reference",
-               str(tmp_path / "D/query/reference_poses.txt"), "--floors", str(tmp_path / "D/query/floors.txt")])
+    rc = main(
+        [
+            "evaluate",
+            "--results",
+            str(tmp_path / "R.txt"),
+            "--reference",
+            str(tmp_path / "D/query/reference_poses.txt"),
+            "--floors",
+            str(tmp_path / "D/query/floors.txt"),
+        ]
+    )
     assert rc == 0 and "B " in capsys.readouterr().out
     # bad input -> clean error, exit code 2
     rc = main(["evaluate", "--results", str(tmp_path / "none.txt"), "--reference", str(tmp_path / "D")])
@@ -141,8 +166,7 @@ def test_cli_evaluate_with_rgbd_frames_reference(tmp_path, capsys):
     d2c = rf.SEVEN_SCENES_KINECT.depth_to_color
     est = {k: d2c @ p for k, p in depth_poses.items() if k != "frame-000003.color.jpg"}
     write_results(tmp_path / "R.txt", est)
-    rc = main(["evaluate", "--results", str(tmp_path / "R.txt"), "--reference", str(tmp_path / "S"),
-               "--frames", "1:4"])
+    rc = main(["evaluate", "--results", str(tmp_path / "R.txt"), "--reference", str(tmp_path / "S"), "--frames", "1:4"])
     rows = {ln.split()[0]: ln.split() for ln in capsys.readouterr().out.splitlines() if ln.split()}
     # frames 1, 2 exact (colour poses), 3 missing -> failure; frame 0 outside the range is ignored
     assert rc == 0 and rows["all"][1:4] == ["3", "66.7", "66.7"]

@@ -1,4 +1,5 @@
 """Pose/camera conventions: round trips, projection consistency, errors, bad input."""
+
 import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
@@ -39,7 +40,8 @@ def test_quaternion_written_back_is_the_one_read(rng):
         p = random_pose(rng)
         q = p.quaternion
         changed += not np.array_equal(Pose.from_qt(q, p.t).R, p.R) or not np.array_equal(
-            Pose(Pose.from_qt(q, p.t).R, p.t).quaternion, q)
+            Pose(Pose.from_qt(q, p.t).R, p.t).quaternion, q
+        )
         assert np.array_equal(Pose.from_qt(q, p.t).quaternion, q)
         assert np.array_equal(Pose.from_qt(-q, p.t).quaternion, q)  # sign convention w >= 0 kept
     assert changed > 0  # the round trip through R does change bits: the test exercises that case
@@ -125,18 +127,21 @@ def test_look_at_centres_target():
     assert (p.R.T @ [0, -1, 0])[2] > 0
 
 
-@pytest.mark.parametrize("bad", [
-    lambda: Pose(np.eye(3), [0, np.nan, 0]),
-    lambda: Pose(np.eye(3), [0, np.inf, 0]),
-    lambda: Pose(np.diag([1.0, 1.0, -1.0]), [0, 0, 0]),
-    lambda: Pose(np.ones((3, 3)), [0, 0, 0]),
-    lambda: Pose.from_qt([0, 0, 0, 0], [0, 0, 0]),
-    lambda: Pose.from_cam_to_world(np.full((4, 4), np.nan)),
-    lambda: Camera(0, 1, 0, 0, 10, 10),
-    lambda: Camera(1, 1, np.nan, 0, 10, 10),
-    lambda: Camera(1, 1, 0, 0, 0, 10),
-    lambda: Camera.from_K(np.eye(2), 10, 10),
-])
+@pytest.mark.parametrize(
+    "bad",
+    [
+        lambda: Pose(np.eye(3), [0, np.nan, 0]),
+        lambda: Pose(np.eye(3), [0, np.inf, 0]),
+        lambda: Pose(np.diag([1.0, 1.0, -1.0]), [0, 0, 0]),
+        lambda: Pose(np.ones((3, 3)), [0, 0, 0]),
+        lambda: Pose.from_qt([0, 0, 0, 0], [0, 0, 0]),
+        lambda: Pose.from_cam_to_world(np.full((4, 4), np.nan)),
+        lambda: Camera(0, 1, 0, 0, 10, 10),
+        lambda: Camera(1, 1, np.nan, 0, 10, 10),
+        lambda: Camera(1, 1, 0, 0, 0, 10),
+        lambda: Camera.from_K(np.eye(2), 10, 10),
+    ],
+)
 def test_bad_geometry_raises(bad):
     with pytest.raises(InLocError):
         bad()

@@ -3,6 +3,7 @@ inloc-parameters.md), never by our writer: cutout ``.jpg.mat`` (RGBcut / XYZcut)
 alignment text, scan ``.ptx.mat`` holding ONE cell array ``A`` in MATLAB v5 (scipy.io.savemat) and v7.3
 (HDF5 written with h5py the way MATLAB lays it out), and a whole InLoc-layout folder that builds and
 localizes a query end to end (DensePV on the v7.3 scan)."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -90,8 +91,10 @@ P_BEFORE = np.eye(4)  # differs from P_after: reading the wrong lines would show
 def test_v73_and_v5_cell_read_back(tmp_path):
     xyz = np.array([[1.0, 2.0, 3.0], [-1.5, 0.25, 2.0], [0.0, 0.0, 0.0], [4.0, np.nan, 1.0]])
     rgb = np.array([[255, 0, 10], [1, 2, 3], [9, 9, 9], [7, 7, 7]], np.uint8)
-    for path in (write_v5_scan(tmp_path / "s5.ptx.mat", xyz, rgb),
-                 write_v73(tmp_path / "s73.ptx.mat", {"A": scan_columns(xyz, rgb)})):
+    for path in (
+        write_v5_scan(tmp_path / "s5.ptx.mat", xyz, rgb),
+        write_v73(tmp_path / "s73.ptx.mat", {"A": scan_columns(xyz, rgb)}),
+    ):
         cols = load_cell(path, "A")
         assert len(cols) == 7 and all(c.shape == (4,) for c in cols)
         np.testing.assert_array_equal(cols[4], [255, 1, 9, 7])
@@ -147,8 +150,9 @@ def _hand_layout(root: Path, scan_writer, scans_dir: str = "database/scans") -> 
         X[1, 2] = [-2.0, 0.5, 0.25] if yaw == 0 else [0.5, -3.0, 0.0]
         xyz[yaw] = X
         scipy.io.savemat(str(cdir / (name + ".mat")), {"RGBcut": rgb, "XYZcut": X})
-    write_alignment(root / "database/alignments" / floor / "transformations" / f"{scene}_trans_{scan}.txt",
-                    P_AFTER, P_BEFORE)
+    write_alignment(
+        root / "database/alignments" / floor / "transformations" / f"{scene}_trans_{scan}.txt", P_AFTER, P_BEFORE
+    )
     pts = np.array([[1.0, 0.0, 0.0], [0.0, 2.0, 1.0]])
     sdir = root / scans_dir / floor
     sdir.mkdir(parents=True)
@@ -156,11 +160,9 @@ def _hand_layout(root: Path, scan_writer, scans_dir: str = "database/scans") -> 
     return {"xyz": xyz, "pts": pts}
 
 
-@pytest.mark.parametrize("fmt,scans_dir", [("v5", "database/scans"), ("v7.3", "database/scans"),
-                                           ("v5", "scans")])
+@pytest.mark.parametrize("fmt,scans_dir", [("v5", "database/scans"), ("v7.3", "database/scans"), ("v5", "scans")])
 def test_layout_poses_points_by_hand(tmp_path, fmt, scans_dir):
-    writer = write_v5_scan if fmt == "v5" else \
-        (lambda p, x, c: write_v73(p, {"A": scan_columns(x, c)}))
+    writer = write_v5_scan if fmt == "v5" else (lambda p, x, c: write_v73(p, {"A": scan_columns(x, c)}))
     made = _hand_layout(tmp_path, writer, scans_dir)
     ds = read_inloc_layout(tmp_path)
     assert [d.name for d in ds.database] == ["DUC1/024/DUC_cutout_024_0_0.jpg", "DUC1/024/DUC_cutout_024_90_0.jpg"]
@@ -168,8 +170,10 @@ def test_layout_poses_points_by_hand(tmp_path, fmt, scans_dir):
     # poses by hand: world(floor) -> scan is the inverse of P_after; scan -> camera is R0 (yaw 0) and
     # Ry(90) R0 = [[-1,0,0],[0,0,-1],[0,-1,0]] (yaw 90 looks along -y of the scan); camera at the scan centre
     R_P, t_P = P_AFTER[:3, :3], P_AFTER[:3, 3]
-    for d, R_scan_cam in ((d0, np.array([[0, 1, 0], [0, 0, -1], [-1, 0, 0.0]])),
-                          (d90, np.array([[-1, 0, 0], [0, 0, -1], [0, -1, 0.0]]))):
+    for d, R_scan_cam in (
+        (d0, np.array([[0, 1, 0], [0, 0, -1], [-1, 0, 0.0]])),
+        (d90, np.array([[-1, 0, 0], [0, 0, -1], [0, -1, 0.0]])),
+    ):
         np.testing.assert_allclose(d.pose.R, R_scan_cam @ R_P.T, atol=1e-9)
         np.testing.assert_allclose(d.pose.center, t_P, atol=1e-9)
         assert d.scan == "DUC1/024" and d.floor == "DUC1"
@@ -188,8 +192,8 @@ def test_layout_poses_points_by_hand(tmp_path, fmt, scans_dir):
 
 
 def test_missing_scan_fails_the_build_naming_the_file(tmp_path):
-    from inloc.config import get_config
     from inloc import build_database
+    from inloc.config import get_config
 
     _hand_layout(tmp_path / "data", write_v5_scan)
     (tmp_path / "data/database/scans/DUC1/DUC_scan_024.ptx.mat").unlink()
@@ -238,24 +242,32 @@ def authors_layout(tmp_path_factory) -> tuple[Path, object]:
             name = f"{floor.name}_cutout_{s.scan_id}_{c.yaw}_{c.pitch}.jpg"
             cv2.imwrite(str(cdir / name), cv2.cvtColor(c.rgb, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95])
             scipy.io.savemat(str(cdir / (name + ".mat")), {"RGBcut": c.rgb, "XYZcut": c.xyz.astype(np.float64)})
-        write_alignment(root / "database/alignments" / floor.name / "transformations" /
-                        f"{floor.name}_trans_{s.scan_id}.txt", s.P_after, np.eye(4))
+        write_alignment(
+            root / "database/alignments" / floor.name / "transformations" / f"{floor.name}_trans_{s.scan_id}.txt",
+            s.P_after,
+            np.eye(4),
+        )
         (root / "database/scans" / floor.name).mkdir(parents=True, exist_ok=True)
         pts, col = scan_cloud(rgb, xyz, 1)
-        write_v73(root / "database/scans" / floor.name / f"{floor.name}_scan_{s.scan_id}.ptx.mat",
-                  {"A": scan_columns(pts, col)})
+        write_v73(
+            root / "database/scans" / floor.name / f"{floor.name}_scan_{s.scan_id}.ptx.mat",
+            {"A": scan_columns(pts, col)},
+        )
     spec = next(q for q in make_query_specs(b) if q.floor == floor.name)
     (root / "query/iphone7").mkdir(parents=True)
-    cv2.imwrite(str(root / "query/iphone7/IMG_0731.JPG"), cv2.cvtColor(render_query(b, spec).rgb, cv2.COLOR_RGB2BGR),
-                [cv2.IMWRITE_JPEG_QUALITY, 92])
+    cv2.imwrite(
+        str(root / "query/iphone7/IMG_0731.JPG"),
+        cv2.cvtColor(render_query(b, spec).rgb, cv2.COLOR_RGB2BGR),
+        [cv2.IMWRITE_JPEG_QUALITY, 92],
+    )
     return root, spec
 
 
 def test_authors_layout_builds_and_localizes_with_densepv(authors_layout, tmp_path):
+    from inloc import Localizer, build_database
     from inloc.config import get_config
     from inloc.datasets.results import read_results
     from inloc.geometry import pose_error
-    from inloc import Localizer, build_database
 
     root, spec = authors_layout
     ds = read_inloc_layout(root)
@@ -287,14 +299,16 @@ class _SpyCNN:
         h, w = rgb.shape[:2]
         self.sizes.append((w, h))
         rng = np.random.default_rng(0)
-        return {"conv3": rng.normal(size=(4, h // 8, w // 8)).astype(np.float32),
-                "conv5": rng.normal(size=(4, h // 16, w // 16)).astype(np.float32),
-                "global": np.ones(8, np.float32) / np.sqrt(8)}
+        return {
+            "conv3": rng.normal(size=(4, h // 8, w // 8)).astype(np.float32),
+            "conv5": rng.normal(size=(4, h // 16, w // 16)).astype(np.float32),
+            "global": np.ones(8, np.float32) / np.sqrt(8),
+        }
 
 
 def test_paper_resizes_before_the_cnn_and_keeps_original_pixels():
-    from inloc.config import get_config
     from inloc.build import describe_image
+    from inloc.config import get_config
 
     cfg = get_config("paper")
     cnn = _SpyCNN()
@@ -312,9 +326,9 @@ def test_paper_one_network_and_weights_checksum(authors_layout, tmp_path, monkey
 
     import inloc.features.vgg16 as vgg16
     import inloc.retrieval.netvlad as rn
+    from inloc import Localizer, build_database
     from inloc.config import get_config
     from inloc.features.vgg16 import random_weights
-    from inloc import Localizer, build_database
 
     root, _ = authors_layout
     w = random_weights("matlab", tmp_path / "Pitts30K_struct.mat", seed=0, width_div=16, clusters=8, whiten_dim=16)
@@ -327,8 +341,9 @@ def test_paper_one_network_and_weights_checksum(authors_layout, tmp_path, monkey
 
     monkeypatch.setattr(vgg16, "load_netvlad", counting)
     monkeypatch.setattr(rn, "load_netvlad", counting)
-    cfg = get_config("paper").replace(**{"retrieval.netvlad_weights": str(w), "retrieval.top_k": 5,
-                                         "homography.rerank_top": 2})
+    cfg = get_config("paper").replace(
+        **{"retrieval.netvlad_weights": str(w), "retrieval.top_k": 5, "homography.rerank_top": 2}
+    )
     store = build_database(root, cfg, tmp_path / "db", progress=False)
     assert len(loads) == 1  # one network for dense features and the global describer
     rec = json.loads(store.weights_path.read_text())

@@ -1,5 +1,6 @@
 """COLMAP / kapture out and in (issue 15): exact round trips, the pose and pixel conventions checked against
 the libraries' own projection, and a kapture written here that builds and localizes."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -25,8 +26,12 @@ def _same(a: list[CameraRecord], b: list[CameraRecord]) -> None:
     for r in a:
         s = bb[r.name]
         assert r.floor == s.floor and r.camera.width == s.camera.width and r.camera.height == s.camera.height
-        assert np.allclose([r.camera.fx, r.camera.fy, r.camera.cx, r.camera.cy],
-                           [s.camera.fx, s.camera.fy, s.camera.cx, s.camera.cy], rtol=0, atol=1e-9)
+        assert np.allclose(
+            [r.camera.fx, r.camera.fy, r.camera.cx, r.camera.cy],
+            [s.camera.fx, s.camera.fy, s.camera.cx, s.camera.cy],
+            rtol=0,
+            atol=1e-9,
+        )
         assert np.allclose(r.pose.matrix(), s.pose.matrix(), rtol=0, atol=1e-9)
 
 
@@ -49,8 +54,11 @@ def test_colmap_round_trip_and_convention(tiny_building, tiny_results, tmp_path)
     assert (dirs[0] / "points3D.txt").is_file()
     # the file says world->camera qw qx qy qz tx ty tz, as ours; COLMAP pixels are ours + 0.5
     r = recs[0]
-    line = next(ln for ln in (tmp_path / r.floor / "images.txt").read_text().splitlines()
-                if ln.strip() and not ln.startswith("#") and ln.split()[-1] == r.name)
+    line = next(
+        ln
+        for ln in (tmp_path / r.floor / "images.txt").read_text().splitlines()
+        if ln.strip() and not ln.startswith("#") and ln.split()[-1] == r.name
+    )
     assert np.allclose([float(v) for v in line.split()[1:8]], [*r.pose.quaternion, *r.pose.t], atol=1e-12)
     rec = pycolmap.Reconstruction(str(tmp_path / r.floor))
     im = next(i for i in rec.images.values() if i.name == r.name)
@@ -92,8 +100,10 @@ def test_kapture_refuses_distorted_cameras_and_paths_outside(tmp_path):
     import kapture
     from kapture.io.csv import kapture_to_dir
 
-    for params, model, path, msg in ((["64", "48", "50", "32", "24", "0.1"], "SIMPLE_RADIAL", "a.jpg", "undistort"),
-                                     (["64", "48", "50", "50", "32", "24"], "PINHOLE", "../a.jpg", "leaves")):
+    for params, model, path, msg in (
+        (["64", "48", "50", "32", "24", "0.1"], "SIMPLE_RADIAL", "a.jpg", "undistort"),
+        (["64", "48", "50", "50", "32", "24"], "PINHOLE", "../a.jpg", "leaves"),
+    ):
         root = tmp_path / model
         s = kapture.Sensors()
         s["c"] = kapture.Camera(model, [float(v) for v in params])
@@ -125,7 +135,11 @@ def test_kapture_source_builds_and_localizes(tiny_building, tiny_results, tmp_pa
     # and out again: the database's poses as COLMAP equal the kapture's
     assert main(["export", "colmap", "--db", str(tmp_path / "db"), "--out", str(tmp_path / "colmap")]) == 0
     _same(read_kapture_records(tmp_path / "map"), read_colmap(tmp_path / "colmap" / q.floor))
-    assert main(["export", "kapture", "--results", str(out), "--db", str(tmp_path / "db"),
-                 "--out", str(tmp_path / "kres")]) == 0
+    assert (
+        main(
+            ["export", "kapture", "--results", str(out), "--db", str(tmp_path / "db"), "--out", str(tmp_path / "kres")]
+        )
+        == 0
+    )
     back = read_kapture_records(tmp_path / "kres")
     assert [b.name for b in back] == [q.name] and np.allclose(back[0].pose.matrix(), got[q.name].matrix(), atol=1e-9)

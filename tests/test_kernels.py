@@ -1,4 +1,5 @@
 """inloc.kernels: the compiled loops give the numpy path's arrays bit for bit, and either path can be chosen."""
+
 from __future__ import annotations
 
 import cv2
@@ -14,6 +15,7 @@ from inloc.verify.render import render_points
 @pytest.fixture
 def paths():
     """Run a function on the numpy path, then on the compiled one; restore the default choice after."""
+
     def both(fn, *a):
         kernels.use("numpy")
         assert not kernels.enabled()
@@ -21,6 +23,7 @@ def paths():
         kernels.use("numba")
         assert kernels.enabled()
         return old, fn(*a)
+
     yield both
     kernels.use("numba")
 
@@ -33,7 +36,7 @@ def test_orientation_planes_compiled_bit_identical(paths):
     rng = np.random.default_rng(0)
     smooth = rng.normal(size=(61, 83)).cumsum(0).cumsum(1).astype(np.float32)  # image-like gradients
     noisy = rng.normal(size=(40, 57)).astype(np.float32)
-    noisy[rng.random(noisy.shape) < 0.3] = 0        # flat patches: zero gradients, atan2(0, 0), -0
+    noisy[rng.random(noisy.shape) < 0.3] = 0  # flat patches: zero gradients, atan2(0, 0), -0
     noisy[5, :] = -0.0
     for img in (smooth / np.abs(smooth).max(), noisy, (rng.random((33, 20)) * 255).round().astype(np.float32)):
         for sigma in (None, 2 / 3, 8 / 6, 4.0):
@@ -45,7 +48,7 @@ def test_orientation_planes_compiled_bit_identical(paths):
             assert np.allclose(new.sum(0), np.hypot(*np.gradient(g)), rtol=1e-5, atol=1e-6)
     old, new = paths(dense_sift, smooth, 4, 2, 4 / 6, 0.005, True, "mass")  # the histograms' grid path...
     assert _same(old.desc, new.desc) and _same(old.norm, new.norm)
-    where = rng.random(new.grid_shape) < 0.4                                 # ...and the masked one
+    where = rng.random(new.grid_shape) < 0.4  # ...and the masked one
     old, new = paths(lambda: dense_sift(smooth, 4, 2, 4 / 6, 0.005, True, "mass", where=where))
     assert _same(old.desc, new.desc) and _same(old.norm, new.norm) and not new.desc[~where].any()
 
@@ -57,7 +60,7 @@ def test_render_compiled_bit_identical(paths):
     cam = Camera.from_fov(64, 48, 60.0)
     n = 20_000
     xyz = np.column_stack([rng.uniform(-3, 3, n), rng.uniform(-2, 2, n), rng.uniform(-1, 6, n)]).astype(np.float32)
-    xyz[:3000] = xyz[3000:6000]                      # duplicates: equal depths, other colours
+    xyz[:3000] = xyz[3000:6000]  # duplicates: equal depths, other colours
     xyz[10:20] = np.nan
     xyz[20:25, 2] = np.inf
     rgb = rng.integers(0, 256, (n, 3), dtype=np.uint8)
@@ -101,16 +104,18 @@ def test_without_numba_the_numpy_path_runs():
     import subprocess
     import sys
 
-    code = ("import sys; sys.modules['numba'] = None\n"
-            "import numpy as np\n"
-            "from inloc import kernels\n"
-            "from inloc.features.dense_sift import dense_sift\n"
-            "from inloc.matching.mutual import masked_mutual_best\n"
-            "assert not kernels.enabled()\n"
-            "d = dense_sift(np.random.default_rng(0).random((40, 50), dtype=np.float32), 4, 2)\n"
-            "S = np.random.default_rng(1).random((2, 5, 6), dtype=np.float32)\n"
-            "b, i, j, s = masked_mutual_best(S, np.ones((2, 5), bool), np.ones((2, 6), bool))\n"
-            "assert d.desc.shape[-1] == 128 and len(b) > 0\n")
+    code = (
+        "import sys; sys.modules['numba'] = None\n"
+        "import numpy as np\n"
+        "from inloc import kernels\n"
+        "from inloc.features.dense_sift import dense_sift\n"
+        "from inloc.matching.mutual import masked_mutual_best\n"
+        "assert not kernels.enabled()\n"
+        "d = dense_sift(np.random.default_rng(0).random((40, 50), dtype=np.float32), 4, 2)\n"
+        "S = np.random.default_rng(1).random((2, 5, 6), dtype=np.float32)\n"
+        "b, i, j, s = masked_mutual_best(S, np.ones((2, 5), bool), np.ones((2, 6), bool))\n"
+        "assert d.desc.shape[-1] == 128 and len(b) > 0\n"
+    )
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
 
@@ -122,8 +127,13 @@ def test_kernels_sit_next_to_their_numpy_twins():
     from inloc.matching import mutual
     from inloc.verify import points, render
 
-    for mod, name in ((dense_sift, "_shares_kernel"), (dense_sift, "_histograms_kernel"),
-                      (render, "_zbuffer_kernel"), (points, "_cells_kernel"), (mutual, "_mutual_kernel")):
+    for mod, name in (
+        (dense_sift, "_shares_kernel"),
+        (dense_sift, "_histograms_kernel"),
+        (render, "_zbuffer_kernel"),
+        (points, "_cells_kernel"),
+        (mutual, "_mutual_kernel"),
+    ):
         k = getattr(mod, name)
         assert k.py_func.__module__ == mod.__name__ and callable(k.py_func)
     S = np.random.default_rng(2).random((1, 4, 4), dtype=np.float32)

@@ -1,4 +1,5 @@
 """End-to-end: build a database of the tiny synthetic building, localize its queries, CLI, resume."""
+
 from __future__ import annotations
 
 import json
@@ -9,12 +10,12 @@ import h5py
 import numpy as np
 import pytest
 
+from inloc import LocalizationResult, Localizer, build_database, read_log
 from inloc.config import get_config
 from inloc.datasets.inloc_layout import read_inloc_layout
 from inloc.datasets.model import Dataset, Query
 from inloc.errors import InLocError
 from inloc.evaluation.metrics import evaluate
-from inloc import LocalizationResult, Localizer, build_database, read_log
 
 
 def _recall(estimates, ds, m=0.25, deg=10.0) -> float:
@@ -142,8 +143,16 @@ def test_cli_localize_evaluate_report(tiny_building, tiny_db, tmp_path):
     e = _cli("evaluate", "--results", str(out), "--reference", str(tiny_building))
     assert e.returncode == 0, e.stderr
     assert "0.25" in e.stdout
-    r = _cli("report", str(tiny_db), "--log", str(out.with_suffix(".log.jsonl")), "--reference",
-             str(tiny_building), "--out", str(tmp_path / "report"))
+    r = _cli(
+        "report",
+        str(tiny_db),
+        "--log",
+        str(out.with_suffix(".log.jsonl")),
+        "--reference",
+        str(tiny_building),
+        "--out",
+        str(tmp_path / "report"),
+    )
     assert r.returncode == 0, r.stderr
     page = (tmp_path / "report" / "index.html").read_text()
     assert page.count("<tr class=") == len(read_inloc_layout(tiny_building).queries)
@@ -164,7 +173,7 @@ def test_store_fine_xyz_and_shortlist_match_the_slow_paths(tiny_building, tiny_d
     from inloc.pose import lift_points
 
     loc = Localizer(tiny_db)
-    for i in (0, len(loc.db) - 1):                                 # stored points = XYZ map at the fine cells
+    for i in (0, len(loc.db) - 1):  # stored points = XYZ map at the fine cells
         g = loc.store.read_grids(i)
         X, ok = lift_points(g.fine_xy, loc.db[i].load_xyz())
         Xs = loc.store.read_fine_xyz(i)
@@ -189,10 +198,11 @@ def test_store_keeps_shuffled_scan_points_for_densepv(tiny_building, tiny_db):
     assert isinstance(xyz, np.memmap) and xyz.dtype == np.float32 and rgb.dtype == np.uint8
     ref = shuffled(*loc.dataset.scans[scan].load(), cap=loc.config.pv.max_points)
     assert np.array_equal(xyz, ref[0]) and np.array_equal(rgb, ref[1])
-    pts = loc.points_for(loc.db[0], loc.db[0].pose)               # the localizer renders the stored points
+    pts = loc.points_for(loc.db[0], loc.db[0].pose)  # the localizer renders the stored points
     assert len(pts[0]) > 0 and isinstance(loc._points.cache.get(scan)[0], np.memmap)
     # ... and the culling cells the build computed from them
     from inloc.verify.points import bin_points
+
     cells = loc.store.read_cells(scan)
     assert cells is not None and np.array_equal(cells["order"], bin_points(xyz, loc.config.pv.cull_grid).order)
 
@@ -200,42 +210,48 @@ def test_store_keeps_shuffled_scan_points_for_densepv(tiny_building, tiny_db):
 def test_coarse_grid_cache_is_bounded_and_exact(tiny_db):
     loc = Localizer(tiny_db)
     a = loc._coarse_cells(0)
-    assert loc._coarse_cells(0) is a                               # served from memory
+    assert loc._coarse_cells(0) is a  # served from memory
     ref = loc.store.read_grids(0, coarse_only=True)
-    assert np.array_equal(a.desc, ref.coarse[ref.coarse_valid]) and np.array_equal(a.idx, np.flatnonzero(ref.coarse_valid))
+    assert np.array_equal(a.desc, ref.coarse[ref.coarse_valid]) and np.array_equal(
+        a.idx, np.flatnonzero(ref.coarse_valid)
+    )
     two = loc.with_threads(2)  # shares the cache, its byte count included
     assert two.config.num_threads == 2 and two._coarse is loc._coarse and two.store is loc.store
     for c in (loc.config, two.config):
-        c.matching.coarse_cache_mb = 2 * a.nbytes() / 2**20         # room for two images
+        c.matching.coarse_cache_mb = 2 * a.nbytes() / 2**20  # room for two images
     for i in range(5):
         loc._coarse_cells(i)
     assert len(loc._coarse.cells) == 2 and list(loc._coarse.cells) == [3, 4]
     assert loc._coarse.nbytes == sum(g.nbytes() for g in loc._coarse.cells.values())
     two._coarse_cells(1)
-    assert list(loc._coarse.cells) == [4, 1] and loc._coarse.nbytes == sum(g.nbytes() for g in loc._coarse.cells.values())
+    assert list(loc._coarse.cells) == [4, 1] and loc._coarse.nbytes == sum(
+        g.nbytes() for g in loc._coarse.cells.values()
+    )
 
 
 def _same_answers(a: LocalizationResult, b: LocalizationResult) -> bool:
-    return (a.query, a.status, a.db_name, a.reason) == (b.query, b.status, b.db_name, b.reason) and \
-        [c.n_inliers for c in a.candidates] == [c.n_inliers for c in b.candidates] and \
-        (a.pose is None) == (b.pose is None) and (a.pose is None or np.allclose(a.pose.t, b.pose.t, atol=1e-6))
+    return (
+        (a.query, a.status, a.db_name, a.reason) == (b.query, b.status, b.db_name, b.reason)
+        and [c.n_inliers for c in a.candidates] == [c.n_inliers for c in b.candidates]
+        and (a.pose is None) == (b.pose is None)
+        and (a.pose is None or np.allclose(a.pose.t, b.pose.t, atol=1e-6))
+    )
 
 
-def test_batch_on_worker_processes_gives_the_single_process_results(tiny_building, tiny_db, tiny_results,
-                                                                    tmp_path):
+def test_batch_on_worker_processes_gives_the_single_process_results(tiny_building, tiny_db, tiny_results, tmp_path):
     ds = read_inloc_layout(tiny_building)
     queries = [Query(q.name, q.image_path, q.camera) for q in ds.queries]
     loc = Localizer(tiny_db)
     log = tmp_path / "r.log.jsonl"
     first = loc.localize_batch(queries[:2], tmp_path / "r.txt", progress=False, workers=2)
-    res = loc.localize_batch(queries, tmp_path / "r.txt", progress=False, workers=2)   # resumes after 2
-    assert [r.query for r in res] == [q.name for q in queries]                         # query order
+    res = loc.localize_batch(queries, tmp_path / "r.txt", progress=False, workers=2)  # resumes after 2
+    assert [r.query for r in res] == [q.name for q in queries]  # query order
     assert all(_same_answers(a, b) for a, b in zip(res, tiny_results))
     # bit for bit, whichever stream ran a query (pinned library threads; quaternions kept through JSON)
     exact = lambda r: {k: v for k, v in r.to_json().items() if k not in ("timings", "query_sha256")}  # noqa: E731
     assert [exact(a) for a in res] == [exact(b) for b in tiny_results]
     assert all(_same_answers(a, b) for a, b in zip(first, res[:2]))
-    assert len(read_log(log)) == len(queries)                                          # each query once
+    assert len(read_log(log)) == len(queries)  # each query once
 
 
 def test_build_on_worker_processes_writes_the_same_shards(tiny_building, tiny_db, tmp_path):
@@ -243,11 +259,13 @@ def test_build_on_worker_processes_writes_the_same_shards(tiny_building, tiny_db
 
     out = tmp_path / "db"
     out.mkdir()
-    shutil.copy(tiny_db / "describer.h5", out / "describer.h5")   # the same DenseVLAD vocabulary
+    shutil.copy(tiny_db / "describer.h5", out / "describer.h5")  # the same DenseVLAD vocabulary
     build_database(tiny_building, "default", out, progress=False, max_shards=2, workers=2)
     for i in range(2):
-        with h5py.File(out / "features" / f"shard_{i:05d}.h5") as a, \
-                h5py.File(tiny_db / "features" / f"shard_{i:05d}.h5") as b:
+        with (
+            h5py.File(out / "features" / f"shard_{i:05d}.h5") as a,
+            h5py.File(tiny_db / "features" / f"shard_{i:05d}.h5") as b,
+        ):
             assert sorted(a) == sorted(b)
             for k in a:
                 assert a[k].attrs["name"] == b[k].attrs["name"]
@@ -262,18 +280,23 @@ def test_speed_options_keep_the_tiny_answers(tiny_building, tiny_db, tiny_result
     answers on the tiny building (each is a config value; off = the paper's behaviour)."""
     ds = read_inloc_layout(tiny_building)
     ref = ds.reference_poses()
-    cfg = get_config("default").replace(**{"homography.rerank_first": 5, "homography.max_tentatives": 64,
-                                           "pv.dedup_position_m": 0.05,
-                                           "pv.dedup_rotation_deg": 2.0})
+    cfg = get_config("default").replace(
+        **{
+            "homography.rerank_first": 5,
+            "homography.max_tentatives": 64,
+            "pv.dedup_position_m": 0.05,
+            "pv.dedup_rotation_deg": 2.0,
+        }
+    )
     loc = Localizer(tiny_db, cfg)
     res = [loc.localize(Query(q.name, q.image_path, q.camera)) for q in ds.queries]
     assert [r.status for r in res] == [r.status for r in tiny_results]
     from inloc.geometry import pose_error
 
     for new, old in zip(res, tiny_results):
-        if old.pose is not None and pose_error(ref[old.query], old.pose)[0] < 0.25:   # right answers stay right
+        if old.pose is not None and pose_error(ref[old.query], old.pose)[0] < 0.25:  # right answers stay right
             assert pose_error(ref[new.query], new.pose)[0] < 0.25
-    assert any(r.evidence["n_verified"] < len(r.shortlist) for r in res)   # the options did skip work
+    assert any(r.evidence["n_verified"] < len(r.shortlist) for r in res)  # the options did skip work
 
 
 def test_head_stage_skips_densepv_when_it_cannot_stop(tiny_building, tiny_db):
@@ -281,15 +304,19 @@ def test_head_stage_skips_densepv_when_it_cannot_stop(tiny_building, tiny_db):
     with a group size no 3-candidate head can reach, DensePV runs once per query, on the final stage only."""
     ds = read_inloc_layout(tiny_building)
     qs = [Query(q.name, q.image_path, q.camera) for q in ds.queries]
-    loc = Localizer(tiny_db, get_config("default").replace(**{
-        "homography.rerank_first": 5, "homography.early_top": 3, "homography.early_min_agreeing": 4}))
+    loc = Localizer(
+        tiny_db,
+        get_config("default").replace(
+            **{"homography.rerank_first": 5, "homography.early_top": 3, "homography.early_min_agreeing": 4}
+        ),
+    )
     scored = []
     orig = loc._densepv
     loc._densepv = lambda st, order: (scored.append(len(order)), orig(st, order))[1]
     res = [loc.localize(q) for q in qs]
     assert all(r.status != "failed" for r in res)
-    assert len(scored) == len(qs)                       # never in a head stage
-    assert all(n > 3 for n in scored)                   # the final stage's candidates, not the head's 3
+    assert len(scored) == len(qs)  # never in a head stage
+    assert all(n > 3 for n in scored)  # the final stage's candidates, not the head's 3
 
 
 def test_pnp_on_homography_inliers(tiny_building, tiny_db, tiny_results):
@@ -308,8 +335,13 @@ def test_pnp_on_homography_inliers(tiny_building, tiny_db, tiny_results):
     i = loc.names.index(r.db_name)
     qg, _ = describe_image(q.load_image(), loc.config, loc.describer, None, raw=False)
     fine = match_coarse_to_fine(qg, loc.store.read_grids(i), loc.config.matching)
-    kept = inlier_matches(fine, qg.image_size, (loc.db[i].camera.width, loc.db[i].camera.height),
-                          loc.store.fine_cells(i), loc.config.homography)
+    kept = inlier_matches(
+        fine,
+        qg.image_size,
+        (loc.db[i].camera.width, loc.db[i].camera.height),
+        loc.store.fine_cells(i),
+        loc.config.homography,
+    )
     assert 0 < len(kept) < len(fine)
     kept_pairs = {(tuple(a), tuple(b)) for a, b in zip(np.round(kept.q_xy, 2), np.round(kept.db_xy, 2))}
     got = {(tuple(a), tuple(b)) for a, b in zip(np.round(r.inlier_q_xy, 2), np.round(r.inlier_db_xy, 2))}

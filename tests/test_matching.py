@@ -1,4 +1,5 @@
 """DensePE grids, binarization, coarse-to-fine matching and homography verification / re-ranking."""
+
 from __future__ import annotations
 
 import cv2
@@ -29,7 +30,7 @@ def pair():
     return img, warped
 
 
-G168 = {"coarse_bin": 16, "coarse_stride": 16, "fine_bin": 8, "fine_stride": 8}   # the fast grids
+G168 = {"coarse_bin": 16, "coarse_stride": 16, "fine_bin": 8, "fine_stride": 8}  # the fast grids
 
 
 def _grids(img, binary=False, **dense):
@@ -44,24 +45,23 @@ def _grids(img, binary=False, **dense):
 # ------------------------------------------------------------------------------ grids
 def test_grids_geometry_and_original_pixels():
     img = cv2.resize(skimage.data.astronaut(), (1280, 960))
-    g = _grids(img)                              # features at 640 px: cell centres in 1280 px units
+    g = _grids(img)  # features at 640 px: cell centres in 1280 px units
     assert g.image_size == (1280, 960)
     xs, ys, sx, sy = g.axes("coarse")
-    assert abs(sx - 32) < 1e-3 and abs(sy - 32) < 1e-3       # coarse stride 16 px at half resolution
-    assert abs(xs[0] - ((24 + 0.5) * 2 - 0.5)) < 1e-3        # first centre 1.5 bins in, pixel-centre rule
+    assert abs(sx - 32) < 1e-3 and abs(sy - 32) < 1e-3  # coarse stride 16 px at half resolution
+    assert abs(xs[0] - ((24 + 0.5) * 2 - 0.5)) < 1e-3  # first centre 1.5 bins in, pixel-centre rule
     assert g.axes("fine")[2] == pytest.approx(16)
-    assert g.coarse.dtype == np.float32 and np.allclose(np.linalg.norm(g.coarse[g.coarse_valid], axis=1), 1,
-                                                        atol=1e-4)
+    assert g.coarse.dtype == np.float32 and np.allclose(np.linalg.norm(g.coarse[g.coarse_valid], axis=1), 1, atol=1e-4)
     flat = np.zeros((480, 640, 3), np.uint8)
     flat[:, 320:] = skimage.data.astronaut()[:480, :320]
-    gf = _grids(flat)                            # blank half = low contrast = invalid
+    gf = _grids(flat)  # blank half = low contrast = invalid
     left = gf.coarse_xy[:, 0] < 280
     assert not gf.coarse_valid[left].any() and gf.coarse_valid[gf.coarse_xy[:, 0] > 360].mean() > 0.8
     with pytest.raises(InLocError):
         extract_grids(np.zeros((480, 640)), get_config().dense)
-    assert extract_grids(img, get_config().dense).axes("fine")[2] == pytest.approx(8)   # default: stride 4
+    assert extract_grids(img, get_config().dense).axes("fine")[2] == pytest.approx(8)  # default: stride 4
     with pytest.raises(InLocError):
-        _grids(img, kind="vgg16")                # no network given
+        _grids(img, kind="vgg16")  # no network given
     with pytest.raises(InLocError):
         _grids(img, kind="surf")
 
@@ -71,14 +71,13 @@ def test_fine_windows_cover_3x3_coarse_cells():
     _, _, csx, csy = g.axes("coarse")
     ci = np.arange(len(g.coarse))
     W = fine_windows(g, ci, 1)
-    assert W.shape == (len(ci), 36)                          # 2:1 strides: 6 x 6 fine cells
+    assert W.shape == (len(ci), 36)  # 2:1 strides: 6 x 6 fine cells
     m, k = np.nonzero(W >= 0)
     d = np.abs(g.fine_xy[W[m, k]] - g.coarse_xy[ci[m]])
     assert (d[:, 0] <= 1.5 * csx).all() and (d[:, 1] <= 1.5 * csy).all()
-    inner = (g.coarse_xy[:, 0] > 60) & (g.coarse_xy[:, 0] < 580) & (g.coarse_xy[:, 1] > 60) \
-        & (g.coarse_xy[:, 1] < 420)
-    full = (fine_windows(_grids(np.full((480, 640, 3), 128, np.uint8), min_contrast=-1.0), ci, 1) >= 0)
-    assert full[inner].all()                                 # away from borders all 36 cells exist
+    inner = (g.coarse_xy[:, 0] > 60) & (g.coarse_xy[:, 0] < 580) & (g.coarse_xy[:, 1] > 60) & (g.coarse_xy[:, 1] < 420)
+    full = fine_windows(_grids(np.full((480, 640, 3), 128, np.uint8), min_contrast=-1.0), ci, 1) >= 0
+    assert full[inner].all()  # away from borders all 36 cells exist
 
 
 def test_grids_h5_roundtrip(tmp_path, pair):
@@ -106,7 +105,7 @@ def test_float16_storage_halves_disk_and_keeps_matches(tmp_path, pair):
         write_grids(f.require_group("a"), h)
     with h5py.File(tmp_path / "g16.h5", "r") as f:
         r = read_grids(f["a"])
-    assert r.fine.dtype == np.float32 and np.abs(r.fine - g.fine).max() < 1e-3   # read back as float32
+    assert r.fine.dtype == np.float32 and np.abs(r.fine - g.fine).max() < 1e-3  # read back as float32
     cfg = get_config().matching
     m32, m16 = match_coarse_to_fine(gb, g, cfg), match_coarse_to_fine(gb, r, cfg)
     pairs = lambda m: set(zip(m.q_idx.tolist(), m.db_idx.tolist()))  # noqa: E731
@@ -123,17 +122,17 @@ def test_grids_from_cnn_maps():
     rng = np.random.default_rng(0)
     conv5 = rng.normal(size=(1, 512, 30, 40)).astype(np.float32)
     conv3 = np.maximum(rng.normal(size=(256, 60, 80)), 0).astype(np.float32)
-    conv3[:, 0, 0] = 0                                      # a dead (all-zero) cell
+    conv3[:, 0, 0] = 0  # a dead (all-zero) cell
     g = grids_from_cnn_maps(torch.from_numpy(conv3), conv5, (1600, 1200))
     assert g.coarse_shape == (30, 40) and g.fine_shape == (60, 80)
-    assert np.allclose(g.coarse_xy[1], [(1.5 * 40) - 0.5, 0.5 * 40 - 0.5])       # 40 px cells
+    assert np.allclose(g.coarse_xy[1], [(1.5 * 40) - 0.5, 0.5 * 40 - 0.5])  # 40 px cells
     assert not g.fine_valid[0] and g.fine_valid[1:].all()
     assert np.allclose(g.coarse[5], conv5[0, :, 0, 5] / np.linalg.norm(conv5[0, :, 0, 5]), atol=1e-6)
-    assert fine_windows(g, np.array([40 * 10 + 10]), 1).shape == (1, 36)       # conv5 3x3 = 6x6 conv3
+    assert fine_windows(g, np.array([40 * 10 + 10]), 1).shape == (1, 36)  # conv5 3x3 = 6x6 conv3
 
     class FakeCNN:
         def forward_all(self, rgb):
-            assert rgb.shape == (480, 640, 3)                 # resized to max_side before the network
+            assert rgb.shape == (480, 640, 3)  # resized to max_side before the network
             return {"conv3": conv3, "conv5": conv5, "global": None}
 
     cfg = get_config().dense
@@ -149,7 +148,7 @@ def test_binarize_and_hamming_mutual_nn():
     b = bz.binarize(d)
     assert b.shape == (300, 16) and b.dtype == np.uint8
     assert np.array_equal(np.unpackbits(b, axis=1).astype(bool), d > 0)
-    bm = bz.binarize(np.abs(d), "mean")                       # non-negative input: centred per row
+    bm = bz.binarize(np.abs(d), "mean")  # non-negative input: centred per row
     assert np.array_equal(np.unpackbits(bm, axis=1).astype(bool), np.abs(d) > np.abs(d).mean(1, keepdims=True))
     with pytest.raises(InLocError):
         bz.binarize(d, "median")
@@ -159,7 +158,7 @@ def test_binarize_and_hamming_mutual_nn():
     ia, ib, dist = bz.hamming_mutual_nn(q, b)
     mutual = [(i, j) for i, j in enumerate(D.argmin(1)) if D[:, j].argmin() == i]
     assert list(zip(ia.tolist(), ib.tolist())) == mutual and np.array_equal(dist, D[ia, ib])
-    assert (ia == ib).mean() > 0.95                          # noisy copies find their originals
+    assert (ia == ib).mean() > 0.95  # noisy copies find their originals
     # the faiss path (large arrays) gives the same mutual pairs up to distance ties
     fa, fd, _ = bz._nn_faiss(q, b)
     assert np.array_equal(fd, D.min(1)) and np.array_equal(D[np.arange(200), fa], D.min(1))
@@ -182,11 +181,11 @@ def test_coarse_to_fine_follows_known_homography(pair, refine):
     m = match_coarse_to_fine(g0, g1, cfg)
     err = np.linalg.norm(_transfer(H_GT, m.q_xy) - m.db_xy, axis=1)
     assert len(m) > 1500 and len(m.coarse_pairs) > 300
-    assert (err < 12).mean() > 0.9                           # within ~1.5 fine cells of the truth
+    assert (err < 12).mean() > 0.9  # within ~1.5 fine cells of the truth
     # quantised to 8 px cells the median error is ~3 px; the parabola fit brings it near 1 px
     assert np.median(err) < (4.0 if refine == "none" else 2.0)
     pairs = m.q_idx * len(g1.fine) + m.db_idx
-    assert len(np.unique(pairs)) == len(pairs)              # duplicates removed
+    assert len(np.unique(pairs)) == len(pairs)  # duplicates removed
     assert g0.fine_valid[m.q_idx].all() and g1.fine_valid[m.db_idx].all()
 
 
@@ -201,16 +200,16 @@ def test_binary_matching_keeps_most_float_matches(pair):
     assert same > 0.7, same
     # ... and 89 % have a binary match of the same query cell within 1.5 fine cells
     best = np.full((len(gb0.fine), 2), np.inf)
-    order = np.lexsort((mb.sim, mb.q_idx))                   # per query cell, the best binary match last
+    order = np.lexsort((mb.sim, mb.q_idx))  # per query cell, the best binary match last
     best[mb.q_idx[order]] = mb.db_xy[order]
     near = np.linalg.norm(best[mf.q_idx] - mf.db_xy, axis=1) <= 12
     assert near.mean() > 0.85, near.mean()
     ef = np.linalg.norm(_transfer(H_GT, mf.q_xy) - mf.db_xy, axis=1)
     eb = np.linalg.norm(_transfer(H_GT, mb.q_xy) - mb.db_xy, axis=1)
-    assert (eb < 12).sum() > 0.9 * (ef < 12).sum()          # measured: 97 % as many correct matches
+    assert (eb < 12).sum() > 0.9 * (ef < 12).sum()  # measured: 97 % as many correct matches
     gf = _grids(pair[0])
     ratio = (gf.coarse.nbytes + gf.fine.nbytes) / (gb0.coarse.nbytes + gb0.fine.nbytes)
-    assert ratio == pytest.approx(32)                        # descriptor memory: 32x
+    assert ratio == pytest.approx(32)  # descriptor memory: 32x
 
 
 def test_incompatible_grids_rejected(pair):
@@ -228,7 +227,7 @@ def test_no_valid_cells_gives_no_matches(pair):
 
 # ------------------------------------------------------------------------------ verification, re-ranking
 def test_homography_verification_separates_true_pair_from_confuser(pair):
-    cfg = get_config().replace(**{"homography.max_tentatives": 0})   # RANSAC on every tentative (paper)
+    cfg = get_config().replace(**{"homography.max_tentatives": 0})  # RANSAC on every tentative (paper)
     g0, g1 = _grids(pair[0]), _grids(pair[1])
     confuser = _grids(cv2.resize(skimage.data.coffee(), (640, 480)))
     m_true = match_coarse_to_fine(g0, g1, cfg.matching)
@@ -237,15 +236,20 @@ def test_homography_verification_separates_true_pair_from_confuser(pair):
     h_conf = verify(m_conf, g0.image_size, confuser.image_size, len(confuser.fine), cfg.homography)
     assert h_true.n_inliers > 0.8 * len(m_true) and len(h_true.homographies) >= 1
     H = h_true.homographies[0] / h_true.homographies[0][2, 2]
-    inner = np.array([[100, 100], [540, 100], [540, 380], [100, 380]], float)   # inside the overlap
+    inner = np.array([[100, 100], [540, 100], [540, 380], [100, 380]], float)  # inside the overlap
     assert np.abs(_transfer(H, inner) - _transfer(H_GT, inner)).max() < 3
     assert h_conf.n_inliers < 0.1 * h_true.n_inliers
     # the paper's rule: a first homography with too few inliers scores 0
     strict = verify(m_true, g0.image_size, g1.image_size, 10**6, cfg.homography)
     assert strict.n_inliers == 0 and not strict.inlier_mask.any() and "inliers" in strict.reason
     assert strict.raw_inliers and strict.raw_inliers[0] > 0.8 * len(m_true)
-    off = verify(m_true, g0.image_size, g1.image_size, len(g1.fine),
-                 get_config().replace(**{"homography.enabled": False}).homography)
+    off = verify(
+        m_true,
+        g0.image_size,
+        g1.image_size,
+        len(g1.fine),
+        get_config().replace(**{"homography.enabled": False}).homography,
+    )
     assert off.n_inliers == 0 and off.reason == "disabled"
 
 
@@ -253,7 +257,7 @@ def test_rerank():
     cfg = get_config().homography
     cfg.rerank_top = 3
     order = rerank(np.array([0.9, 0.8, 0.7, 0.6, 0.5]), np.array([0, 50, 0, 400, 50]), cfg)
-    assert order.tolist() == [3, 1, 4]                       # inliers dominate, retrieval breaks ties
+    assert order.tolist() == [3, 1, 4]  # inliers dominate, retrieval breaks ties
     assert rerank(np.array([0.1, 0.3, 0.2]), np.zeros(3), cfg).tolist() == [1, 2, 0]
     with pytest.raises(InLocError):
         rerank(np.zeros(3), np.zeros(4), cfg)
@@ -273,7 +277,7 @@ def test_batched_coarse_mutual_nn_equals_per_pair_reference(pair):
     rng = np.random.default_rng(0)
     q = _grids(pair[0])
     dbs = [_grids(pair[1]), _grids(cv2.resize(skimage.data.coffee(), (640, 480))), _grids(pair[0])]
-    dbs[1].coarse_valid[::3] = False                       # images with different numbers of valid cells
+    dbs[1].coarse_valid[::3] = False  # images with different numbers of valid cells
     qc = CoarseCells.of(q)
     got = coarse_mutual_nn_many(qc, [CoarseCells.of(g) for g in dbs])
     for g, (pairs, sim) in zip(dbs, got):
@@ -305,8 +309,8 @@ def test_capped_homography_ransac_counts_inliers_over_all_tentatives(pair):
     full = verify(m, g0.image_size, g1.image_size, len(g1.fine), cfg.homography)
     capped_cfg = get_config().replace(**{"homography.max_tentatives": 100}).homography
     capped = verify(m, g0.image_size, g1.image_size, len(g1.fine), capped_cfg)
-    assert len(m) > 400                                    # the cap really subsamples
-    assert capped.n_inliers > 0.9 * full.n_inliers and capped.n_inliers > 100   # counted over all matches
+    assert len(m) > 400  # the cap really subsamples
+    assert capped.n_inliers > 0.9 * full.n_inliers and capped.n_inliers > 100  # counted over all matches
     H = capped.homographies[0] / capped.homographies[0][2, 2]
     inner = np.array([[100, 100], [540, 100], [540, 380], [100, 380]], float)
     assert np.abs(_transfer(H, inner) - _transfer(H_GT, inner)).max() < 3
@@ -330,8 +334,9 @@ def test_inlier_matches_keeps_the_two_planes_only():
     out_q, out_d = rng.uniform(0, 640, (150, 2)), rng.uniform(0, 640, (150, 2))
     q = np.r_[a, b, out_q].astype(np.float32)
     d = np.r_[warp(H1, a), warp(H2, b), out_d].astype(np.float32)
-    m = Matches(q, d, np.ones(len(q), np.float32), np.zeros((0, 2), np.int64),
-                np.arange(len(q)), np.arange(len(q)) + 1000)
+    m = Matches(
+        q, d, np.ones(len(q), np.float32), np.zeros((0, 2), np.int64), np.arange(len(q)), np.arange(len(q)) + 1000
+    )
     cfg = get_config().homography
     cfg.threshold_rel, cfg.min_inliers_rel = 3.0 / 640, 0.0  # a tight threshold: few outliers by chance
     kept = inlier_matches(m, (640, 480), (640, 480), 1000, cfg)

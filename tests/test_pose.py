@@ -1,4 +1,5 @@
 """DensePE pose: 2D-3D lifting, P3P LO-RANSAC (poselib), failure reasons, end to end on known geometry."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -32,7 +33,7 @@ def test_p3p_recovers_known_pose_with_half_outliers():
     gt, X, uv = _random_scene(rng)
     uv = uv + rng.normal(0, 0.5, uv.shape)
     out = rng.random(len(X)) < 0.5
-    uv[out] = rng.uniform([0, 0], [640, 480], (out.sum(), 2))       # 50 % outliers
+    uv[out] = rng.uniform([0, 0], [640, 480], (out.sum(), 2))  # 50 % outliers
     # the database pixel map: each point stored at a distinct pixel of an XYZ image
     xyz = np.full((40, 10, 3), np.nan, np.float32)
     xyz.reshape(-1, 3)[: len(X)] = X
@@ -40,7 +41,7 @@ def test_p3p_recovers_known_pose_with_half_outliers():
     est = estimate_pose(uv, db_xy, xyz, CAM, get_config().pnp)
     assert est.ok and est.reason is None
     dp, dr = pose_error(gt, est.pose)
-    assert dp < 0.02 and dr < 0.2, (dp, dr)                    # 0.5 px noise at 4 m: ~mm-level
+    assert dp < 0.02 and dr < 0.2, (dp, dr)  # 0.5 px noise at 4 m: ~mm-level
     # inliers are (nearly) exactly the clean half; the 9 px threshold may admit a few lucky outliers
     assert est.inlier_mask[~out].mean() > 0.97
     assert est.inlier_mask[out].mean() < 0.05
@@ -52,8 +53,9 @@ def test_poselib_pose_converted_world_to_camera():
 
     rng = np.random.default_rng(1)
     gt, X, uv = _random_scene(rng, 50)
-    p, _ = poselib.estimate_absolute_pose(uv, X, {"model": "PINHOLE", "width": 640, "height": 480,
-                                                  "params": [500.0, 500.0, 319.5, 239.5]}, {}, {})
+    p, _ = poselib.estimate_absolute_pose(
+        uv, X, {"model": "PINHOLE", "width": 640, "height": 480, "params": [500.0, 500.0, 319.5, 239.5]}, {}, {}
+    )
     pose = pose_from_poselib(p)
     # poselib's q (wxyz) / t are world -> camera: same rotation, same quaternion, same projections
     assert np.allclose(pose.R, gt.R, atol=1e-6) and np.allclose(pose.t, gt.t, atol=1e-6)
@@ -84,15 +86,15 @@ def test_failure_paths_return_reason():
 def test_lift_points_nearest_and_bilinear():
     H, W = 20, 30
     v, u = np.mgrid[0:H, 0:W].astype(np.float32)
-    xyz = np.stack([u, 2 * v, u + v], -1)                     # linear in the pixel: bilinear is exact
+    xyz = np.stack([u, 2 * v, u + v], -1)  # linear in the pixel: bilinear is exact
     xyz[5, 6] = np.nan
     pts = np.array([[3.3, 4.6], [10.0, 10.0], [6.2, 5.1], [29.4, 19.4], [-3.0, 2.0], [5.4, 5.4]])
     Xn, vn = lift_points(pts, xyz, "nearest")
     Xb, vb = lift_points(pts, xyz, "bilinear")
-    assert vn.tolist() == [True, True, False, True, False, True]      # (6,5) is NaN, (-3,2) outside
+    assert vn.tolist() == [True, True, False, True, False, True]  # (6,5) is NaN, (-3,2) outside
     assert np.allclose(Xn[0], [3, 10, 8]) and np.allclose(Xb[0], [3.3, 9.2, 7.9])
-    assert vb[2] == vn[2] and np.allclose(Xb[3], Xn[3])             # border: clipped, nearest point
-    assert np.allclose(Xb[5], Xn[5])      # a NaN neighbour: bilinear falls back to the nearest pixel
+    assert vb[2] == vn[2] and np.allclose(Xb[3], Xn[3])  # border: clipped, nearest point
+    assert np.allclose(Xb[5], Xn[5])  # a NaN neighbour: bilinear falls back to the nearest pixel
     with pytest.raises(InLocError):
         lift_points(pts, xyz, "cubic")
 
@@ -104,7 +106,7 @@ def _plane_scene(texture: np.ndarray, centers, targets, metres_per_px=0.004):
     views = []
     for c, t in zip(centers, targets):
         pose = look_at(np.asarray(c, float), np.asarray(t, float), up=(0, -1, 0))
-        Hm = CAM.K @ np.stack([pose.R[:, 0], pose.R[:, 1], pose.t], 1) @ S      # texture px -> image
+        Hm = CAM.K @ np.stack([pose.R[:, 0], pose.R[:, 1], pose.t], 1) @ S  # texture px -> image
         img = cv2.warpPerspective(texture, Hm, (CAM.width, CAM.height), flags=cv2.INTER_LINEAR)
         tex = cv2.perspectiveTransform(CAM.pixel_grid().reshape(1, -1, 2), np.linalg.inv(Hm))[0]
         inside = np.all((tex >= 0) & (tex <= np.array(texture.shape[1::-1]) - 1), 1)
@@ -117,19 +119,20 @@ def _plane_scene(texture: np.ndarray, centers, targets, metres_per_px=0.004):
 @pytest.fixture(scope="module")
 def plane_views():
     tex = skimage.data.astronaut()
-    centre = np.array([1.02, 1.02, 0.0])       # the 512 px texture spans 2.05 m
-    return _plane_scene(tex, [centre + [0.0, 0.0, -1.5], centre + [0.35, -0.15, -1.35]],
-                        [centre, centre + [0.1, 0.05, 0.0]])
+    centre = np.array([1.02, 1.02, 0.0])  # the 512 px texture spans 2.05 m
+    return _plane_scene(
+        tex, [centre + [0.0, 0.0, -1.5], centre + [0.35, -0.15, -1.35]], [centre, centre + [0.1, 0.05, 0.0]]
+    )
 
 
-@pytest.mark.parametrize("preset", ["default", "fast"])       # fast: binary 16/8 grids
+@pytest.mark.parametrize("preset", ["default", "fast"])  # fast: binary 16/8 grids
 def test_densepe_pose_on_textured_plane(plane_views, preset):
     (db_img, db_xyz, _), (q_img, _, q_gt) = plane_views
     cfg = get_config(preset)
     gq, gd = extract_grids(q_img, cfg.dense), extract_grids(db_img, cfg.dense)
     m = match_coarse_to_fine(gq, gd, cfg.matching)
     h = verify(m, gq.image_size, gd.image_size, len(gd.fine), cfg.homography)
-    assert h.n_inliers > 0.5 * len(m)           # a plane: one homography explains most matches
+    assert h.n_inliers > 0.5 * len(m)  # a plane: one homography explains most matches
     est = estimate_pose(m.q_xy, m.db_xy, db_xyz, CAM, cfg.pnp)
     assert est.ok, est.reason
     dp, dr = pose_error(q_gt, est.pose)
@@ -165,13 +168,24 @@ def _coverage(q, d, cell: int = 20) -> float:
 
 def test_tiny_building_pose_and_confuser_floor(tiny):
     cfg = get_config()
-    # the query whose best database view overlaps it most (GT geometry), on a query floor
-    def near(q, d):   # cheap pre-filter before reading XYZ: same floor, close by, similar viewing direction
-        return (d.floor == q.floor and np.linalg.norm(d.pose.center - q.pose.center) < 3.0
-                and d.pose.R[2] @ q.pose.R[2] > 0.7)
 
-    best = max(((_coverage(q, d), qi, di) for qi, q in enumerate(tiny.queries)
-                for di, d in enumerate(tiny.database) if near(q, d)), key=lambda t: t[0])
+    # the query whose best database view overlaps it most (GT geometry), on a query floor
+    def near(q, d):  # cheap pre-filter before reading XYZ: same floor, close by, similar viewing direction
+        return (
+            d.floor == q.floor
+            and np.linalg.norm(d.pose.center - q.pose.center) < 3.0
+            and d.pose.R[2] @ q.pose.R[2] > 0.7
+        )
+
+    best = max(
+        (
+            (_coverage(q, d), qi, di)
+            for qi, q in enumerate(tiny.queries)
+            for di, d in enumerate(tiny.database)
+            if near(q, d)
+        ),
+        key=lambda t: t[0],
+    )
     q, d = tiny.queries[best[1]], tiny.database[best[2]]
     assert best[0] > 0.6
     gq, gd = extract_grids(q.load_image(), cfg.dense), extract_grids(d.load_image(), cfg.dense)
@@ -183,8 +197,10 @@ def test_tiny_building_pose_and_confuser_floor(tiny):
     # exact synthetic intrinsics and XYZ; errors come from match noise (~1 px at 320 px, f ~ 250: 1 px is
     # ~0.2 deg and ~1 cm at 3 m) over hundreds of inliers -> measured 1-2 cm / < 0.5 deg; bound 5 cm / 1.5 deg
     assert dp < 0.05 and dr < 1.5, (q.name, d.name, dp, dr)
-    print(f"tiny: {q.name} <-> {d.name}: {len(m)} matches, {h.n_inliers} H-inliers, {est.n_inliers} PnP "
-          f"inliers ({est.inlier_ratio:.2f}), error {dp * 100:.1f} cm / {dr:.2f} deg")
+    print(
+        f"tiny: {q.name} <-> {d.name}: {len(m)} matches, {h.n_inliers} H-inliers, {est.n_inliers} PnP "
+        f"inliers ({est.inlier_ratio:.2f}), error {dp * 100:.1f} cm / {dr:.2f} deg"
+    )
     # the confuser floors (same look: ceiling tiles, wall paint) give fewer homography inliers than the
     # right view, for every confuser cutout at the same pitch and a yaw within 30 deg
     yaw, pitch = (int(v) for v in Path(d.name).stem.rsplit("_", 2)[1:])
@@ -197,8 +213,9 @@ def test_tiny_building_pose_and_confuser_floor(tiny):
     assert len(confusers) >= 3
     for c in confusers:
         gc = extract_grids(c.load_image(), cfg.dense)
-        hc = verify(match_coarse_to_fine(gq, gc, cfg.matching), gq.image_size, gc.image_size, len(gc.fine),
-                    cfg.homography)
+        hc = verify(
+            match_coarse_to_fine(gq, gc, cfg.matching), gq.image_size, gc.image_size, len(gc.fine), cfg.homography
+        )
         assert hc.n_inliers < h.n_inliers, (c.name, hc.n_inliers, h.n_inliers)
 
 
@@ -207,7 +224,7 @@ def test_pose_from_explicit_points_equals_xyz_map_lookup():
     gt, X, uv = _random_scene(rng, 200)
     uv = uv + rng.normal(0, 0.5, uv.shape)
     X = X.copy()
-    X[::7] = np.nan                                                 # points without 3D are dropped
+    X[::7] = np.nan  # points without 3D are dropped
     xyz = X.reshape(20, 10, 3).astype(np.float32)
     db_xy = np.stack(np.unravel_index(np.arange(len(X)), (20, 10))[::-1], 1).astype(float)
     cfg = get_config().pnp

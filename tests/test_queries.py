@@ -1,4 +1,5 @@
 """inloc.datasets.queries.load_queries: what a ``--queries`` path is, and the queries' cameras."""
+
 from __future__ import annotations
 
 from pathlib import Path

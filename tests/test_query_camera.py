@@ -1,4 +1,5 @@
 """The query-camera rule shared by `inloc localize` and `inloc serve`: given > EXIF focal > iPhone 7 default."""
+
 from __future__ import annotations
 
 import io

@@ -1,4 +1,5 @@
 """Retrieval: faiss index, DenseVLAD, co-visibility ground truth and recall@N."""
+
 from __future__ import annotations
 
 import cv2
@@ -11,8 +12,13 @@ from inloc.datasets.model import ArrayXYZ, DatabaseImage, Dataset, Query
 from inloc.errors import InLocError
 from inloc.geometry import Camera, look_at
 from inloc.retrieval import DenseVLAD, GlobalIndex, load_global_describer, make_global_describer, pack_signs
-from inloc.retrieval.evaluate import (CovisibilityGT, describe_database, random_recall, retrieval_recall,
-                                      shortlist_dataset)
+from inloc.retrieval.evaluate import (
+    CovisibilityGT,
+    describe_database,
+    random_recall,
+    retrieval_recall,
+    shortlist_dataset,
+)
 
 FAST = DenseVLADConfig(bin_sizes=(4, 6), step=3, max_side=160, vocab_size=16, train_descriptors=20_000)
 
@@ -29,12 +35,12 @@ def test_index_exact_and_round_trip(tmp_path):
     db, q = rng.normal(size=(500, 32)), rng.normal(size=(7, 32))
     idx = GlobalIndex(32)
     idx.add(db[:200])
-    idx.add(db[200:])                          # ids continue across add() calls
+    idx.add(db[200:])  # ids continue across add() calls
     I, S = idx.search(q, 10)
     bI, bS = _brute(db, q, 10)
     np.testing.assert_array_equal(I, bI)
     np.testing.assert_allclose(S, bS, atol=1e-5)
-    i1, s1 = idx.search(q[0], 10)              # single query -> 1-D
+    i1, s1 = idx.search(q[0], 10)  # single query -> 1-D
     assert i1.shape == (10,) and np.array_equal(i1, I[0])
     idx.save(tmp_path / "g.h5")
     re = GlobalIndex.load(tmp_path / "g.h5")
@@ -57,7 +63,7 @@ def test_index_floor_restriction():
     np.testing.assert_array_equal(I, sub[bI])
     few = np.zeros(300, bool)
     few[[3, 50, 99]] = True
-    I3, _ = idx.search(q[0], 20, few)          # fewer allowed than k -> only those
+    I3, _ = idx.search(q[0], 20, few)  # fewer allowed than k -> only those
     assert sorted(I3.tolist()) == [3, 50, 99]
     with pytest.raises(InLocError, match="allowed"):
         idx.search(q, 5, np.ones(10, bool))
@@ -102,7 +108,7 @@ def _view(place, rng):
     s = rng.uniform(0.75, 0.9)
     ch, cw = int(h * s), int(w * s)
     y, x = rng.integers(0, h - ch + 1), rng.integers(0, w - cw + 1)
-    v = cv2.resize(place[y:y + ch, x:x + cw], (160, 120), interpolation=cv2.INTER_AREA)
+    v = cv2.resize(place[y : y + ch, x : x + cw], (160, 120), interpolation=cv2.INTER_AREA)
     v = v * rng.uniform(0.7, 1.3) + rng.uniform(-20, 20) + rng.normal(0, 4, v.shape)
     return v.clip(0, 255).astype(np.uint8)
 
@@ -121,7 +127,7 @@ def test_densevlad_recognises_places_and_round_trips(places, tmp_path):
     db, labels, queries = places
     dv = DenseVLAD(FAST)
     D = dv.fit_describe(db)
-    assert D.shape == (36, min(FAST.pca_dim, 35))          # whitening capped at n_database - 1
+    assert D.shape == (36, min(FAST.pca_dim, 35))  # whitening capped at n_database - 1
     np.testing.assert_allclose(np.linalg.norm(D, axis=1), 1, atol=1e-5)
     np.testing.assert_allclose(D[4], dv.describe(db[4]), atol=1e-5)
     idx = GlobalIndex(D.shape[1])
@@ -143,7 +149,7 @@ def test_densevlad_fit_iterator_equals_list(places):
     db = places[0][:10]
     cfg = DenseVLADConfig(**{**FAST.__dict__, "whiten": False})
     a = DenseVLAD(cfg).fit(db)
-    b = DenseVLAD(cfg).fit(iter(db))           # one-shot iterator: materialised, same result
+    b = DenseVLAD(cfg).fit(iter(db))  # one-shot iterator: materialised, same result
     np.testing.assert_allclose(a.centers, b.centers, atol=1e-5)
     assert a.dim == 16 * 128
     np.testing.assert_allclose(a.describe(db[0]), b.describe(db[0]), atol=1e-5)
@@ -153,15 +159,16 @@ def test_densevlad_local_descriptors_are_the_kept_cells_of_every_scale():
     """The (N, 128) local descriptors: each scale's cells with contrast >= the threshold, in grid order, scales
     in ``bin_sizes`` order (written in place item by item: the same rows as a boolean row index)."""
     from inloc.features.dense_sift import SiftMemo
+
     rng = np.random.default_rng(1)
     rgb = cv2.GaussianBlur(rng.integers(0, 256, (90, 120, 3), dtype=np.uint8), (0, 0), 1.2)
-    rgb[:, :40] = 128                                                     # flat: its cells are dropped
+    rgb[:, :40] = 128  # flat: its cells are dropped
     cfg = DenseVLADConfig(bin_sizes=(4, 6), contrast_threshold=0.005)
     vlad, memo = DenseVLAD(cfg), SiftMemo()
     got = vlad.local_descriptors(rgb, memo)
     scales = [memo.rootsift(*req) for req in vlad.sift_requests(rgb)]
     want = [d.desc.reshape(-1, 128)[d.norm.ravel() >= cfg.contrast_threshold] for d in scales]
-    assert 0 < len(got) < sum(d.norm.size for d in scales)               # some cells kept, some dropped
+    assert 0 < len(got) < sum(d.norm.size for d in scales)  # some cells kept, some dropped
     assert got.dtype == np.float32 and got.flags.c_contiguous and np.array_equal(got, np.concatenate(want))
 
 
@@ -183,8 +190,9 @@ def test_make_global_describer(tmp_path, places):
     assert isinstance(d, DenseVLAD) and not d.fitted
     d.fit(places[0][:8])
     d.save(tmp_path / "d.h5")
-    np.testing.assert_array_equal(load_global_describer(cfg, tmp_path / "d.h5").describe(places[2][0]),
-                                  d.describe(places[2][0]))
+    np.testing.assert_array_equal(
+        load_global_describer(cfg, tmp_path / "d.h5").describe(places[2][0]), d.describe(places[2][0])
+    )
     with pytest.raises(InLocError, match="retrieval.method: 'bow' is not allowed"):
         make_global_describer(get_config().replace(**{"retrieval.method": "bow"}))
 
@@ -197,7 +205,7 @@ def _wall_view(center, target, xyz_ok=True):
     """A camera looking at the wall z = 5 (x, y in [-10, 10]); XYZ by ray-plane intersection."""
     pose = look_at(np.array(center, float), np.array(target, float), up=(0, -1, 0))
     uv = CAM.pixel_grid().reshape(-1, 2)
-    rays = CAM.bearings(uv) @ pose.R                       # world directions (R^T d)
+    rays = CAM.bearings(uv) @ pose.R  # world directions (R^T d)
     c = pose.center
     with np.errstate(divide="ignore", invalid="ignore"):
         s = (5.0 - c[2]) / rays[:, 2]
@@ -212,9 +220,9 @@ def _gt_dataset():
     specs = {  # name: (centre, target, has xyz, floor)
         "front": ((0, 0, 0), (0, 0, 5), True, "F1"),
         "shifted": ((1.0, 0, 0.3), (1.0, 0, 5), True, "F1"),
-        "far_side": ((8, 0, 0), (8, 0, 5), True, "F1"),        # other part of the wall
+        "far_side": ((8, 0, 0), (8, 0, 5), True, "F1"),  # other part of the wall
         "oblique": ((-4.5, 0, 3.5), (0.5, 0, 5.2), True, "F1"),  # same surface, rays ~70 deg apart
-        "away": ((0, 0, 0), (0, 0, -5), True, "F1"),             # looks away: no 3D on the wall
+        "away": ((0, 0, 0), (0, 0, -5), True, "F1"),  # looks away: no 3D on the wall
         "other_floor": ((0, 0, 0), (0, 0, 5), True, "F2"),
         "no_xyz_near": ((0.3, 0, 0), (0.3, 0, 5), False, "F1"),
         "no_xyz_far": ((6, 0, 0), (6, 0, 5), False, "F1"),
@@ -225,7 +233,7 @@ def _gt_dataset():
         db.append(DatabaseImage(name, None, CAM, pose, floor, None, ArrayXYZ(X)))  # type: ignore[arg-type]
     qpose, _ = _wall_view((0.2, 0, 0.1), (0.2, 0, 5))
     q = Query("q", None, CAM, qpose, "F1")  # type: ignore[arg-type]
-    blind = look_at(np.array([0, 0, 0.]), np.array([0, 5, 0.]))          # looks along the wall
+    blind = look_at(np.array([0, 0, 0.0]), np.array([0, 5, 0.0]))  # looks along the wall
     q_nopos = Query("q_blind", None, CAM, blind, "F1")  # type: ignore[arg-type]
     return Dataset("wall", db, [q, q_nopos])
 
@@ -234,8 +242,16 @@ def test_covisibility_ground_truth():
     ds = _gt_dataset()
     gt = CovisibilityGT(ds, RetrievalGTConfig())
     pos = dict(zip([d.name for d in ds.database], gt.positives(ds.queries[0])))
-    assert pos == {"front": True, "shifted": True, "far_side": False, "oblique": False, "away": False,
-                   "other_floor": False, "no_xyz_near": True, "no_xyz_far": False}
+    assert pos == {
+        "front": True,
+        "shifted": True,
+        "far_side": False,
+        "oblique": False,
+        "away": False,
+        "other_floor": False,
+        "no_xyz_near": True,
+        "no_xyz_far": False,
+    }
     assert not gt.positives(ds.queries[1]).any()
 
 
@@ -272,9 +288,15 @@ def test_densevlad_on_tiny_building(tiny_building):
     from inloc.datasets.inloc_layout import read_inloc_layout
 
     ds = read_inloc_layout(tiny_building)
-    cfg = get_config().replace(**{"retrieval.densevlad.max_side": 160, "retrieval.densevlad.bin_sizes": (3, 4, 6),
-                                  "retrieval.densevlad.step": 3, "retrieval.densevlad.vocab_size": 32,
-                                  "retrieval.densevlad.train_descriptors": 10_000})
+    cfg = get_config().replace(
+        **{
+            "retrieval.densevlad.max_side": 160,
+            "retrieval.densevlad.bin_sizes": (3, 4, 6),
+            "retrieval.densevlad.step": 3,
+            "retrieval.densevlad.vocab_size": 32,
+            "retrieval.densevlad.train_descriptors": 10_000,
+        }
+    )
     dv = make_global_describer(cfg)
     D = describe_database(ds, dv)
     short = shortlist_dataset(ds, cfg, describer=dv, database_descriptors=D)

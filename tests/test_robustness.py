@@ -1,5 +1,6 @@
 """Bad input never loses a batch: each bad query gets its 'failed' record with the reason, a build lists
 every bad input at once, the results/log files follow a stated policy, and one log has one writer."""
+
 from __future__ import annotations
 
 import dataclasses
@@ -15,6 +16,7 @@ import cv2
 import numpy as np
 import pytest
 
+from inloc import Localizer, build_database, read_log
 from inloc.cli import main
 from inloc.datasets import rgbd_frames as rf
 from inloc.datasets.imageio import image_size, read_rgb, write_rgb
@@ -22,7 +24,6 @@ from inloc.datasets.inloc_layout import read_inloc_layout
 from inloc.datasets.model import Dataset, Query
 from inloc.errors import InLocError
 from inloc.geometry import pose_error
-from inloc import Localizer, build_database, read_log
 from inloc.runlog import RunLog
 
 FAST = ["--set", "retrieval.top_k=8", "--set", "homography.rerank_top=3"]
@@ -46,8 +47,19 @@ def bad_folder_run(tiny_building, tiny_db, tmp_path_factory):
     (d / "g_empty.jpg").write_bytes(b"")
     c = q.camera
     out = d / "out" / "res.txt"
-    rc = main(["localize", str(tiny_db), "--queries", str(d), "--out", str(out),
-               "--intrinsics", f"{c.fx},{c.fy},{c.cx},{c.cy}", *FAST])
+    rc = main(
+        [
+            "localize",
+            str(tiny_db),
+            "--queries",
+            str(d),
+            "--out",
+            str(out),
+            "--intrinsics",
+            f"{c.fx},{c.fy},{c.cx},{c.cy}",
+            *FAST,
+        ]
+    )
     return d, out, rc, q
 
 
@@ -80,8 +92,19 @@ def test_existing_results_file_is_rewritten_and_the_log_resumed(bad_folder_run, 
     sub.mkdir(exist_ok=True)
     shutil.copy(d / "a_good.jpg", sub / "a_good.jpg")
     c = q.camera
-    rc2 = main(["localize", str(tiny_db), "--queries", str(sub), "--out", str(out),
-                "--intrinsics", f"{c.fx},{c.fy},{c.cx},{c.cy}", *FAST])
+    rc2 = main(
+        [
+            "localize",
+            str(tiny_db),
+            "--queries",
+            str(sub),
+            "--out",
+            str(out),
+            "--intrinsics",
+            f"{c.fx},{c.fy},{c.cx},{c.cy}",
+            *FAST,
+        ]
+    )
     assert rc2 == 0
     assert log_path.read_text() == before  # a_good.jpg was in the log: not run again, nothing appended
     good = {r.query: r for r in read_log(log_path)}["a_good.jpg"]
@@ -117,8 +140,9 @@ def test_a_record_cut_short_by_a_kill_is_dropped_on_resume(tmp_path):
 def test_query_size_contradicting_its_intrinsics_fails_alone(tiny_building, tiny_db, tmp_path):
     qs = read_inloc_layout(tiny_building).queries[:2]
     wrong = dataclasses.replace(qs[0], camera=qs[0].camera.scaled(640, 480), pose=None)
-    res = Localizer(tiny_db, "default").localize_batch([wrong, Query(qs[1].name, qs[1].image_path, qs[1].camera)],
-                                                       tmp_path / "r.txt", progress=False)
+    res = Localizer(tiny_db, "default").localize_batch(
+        [wrong, Query(qs[1].name, qs[1].image_path, qs[1].camera)], tmp_path / "r.txt", progress=False
+    )
     assert res[0].status == "failed" and "is 320x240 but its camera is 640x480" in res[0].reason
     assert res[1].status in ("localized", "rejected")
 
@@ -151,8 +175,7 @@ def test_a_12000x9000_photo_is_decoded_at_reduced_scale(tmp_path):
     del gray
     # VmHWM: this process's own peak (ru_maxrss would carry over the parent's peak across fork + exec)
     peak = "[int(l.split()[1]) for l in open('/proc/self/status') if l.startswith('VmHWM')][0]"
-    code = (f"from inloc.datasets.imageio import read_rgb; img = read_rgb({str(path)!r}, 1600); "
-            f"print(img.shape, {peak})")
+    code = f"from inloc.datasets.imageio import read_rgb; img = read_rgb({str(path)!r}, 1600); print(img.shape, {peak})"
     base = f"import numpy, cv2, PIL.Image; import inloc.datasets.imageio; print({peak})"
     env = {"PYTHONPATH": str(Path(__file__).parents[1] / "src"), "PATH": "/usr/bin:/bin"}
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env, timeout=120)
@@ -169,8 +192,21 @@ def test_intrinsics_file_with_nan_stops_before_any_query(tiny_db, tmp_path, caps
     k.write_text("500 0 160\n0 nan 120\n0 0 1\n")
     (tmp_path / "q").mkdir()
     write_rgb(tmp_path / "q" / "x.jpg", np.zeros((240, 320, 3), np.uint8))
-    assert main(["localize", str(tiny_db), "--queries", str(tmp_path / "q"), "--out", str(tmp_path / "r.txt"),
-                 "--intrinsics", str(k)]) == 2
+    assert (
+        main(
+            [
+                "localize",
+                str(tiny_db),
+                "--queries",
+                str(tmp_path / "q"),
+                "--out",
+                str(tmp_path / "r.txt"),
+                "--intrinsics",
+                str(k),
+            ]
+        )
+        == 2
+    )
     err = capsys.readouterr().err
     assert "K.txt" in err and "NaN" in err
     assert not (tmp_path / "r.log.jsonl").exists()
@@ -179,13 +215,13 @@ def test_intrinsics_file_with_nan_stops_before_any_query(tiny_db, tmp_path, caps
 def test_database_folder_damaged_half_way(tiny_db, tmp_path, capsys):
     db = _link_tree(tiny_db, tmp_path / "db")
     shards = sorted((db / "features").glob("shard_*.h5"))
-    for p in shards[len(shards) // 2:]:
+    for p in shards[len(shards) // 2 :]:
         p.unlink()
     with pytest.raises(InLocError, match=r"database is damaged: \d+ store file\(s\) missing \(first: features/shard_"):
         Localizer(db)
     (db / "index.faiss").unlink()
     assert main(["localize", str(db), "--queries", str(tmp_path), "--out", str(tmp_path / "r.txt")]) == 2
-    assert f"missing (first: index.faiss)" in capsys.readouterr().err
+    assert "missing (first: index.faiss)" in capsys.readouterr().err
     assert not (tmp_path / "r.log.jsonl").exists()
 
 
@@ -231,9 +267,13 @@ def test_rgbd_build_reports_every_bad_frame_at_once_or_skips_them(tmp_path):
     assert len([x for x in w if "skipped" in str(x.message)]) == 3
     q = rf.read_rgbd_frames(root, None, cam, dcam, as_queries=True)  # query poses are never needed
     assert len(q.queries) == 5 and q.queries[1].pose is None
-    r = subprocess.run([sys.executable, "-m", "inloc.cli", "build", str(root), "--out", str(tmp_path / "db")],
-                       capture_output=True, text=True, timeout=300,
-                       env={"PYTHONPATH": str(Path(__file__).parents[1] / "src"), "PATH": "/usr/bin:/bin"})
+    r = subprocess.run(
+        [sys.executable, "-m", "inloc.cli", "build", str(root), "--out", str(tmp_path / "db")],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        env={"PYTHONPATH": str(Path(__file__).parents[1] / "src"), "PATH": "/usr/bin:/bin"},
+    )
     assert r.returncode == 2 and "3 bad input(s)" in r.stderr and "frame-000003.depth.png" in r.stderr
 
 
@@ -241,10 +281,10 @@ def test_inloc_layout_reports_every_bad_cutout_at_once(tiny_building, tmp_path):
     root = _link_tree(tiny_building, tmp_path / "layout")
     ds = read_inloc_layout(root)
     a, b, c = ds.database[0].image_path, ds.database[-1].image_path, ds.database[len(ds.database) // 2].image_path
-    Path(str(a) + ".mat").unlink()                       # 3D missing
+    Path(str(a) + ".mat").unlink()  # 3D missing
     b.unlink()
-    b.write_bytes(b"")                                   # empty image (found from its header: no camera entry)
-    c.rename(c.with_name("badname.jpg"))                 # out of pattern
+    b.write_bytes(b"")  # empty image (found from its header: no camera entry)
+    c.rename(c.with_name("badname.jpg"))  # out of pattern
     cams = root / "database" / "cameras.txt"
     keep = [line for line in cams.read_text().splitlines() if not line.startswith(ds.database[-1].name + " ")]
     cams.unlink()
@@ -318,8 +358,9 @@ def test_store_has_one_handle_per_thread_and_closes_them_all(tiny_building, tmp_
 
     full = read_inloc_layout(tiny_building)
     cfg = get_config().replace(**{"retrieval.densevlad.vocab_size": 8, "pv.enabled": False})
-    build_database(Dataset("sub", full.database[:8], [], full.scans), cfg, tmp_path / "db", shard_size=4,
-                   progress=False)
+    build_database(
+        Dataset("sub", full.database[:8], [], full.scans), cfg, tmp_path / "db", shard_size=4, progress=False
+    )
     with Store(tmp_path / "db") as s:
         main_grids = s.read_grids(5)
         seen = {}
@@ -366,7 +407,7 @@ def test_store_reads_mapped_arrays_equal_to_h5py_and_falls_back_for_chunked_data
                 assert a.dtype == b.dtype and np.array_equal(a, b), name
             assert fast.coarse_shape == slow.coarse_shape and fast.fine_shape == slow.fine_shape
             assert fast.image_size == slow.image_size
-            assert not fast.fine.flags.writeable          # a view of the map: writing would raise
+            assert not fast.fine.flags.writeable  # a view of the map: writing would raise
             assert np.array_equal(s.read_fine_xyz(i), item["fine_xyz"][()], equal_nan=True)
             assert s.fine_cells(i) == len(slow.fine)
             coarse = s.read_grids(i, coarse_only=True)

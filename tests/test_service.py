@@ -1,4 +1,5 @@
 """`inloc serve`: a real uvicorn server on a free loopback port, spoken to with httpx (issue 15)."""
+
 from __future__ import annotations
 
 import threading
@@ -9,11 +10,11 @@ import pytest
 httpx = pytest.importorskip("httpx")
 pytest.importorskip("fastapi")
 
+from inloc import LocalizationResult, Localizer  # noqa: E402
 from inloc.client import ServiceBusy, localize  # noqa: E402
 from inloc.datasets.inloc_layout import read_inloc_layout  # noqa: E402
 from inloc.errors import InLocError  # noqa: E402
 from inloc.geometry import pose_error  # noqa: E402
-from inloc import LocalizationResult, Localizer  # noqa: E402
 from inloc.service import create_app, running_server  # noqa: E402
 
 WAIT_S = 60  # every wait below is bounded by this
@@ -55,10 +56,14 @@ def test_localize_over_http_matches_in_process(server, tiny_building, tiny_resul
     assert {"features", "matching", "pnp", "pv", "queue_wait", "server_total"} <= set(r["timings"])
     assert r["camera"]["source"] == "given" and r["camera"]["fx"] == pytest.approx(q.camera.fx)
     # the page's images of this result, by its id (never by a path)
-    for kind, magic in (("query.jpg", b"\xff\xd8"), ("database.jpg", b"\xff\xd8"), ("rendering.jpg", b"\xff\xd8"),
-                        ("map.png", b"\x89PNG")):
+    for kind, magic in (
+        ("query.jpg", b"\xff\xd8"),
+        ("database.jpg", b"\xff\xd8"),
+        ("rendering.jpg", b"\xff\xd8"),
+        ("map.png", b"\x89PNG"),
+    ):
         resp = httpx.get(f"{server}/results/{r['id']}/{kind}", timeout=WAIT_S)
-        assert resp.status_code == 200 and resp.content[:len(magic)] == magic, kind
+        assert resp.status_code == 200 and resp.content[: len(magic)] == magic, kind
     assert httpx.get(f"{server}/results/{r['id']}", timeout=WAIT_S).json()["pose"] == r["pose"]
     assert httpx.get(f"{server}/results/{'0' * 32}/map.png", timeout=WAIT_S).status_code == 404
     assert httpx.get(f"{server}/results/{r['id']}/..%2F..%2Fetc%2Fpasswd", timeout=WAIT_S).status_code == 404
@@ -93,8 +98,12 @@ def test_request_size_limit(loc, tiny_building):
         resp = httpx.post(f"{url}/localize", files={"image": ("q.jpg", q.image_path.read_bytes())}, timeout=WAIT_S)
         assert resp.status_code == 413 and "limit" in resp.json()["detail"]
         body = b"x" * (200 * 1024)  # chunked (no Content-Length): refused while it streams in, still 413
-        resp = httpx.post(f"{url}/localize", content=(body[i:i + 8192] for i in range(0, len(body), 8192)),
-                          headers={"content-type": "multipart/form-data; boundary=b"}, timeout=WAIT_S)
+        resp = httpx.post(
+            f"{url}/localize",
+            content=(body[i : i + 8192] for i in range(0, len(body), 8192)),
+            headers={"content-type": "multipart/form-data; boundary=b"},
+            timeout=WAIT_S,
+        )
         assert resp.status_code == 413
         import cv2
 
@@ -125,8 +134,11 @@ def test_full_queue_answers_503_at_once(loc, tiny_building):
     scfg = loc.config.serve.__class__(max_waiting=1)
     answers: dict[str, int] = {}
     with running_server(create_app(blocked, serve=scfg), scfg) as url:
+
         def post(tag):
-            answers[tag] = httpx.post(f"{url}/localize", files={"image": (f"{tag}.jpg", data)}, timeout=WAIT_S).status_code
+            answers[tag] = httpx.post(
+                f"{url}/localize", files={"image": (f"{tag}.jpg", data)}, timeout=WAIT_S
+            ).status_code
 
         first = threading.Thread(target=post, args=("running",))
         first.start()

@@ -1,9 +1,9 @@
 """`inloc serve` under attack (issue 26): no request opens a file it names, Host checking, admission before
 decoding, bounded result cache, uploads in memory, slow clients cut off, plausible intrinsics, a store
 changed under the running server. Real uvicorn servers on free loopback ports; bounded waits."""
+
 from __future__ import annotations
 
-import io
 import os
 import shutil
 import socket
@@ -130,17 +130,23 @@ def test_intrinsics_numbers_four_or_nine(loc, jpeg):
     fast = _Fast(loc)
     scfg = ServeConfig()
     with running_server(create_app(fast, serve=scfg), scfg) as url:
+
         def post(intr):
-            return httpx.post(f"{url}/localize", files={"image": ("q.jpg", jpeg)}, data={"intrinsics": intr},
-                              timeout=WAIT_S)
+            return httpx.post(
+                f"{url}/localize", files={"image": ("q.jpg", jpeg)}, data={"intrinsics": intr}, timeout=WAIT_S
+            )
 
         f, cx, cy = 0.8 * w, w / 2, h / 2
         r = post(f"{f} 0 {cx}; 0 {f} {cy}; 0 0 1")
         assert r.status_code == 200 and r.json()["camera"]["source"] == "given"
         assert r.json()["camera"]["fx"] == pytest.approx(f) and r.json()["camera"]["cx"] == pytest.approx(cx)
         assert post(f"{f},{f},{cx},{cy}").status_code == 200
-        for bad, why in ((f"{f},{f},{cx}", "expected four numbers"), ("nan,1,2,3", "NaN"),
-                         (f"{f} 1 {cx} 0 {f} {cy} 0 0 1", "no skew"), ("x" * 5000, "characters")):
+        for bad, why in (
+            (f"{f},{f},{cx}", "expected four numbers"),
+            ("nan,1,2,3", "NaN"),
+            (f"{f} 1 {cx} 0 {f} {cy} 0 0 1", "no skew"),
+            ("x" * 5000, "characters"),
+        ):
             r = post(bad)
             assert r.status_code == 400 and why in r.json()["detail"] and len(r.text) < 600, (bad, r.text)
 
@@ -149,8 +155,15 @@ def test_host_header_is_checked(loc):
     scfg = ServeConfig()
     with running_server(create_app(_Fast(loc), serve=scfg), scfg) as url:
         port = url.rsplit(":", 1)[1]
-        for host, code in (("evil.example", 400), (f"evil.example:{port}", 400), (f"127.0.0.1:{port}", 200),
-                           (f"localhost:{port}", 200), ("localhost", 200), ("[::1]:1", 200), ("127.0.0.2", 400)):
+        for host, code in (
+            ("evil.example", 400),
+            (f"evil.example:{port}", 400),
+            (f"127.0.0.1:{port}", 200),
+            (f"localhost:{port}", 200),
+            ("localhost", 200),
+            ("[::1]:1", 200),
+            ("127.0.0.2", 400),
+        ):
             r = httpx.get(f"{url}/health", headers={"host": host}, timeout=WAIT_S)
             assert r.status_code == code, (host, r.text)
     scfg = ServeConfig(allowed_hosts=("inloc.lan",))
@@ -173,8 +186,9 @@ def test_full_queue_refuses_a_pixel_bomb_without_decoding_it(loc, jpeg):
     scfg = ServeConfig(max_waiting=0)
     bomb = _png(6000, 6000)
     with running_server(create_app(blocked, serve=scfg), scfg) as url:
-        th = threading.Thread(target=lambda: httpx.post(f"{url}/localize", files={"image": ("a.jpg", jpeg)},
-                                                       timeout=WAIT_S))
+        th = threading.Thread(
+            target=lambda: httpx.post(f"{url}/localize", files={"image": ("a.jpg", jpeg)}, timeout=WAIT_S)
+        )
         th.start()
         assert entered.wait(WAIT_S)
         t = time.perf_counter()
@@ -219,7 +233,7 @@ def test_health_answers_while_pixel_bombs_are_decoded(loc):
 
 
 def test_results_cache_is_bounded_in_bytes():
-    from inloc.service.app import Entry, Results, ResultRef
+    from inloc.service.app import Entry, ResultRef, Results
 
     res = Results(keep=100, max_bytes=200_000)
     ref = ResultRef("q", "failed", None, None, None)
@@ -249,7 +263,7 @@ def test_uploads_stay_in_memory(loc):
 def test_slow_clients_are_cut_off_and_cannot_hold_the_server(loc):
     scfg = ServeConfig(max_connections=8, header_timeout_s=1.5, body_timeout_s=1.5)
     with running_server(create_app(_Fast(loc), serve=scfg), scfg) as url:
-        host, port = url[len("http://"):].split(":")
+        host, port = url[len("http://") :].split(":")
         slow = []
         for _ in range(12):  # more slow clients than connections allowed
             s = socket.create_connection((host, int(port)), timeout=WAIT_S)
@@ -278,8 +292,10 @@ def test_slow_clients_are_cut_off_and_cannot_hold_the_server(loc):
             s.close()
         # a body that never completes: 408 after body_timeout_s
         s = socket.create_connection((host, int(port)), timeout=WAIT_S)
-        s.sendall(b"POST /localize HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: multipart/form-data; boundary=b\r\n"
-                  b"Content-Length: 100000\r\n\r\n--b\r\n")
+        s.sendall(
+            b"POST /localize HTTP/1.1\r\nHost: 127.0.0.1\r\nContent-Type: multipart/form-data; boundary=b\r\n"
+            b"Content-Length: 100000\r\n\r\n--b\r\n"
+        )
         t = time.perf_counter()
         got = s.recv(4096)
         assert got.startswith(b"HTTP/1.1 408") and 1.0 < time.perf_counter() - t < 5, got
@@ -307,16 +323,30 @@ def test_intrinsics_plausibility_shared_by_cli_and_service(loc, jpeg, tmp_path):
     scfg = ServeConfig()
     with running_server(create_app(_Fast(loc), serve=scfg), scfg) as url:
         w, h, _ = image_header(jpeg)
-        r = httpx.post(f"{url}/localize", files={"image": ("q.jpg", jpeg)},
-                       data={"intrinsics": f"1e9,1e9,{w / 2},{h / 2}"}, timeout=WAIT_S)
+        r = httpx.post(
+            f"{url}/localize",
+            files={"image": ("q.jpg", jpeg)},
+            data={"intrinsics": f"1e9,1e9,{w / 2},{h / 2}"},
+            timeout=WAIT_S,
+        )
         assert r.status_code == 400 and "field of view" in r.json()["detail"]
 
 
 def test_cli_layout_queries_use_the_plausibility_check(tiny_building, tiny_db, tmp_path):
     from inloc.cli import main
 
-    rc = main(["localize", str(tiny_db), "--queries", str(tiny_building), "--out", str(tmp_path / "R.txt"),
-               "--intrinsics", "1e9,1e9,10,10"])
+    rc = main(
+        [
+            "localize",
+            str(tiny_db),
+            "--queries",
+            str(tiny_building),
+            "--out",
+            str(tmp_path / "R.txt"),
+            "--intrinsics",
+            "1e9,1e9,10,10",
+        ]
+    )
     assert rc == 2
 
 
@@ -343,13 +373,16 @@ _TRUNCATE = textwrap.dedent("""
 
 
 def test_truncated_shard_is_an_error_not_sigbus(tiny_db, tmp_path):
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parents[1] / "src"),
-                                                         os.environ.get("PYTHONPATH", "")])}
+    env = {
+        **os.environ,
+        "PYTHONPATH": os.pathsep.join([str(Path(__file__).parents[1] / "src"), os.environ.get("PYTHONPATH", "")]),
+    }
     for mapped, want in (("0", 0), ("1", -7)):  # -7: SIGBUS, what the mapped reads (the CLI's) still do
         db = tmp_path / f"db{mapped}"
         shutil.copytree(tiny_db, db)
-        r = subprocess.run([sys.executable, "-c", _TRUNCATE, str(db), mapped], env=env, capture_output=True,
-                           text=True, timeout=WAIT_S)
+        r = subprocess.run(
+            [sys.executable, "-c", _TRUNCATE, str(db), mapped], env=env, capture_output=True, text=True, timeout=WAIT_S
+        )
         if mapped == "0":
             assert r.returncode == 0 and "shorter" in r.stdout, (r.returncode, r.stdout, r.stderr)
         else:

@@ -1,4 +1,5 @@
 """The synthetic building: layout read-back, ground-truth consistency, determinism, query changes."""
+
 from __future__ import annotations
 
 import hashlib
@@ -10,15 +11,31 @@ import scipy.io
 
 from inloc.cli import main as cli_main
 from inloc.datasets.inloc_layout import read_inloc_layout
-from inloc.datasets.synthetic import (PRESETS, build_building, cast, generate, load_building, make_query_specs,
-                                      render_query, render_view)
+from inloc.datasets.synthetic import (
+    PRESETS,
+    build_building,
+    cast,
+    generate,
+    load_building,
+    make_query_specs,
+    render_query,
+    render_view,
+)
 from inloc.datasets.synthetic.config import NONE
 from inloc.errors import InLocError
 from inloc.geometry import project_points
 
 # a building small enough to generate twice in a test (2 scans, 72 cutouts of 64x48, 2 queries)
-MICRO = PRESETS["tiny"].replace(name="micro", n_query_floors=1, n_confuser_floors=0, pano_width=256,
-                                cutout_size=(64, 48), n_queries=2, query_size=(64, 48), cloud_stride=4)
+MICRO = PRESETS["tiny"].replace(
+    name="micro",
+    n_query_floors=1,
+    n_confuser_floors=0,
+    pano_width=256,
+    cutout_size=(64, 48),
+    n_queries=2,
+    query_size=(64, 48),
+    cloud_stride=4,
+)
 
 
 @pytest.fixture(scope="module")
@@ -62,9 +79,9 @@ def test_xyzcut_matches_analytic_geometry(tiny):
         c = d.pose.center
         v = X - c
         r = np.linalg.norm(v, axis=1)
-        hits = cast(b.scan_scene(d.floor), c, v / r[:, None])   # independent ray cast, floor frame
+        hits = cast(b.scan_scene(d.floor), c, v / r[:, None])  # independent ray cast, floor frame
         assert np.abs(hits.t - r).max() < 2e-3, d.name
-        px, _ = project_points(d.pose, d.camera, X)               # the point belongs to its pixel
+        px, _ = project_points(d.pose, d.camera, X)  # the point belongs to its pixel
         assert np.abs(px - uv).max() < 1.5, d.name
 
 
@@ -81,14 +98,21 @@ def test_cutout_points_land_on_the_same_surface_in_the_query(tiny):
         scan = f"{q.floor}/{spec.scan_id}"
         if scan not in cache:  # pitch-0 cutouts of the query's scan (the full ring of yaws)
             names = [n for n in db if db[n].scan == scan and n.endswith("_0.jpg")]
-            cache[scan] = (np.concatenate([db[n].load_xyz().reshape(-1, 3)[::5] for n in names]),
-                           np.concatenate([db[n].load_image().reshape(-1, 3)[::5] for n in names]).astype(float))
+            cache[scan] = (
+                np.concatenate([db[n].load_xyz().reshape(-1, 3)[::5] for n in names]),
+                np.concatenate([db[n].load_image().reshape(-1, 3)[::5] for n in names]).astype(float),
+            )
         X, col = cache[scan]
-        depth_q = render_query(b, spec).depth                              # the query as generated
+        depth_q = render_query(b, spec).depth  # the query as generated
         rgb_u, depth_u = render_view(b.scan_scene(q.floor), spec.camera, spec.pose)  # unchanged building
-        px, z = project_points(q.pose, q.camera, X)                       # the pose read from the files
-        inside = (z > 0.1) & (px[:, 0] > -0.5) & (px[:, 0] < q.camera.width - 0.5) & \
-                 (px[:, 1] > -0.5) & (px[:, 1] < q.camera.height - 0.5)
+        px, z = project_points(q.pose, q.camera, X)  # the pose read from the files
+        inside = (
+            (z > 0.1)
+            & (px[:, 0] > -0.5)
+            & (px[:, 0] < q.camera.width - 0.5)
+            & (px[:, 1] > -0.5)
+            & (px[:, 1] < q.camera.height - 0.5)
+        )
         assert inside.sum() > 1000, q.name
         iu, iv = np.round(px[inside]).astype(int).T
         same = np.abs(depth_q[iv, iu] - z[inside]) < 0.02
@@ -177,8 +201,12 @@ def test_errors_and_cli(tmp_path, tiny_building):
 
 def _floor_textures(b, name):
     f = b.floor(name)
-    return {int(m) for it in f.structure + f.furniture + b.query_furniture.get(name, []) for m in np.unique(it.mat)
-            if m >= 0}
+    return {
+        int(m)
+        for it in f.structure + f.furniture + b.query_furniture.get(name, [])
+        for m in np.unique(it.mat)
+        if m >= 0
+    }
 
 
 def test_per_query_floor_decor_shares_no_texture():

@@ -1,4 +1,5 @@
 """Library thread pools: a pool thread computes what the pinned calling thread computes."""
+
 from __future__ import annotations
 
 import faiss

@@ -1,4 +1,5 @@
 """DensePV: renderer, DenseRootSIFT reference, PV score, acceptance rule."""
+
 from __future__ import annotations
 
 import cv2
@@ -9,12 +10,19 @@ from scipy.spatial.transform import Rotation
 
 from inloc import kernels
 from inloc.config import AcceptanceConfig, PVConfig, get_config
+from inloc.datasets.model import ArrayPoints, DatabaseImage, Scan
 from inloc.errors import InLocError
 from inloc.features.dense_sift import dense_sift
 from inloc.geometry import Camera, Pose, look_at
-from inloc.verify import (CandidateEvidence, decide, pv_score, render_points, render_scale, select_best,
-                          verify_candidates)
-from inloc.datasets.model import ArrayPoints, DatabaseImage, Scan
+from inloc.verify import (
+    CandidateEvidence,
+    decide,
+    pv_score,
+    render_points,
+    render_scale,
+    select_best,
+    verify_candidates,
+)
 from inloc.verify.points import CandidatePoints, ScanCache, fuse
 from inloc.verify.render import fill_holes
 
@@ -104,8 +112,9 @@ def test_render_colours_match_a_per_point_zbuffer():
     order (what frustum culling keeps by preserving the stored order): a per-point loop as reference."""
     rng = np.random.default_rng(4)
     cam = Camera(40, 40, 15.5, 11.5, 32, 24)
-    xyz = np.concatenate([rng.uniform([-1, -1, 1], [1, 1, 3], (3000, 3)),
-                          np.tile([[0.1, 0.05, 2.0]], (5, 1))]).astype(np.float32)  # 5 points at one depth
+    xyz = np.concatenate([rng.uniform([-1, -1, 1], [1, 1, 3], (3000, 3)), np.tile([[0.1, 0.05, 2.0]], (5, 1))]).astype(
+        np.float32
+    )  # 5 points at one depth
     rgb = rng.integers(0, 256, xyz.shape, dtype=np.uint8)
     for splat in (1, 3):
         r = render_points(xyz, rgb, Pose.identity(), cam, splat=splat)
@@ -164,9 +173,16 @@ def test_render_scale():
 def test_gt_pose_scores_higher_than_perturbed(room):
     xyz, rgb, cam, pose, img = room
     cfg = PVConfig()
-    cands = [pose, perturb(pose, dt=(0.5, 0, 0)), perturb(pose, dt=(0, 0, 0.5)), perturb(pose, dt=(0, -0.5, 0)),
-             perturb(pose, rotvec_deg=(0, 10, 0)), perturb(pose, rotvec_deg=(10, 0, 0)),
-             perturb(pose, rotvec_deg=(0, 0, 10)), None]
+    cands = [
+        pose,
+        perturb(pose, dt=(0.5, 0, 0)),
+        perturb(pose, dt=(0, 0, 0.5)),
+        perturb(pose, dt=(0, -0.5, 0)),
+        perturb(pose, rotvec_deg=(0, 10, 0)),
+        perturb(pose, rotvec_deg=(10, 0, 0)),
+        perturb(pose, rotvec_deg=(0, 0, 10)),
+        None,
+    ]
     res = verify_candidates(img, cam, cands, [(xyz, rgb)] * len(cands), cfg)
     scores = [r.score for r in res]
     assert select_best(res) == 0
@@ -262,14 +278,16 @@ def _reference_dense_sift(gray, bin_size, step, sigma, thr, contrast="l2"):
     if sigma:
         rad = (int(round(sigma * 8 + 1)) | 1) // 2  # OpenCV's kernel support for float images
         x = np.arange(-rad, rad + 1)
-        k = np.exp(-x**2 / (2 * sigma**2))
+        k = np.exp(-(x**2) / (2 * sigma**2))
         k /= k.sum()
         pad = np.pad(g, rad, mode="edge")
-        g = np.array([[np.sum(pad[i:i + 2 * rad + 1, j + rad] * k) for j in range(g.shape[1])]
-                      for i in range(g.shape[0])])  # vertical
+        g = np.array(
+            [[np.sum(pad[i : i + 2 * rad + 1, j + rad] * k) for j in range(g.shape[1])] for i in range(g.shape[0])]
+        )  # vertical
         pad = np.pad(g, rad, mode="edge")
-        g = np.array([[np.sum(pad[i + rad, j:j + 2 * rad + 1] * k) for j in range(g.shape[1])]
-                      for i in range(g.shape[0])])  # horizontal
+        g = np.array(
+            [[np.sum(pad[i + rad, j : j + 2 * rad + 1] * k) for j in range(g.shape[1])] for i in range(g.shape[0])]
+        )  # horizontal
     H, W = g.shape
     gx, gy = np.zeros_like(g), np.zeros_like(g)
     for y in range(H):
@@ -285,7 +303,7 @@ def _reference_dense_sift(gray, bin_size, step, sigma, thr, contrast="l2"):
             m = np.hypot(gx[y, x], gy[y, x])
             planes[b % 8, y, x] += m * (1 - f)
             planes[(b + 1) % 8, y, x] += m * f
-    win = np.exp(-(np.arange(4) - 1.5) ** 2 / (2 * 2.0**2))
+    win = np.exp(-((np.arange(4) - 1.5) ** 2) / (2 * 2.0**2))
     descs, norms = {}, {}
     for y0 in range(0, H - 3 * bin_size, step):
         for x0 in range(0, W - 3 * bin_size, step):
@@ -311,10 +329,11 @@ def _reference_dense_sift(gray, bin_size, step, sigma, thr, contrast="l2"):
     return descs, norms
 
 
-@pytest.mark.parametrize("shape,bin_size,step,contrast", [((38, 41), 8, 4, "l2"), ((23, 30), 4, 3, "l2"),
-                                                          ((38, 41), 8, 4, "mass")])
+@pytest.mark.parametrize(
+    "shape,bin_size,step,contrast", [((38, 41), 8, 4, "l2"), ((23, 30), 4, 3, "l2"), ((38, 41), 8, 4, "mass")]
+)
 def test_dense_rootsift_matches_reference(shape, bin_size, step, contrast):
-    yy, xx = np.mgrid[:shape[0], :shape[1]].astype(np.float32)
+    yy, xx = np.mgrid[: shape[0], : shape[1]].astype(np.float32)
     img = 0.5 + 0.3 * np.sin(xx / 3.1 + yy / 5.3) * np.cos(yy / 2.3) + 0.2 * ((xx // 7 + yy // 5) % 2)
     img[:, :4] = 0.4  # a flat strip: low-contrast descriptors are zeroed below
     sigma = bin_size / 6
@@ -337,10 +356,15 @@ def test_orientation_planes_bit_identical_to_plain_scatter():
     database, do not change with the faster code. Gradients pointing exactly along bins (and a flat image)
     are included."""
     from inloc.features.dense_sift import N_ORI, orientation_planes
+
     rng = np.random.default_rng(5)
     yy, xx = np.mgrid[:61, :83].astype(np.float32)
-    imgs = [rng.random((61, 83), dtype=np.float32), np.round(rng.random((61, 83)) * 3).astype(np.float32) / 3,
-            (xx + yy) / 100, np.full((61, 83), 0.5, np.float32)]
+    imgs = [
+        rng.random((61, 83), dtype=np.float32),
+        np.round(rng.random((61, 83)) * 3).astype(np.float32) / 3,
+        (xx + yy) / 100,
+        np.full((61, 83), 0.5, np.float32),
+    ]
     for img in imgs:
         for sigma in (None, 8 / 6):
             ours = orientation_planes(img, sigma)
@@ -394,8 +418,15 @@ def test_acceptance_rules():
     # disabled (paper preset): always the best pose
     assert decide(lone, get_config("paper").acceptance).accepted
     # without PV scores (or with DensePV disabled) the best is the candidate with most inliers
-    assert decide([_ev(p, n=20, pv=0), _ev(far, n=50, pv=0)], AcceptanceConfig(min_agreeing=1, min_pv_margin=1.0)).best_index == 1
-    d = decide([_ev(p, n=20, pv=2.0), _ev(far, n=50, pv=1.0)], AcceptanceConfig(min_agreeing=1, min_pv_score=5), use_pv=False)
+    assert (
+        decide(
+            [_ev(p, n=20, pv=0), _ev(far, n=50, pv=0)], AcceptanceConfig(min_agreeing=1, min_pv_margin=1.0)
+        ).best_index
+        == 1
+    )
+    d = decide(
+        [_ev(p, n=20, pv=2.0), _ev(far, n=50, pv=1.0)], AcceptanceConfig(min_agreeing=1, min_pv_score=5), use_pv=False
+    )
     assert d.best_index == 1 and d.accepted
 
 
@@ -405,8 +436,11 @@ def test_acceptance_defaults_reject_scattered_wrong_poses():
     cfg = get_config().acceptance
     agree = [_ev(p, pv=2.0), _ev(perturb(p, dt=(0.1, 0, 0)), pv=1.9), _ev(perturb(p, dt=(2, 0, 0)), pv=1.4)]
     assert decide(agree, cfg).accepted
-    scattered = [_ev(p, pv=2.0, ratio=0.1), _ev(perturb(p, dt=(2, 0, 0)), pv=1.5, ratio=0.1),
-                 _ev(perturb(p, dt=(0, 2, 0)), pv=1.4, ratio=0.1)]
+    scattered = [
+        _ev(p, pv=2.0, ratio=0.1),
+        _ev(perturb(p, dt=(2, 0, 0)), pv=1.5, ratio=0.1),
+        _ev(perturb(p, dt=(0, 2, 0)), pv=1.4, ratio=0.1),
+    ]
     assert not decide(scattered, cfg).accepted
     # ... unless its own inlier ratio is strong (acceptance.strong_inlier_ratio)
     strong = [_ev(p, pv=2.0, ratio=0.5)] + scattered[1:]
@@ -421,8 +455,9 @@ def test_near_duplicate_views_are_one_vote():
     p = look_at([1, 1, 1], [3, 2, 1])
     db0 = look_at([4, 3, 1], [0, 0, 1])
     dups = [perturb(db0, dt=(0.03 * k, 0.01, 0), rotvec_deg=(0, 1.5 * k, 0)) for k in range(3)]  # consecutive frames
-    cfg = AcceptanceConfig(min_agreeing=2, strong_inlier_ratio=float("inf"), distinct_views="pose",
-                           same_view_m=0.5, same_view_deg=30.0)
+    cfg = AcceptanceConfig(
+        min_agreeing=2, strong_inlier_ratio=float("inf"), distinct_views="pose", same_view_m=0.5, same_view_deg=30.0
+    )
     poses = [p, perturb(p, dt=(0.05, 0, 0)), perturb(p, dt=(0, 0.05, 0))]
     ev = [_ev(q, ratio=0.05, pv=1.8 - 0.1 * k, db_pose=d) for k, (q, d) in enumerate(zip(poses, dups))]
     d = decide(ev, cfg)
@@ -431,8 +466,10 @@ def test_near_duplicate_views_are_one_vote():
     assert decide(ev, AcceptanceConfig(**{**cfg.__dict__, "distinct_views": "image"})).accepted
     # distinct views: 2 m apart, or at the same place but looking 90 deg away
     far = perturb(db0, dt=(2.0, 0, 0))
-    turned = Pose(Rotation.from_euler("y", 90, degrees=True).as_matrix() @ db0.R,
-                  Rotation.from_euler("y", 90, degrees=True).as_matrix() @ db0.t)
+    turned = Pose(
+        Rotation.from_euler("y", 90, degrees=True).as_matrix() @ db0.R,
+        Rotation.from_euler("y", 90, degrees=True).as_matrix() @ db0.t,
+    )
     assert np.allclose(turned.center, db0.center)
     for other in (far, turned):
         ev2 = [ev[0], _ev(poses[1], ratio=0.05, pv=1.7, db_pose=other)]
@@ -453,13 +490,18 @@ def test_near_duplicate_views_are_one_vote():
 
 
 def test_cutouts_of_one_scan_are_one_view():
-    """"scan_or_pose" (default): the cutouts of one panorama are one capture whatever their directions
+    """ "scan_or_pose" (default): the cutouts of one panorama are one capture whatever their directions
     (30 or 90 deg apart); other scans count as views by the pose rule, so an RGB-D recording (one frame =
     one scan) still merges near-duplicate frames and keeps frames metres apart distinct."""
     p = look_at([1, 1, 1], [3, 2, 1])
     db0 = look_at([4, 3, 1], [0, 0, 1])
-    yawed = [Pose(Rotation.from_euler("y", a, degrees=True).as_matrix() @ db0.R,
-                  Rotation.from_euler("y", a, degrees=True).as_matrix() @ db0.t) for a in (0, 30.5, 90)]
+    yawed = [
+        Pose(
+            Rotation.from_euler("y", a, degrees=True).as_matrix() @ db0.R,
+            Rotation.from_euler("y", a, degrees=True).as_matrix() @ db0.t,
+        )
+        for a in (0, 30.5, 90)
+    ]
     poses = [p, perturb(p, dt=(0.05, 0, 0)), perturb(p, dt=(0, 0.05, 0))]
     ev = [_ev(q, ratio=0.05, pv=1.8 - 0.1 * k, db_pose=d, scan="F1/000") for k, (q, d) in enumerate(zip(poses, yawed))]
     cfg = AcceptanceConfig(min_agreeing=2, strong_inlier_ratio=float("inf"), strong_coverage=float("inf"))
@@ -502,7 +544,9 @@ def test_coverage_gates():
     assert "cover" in decide(lone, AcceptanceConfig(min_agreeing=1, min_coverage=0.5)).reason
     cfg = AcceptanceConfig(min_agreeing=2, strong_inlier_ratio=float("inf"), strong_coverage=float("inf"))
     assert "lone pose" in decide(lone, cfg).reason
-    assert decide(lone, AcceptanceConfig(min_agreeing=2, strong_inlier_ratio=float("inf"), strong_coverage=0.4)).accepted
+    assert decide(
+        lone, AcceptanceConfig(min_agreeing=2, strong_inlier_ratio=float("inf"), strong_coverage=0.4)
+    ).accepted
 
 
 # ----------------------------------------------------------------------------- point sources
@@ -515,7 +559,7 @@ def test_fuse_keeps_proportional_prefixes_of_shuffled_scans():
     scans = {"a": _scan("a", "F1", 3000, 0), "b": _scan("b", "F1", 1000, 1e5)}
     cache = ScanCache(scans, capacity=1)
     a, b = cache.get("a"), cache.get("b")
-    assert len(cache._cache) == 1                                 # LRU bound
+    assert len(cache._cache) == 1  # LRU bound
     assert sorted(map(tuple, a[0])) == sorted(map(tuple, scans["a"].load()[0]))  # a permutation
     assert not np.array_equal(a[0], scans["a"].load()[0])
     assert np.array_equal(ScanCache(scans, 4).get("a")[0], a[0])  # deterministic
@@ -529,11 +573,12 @@ def test_candidate_points_nearby_scans_of_the_same_floor():
     cam = Camera.from_fov(32, 24, 60)
     mk = lambda n, scan, floor, x: DatabaseImage(n, None, cam, look_at([x, 0, 0], [x, 5, 0]), floor, scan, None)  # noqa: E731
     db = [mk("a0", "a", "F1", 0.0), mk("b0", "b", "F1", 1.0), mk("c0", "c", "F1", 4.0), mk("d0", "d", "F2", 0.5)]
-    scans = {s: _scan(s, f, 100, 1000 * k) for k, (s, f) in enumerate([("a", "F1"), ("b", "F1"), ("c", "F1"),
-                                                                       ("d", "F2")])}
+    scans = {
+        s: _scan(s, f, 100, 1000 * k) for k, (s, f) in enumerate([("a", "F1"), ("b", "F1"), ("c", "F1"), ("d", "F2")])
+    }
     cfg = PVConfig(point_source="nearby", nearby_radius_m=1.5, max_points=10**6)
     pts = CandidatePoints(scans, db, cfg)
-    xyz, _ = pts(db[0], db[0].pose)                               # a + b (c is 4 m away, d another floor)
+    xyz, _ = pts(db[0], db[0].pose)  # a + b (c is 4 m away, d another floor)
     assert len(xyz) == 200 and set(np.unique(xyz[:, 0] // 1000)) == {0, 1}
     assert len(CandidatePoints(scans, db, PVConfig(point_source="scan"))(db[0], db[0].pose)[0]) == 100
     with pytest.raises(InLocError, match="point_source"):  # a bad choice is stopped by the config check
@@ -546,7 +591,7 @@ def test_frustum_culling_renders_the_same_image(room):
     points; NaN points are never rendered."""
     xyz, rgb, cam, _, _ = room
     xyz = xyz.copy()
-    xyz[::997] = np.nan                                            # a few broken points
+    xyz[::997] = np.nan  # a few broken points
     rng = np.random.default_rng(3)
     db = [DatabaseImage("a0", None, cam, look_at([2, 2, 1], [3, 2, 1]), "F1", "a", None)]
     scans = {"a": Scan("a", "F1", ArrayPoints(xyz, rgb))}
@@ -563,20 +608,21 @@ def test_frustum_culling_renders_the_same_image(room):
             assert np.allclose(ra.depth[ra.mask], rb.depth[ra.mask], rtol=1e-5)
             assert len(b[0]) <= len(a[0]) and np.isfinite(b[0]).all()
             kept.append(len(b[0]) / len(a[0]))
-        assert np.median(kept) < 0.6                               # a 60 deg camera sees part of the room
+        assert np.median(kept) < 0.6  # a 60 deg camera sees part of the room
 
 
 def test_culled_points_keep_their_stored_order_for_few_and_many_cells():
     """``culled`` returns the points of the visible cells among the first k in stored order, both when it
     sorts the few selected positions and when it marks many in a mask (``SORT_BELOW_FRACTION``)."""
     from inloc.verify import points as P
+
     rng = np.random.default_rng(5)
     xyz = rng.uniform(0, 4, (40_000, 3)).astype(np.float32)
     rgb = rng.integers(0, 256, xyz.shape, dtype=np.uint8)
     cells = P.bin_points(xyz, 10)
     cell_of = np.empty(len(xyz), np.int64)
     for c in range(cells.n_cells + 1):
-        cell_of[cells.order[cells.start[c]:cells.start[c + 1]]] = c
+        cell_of[cells.order[cells.start[c] : cells.start[c + 1]]] = c
     shares = []
     for n_visible in (1, 3, 40, 300):
         visible = np.sort(rng.choice(cells.occupied, n_visible, replace=False))
@@ -594,6 +640,7 @@ def test_culled_points_keep_their_stored_order_for_few_and_many_cells():
 
 def test_culling_cells_round_trip_and_stored_cells_are_used(room):
     from inloc.verify.points import Cells, bin_points
+
     xyz, rgb, cam, _, _ = room
     c = bin_points(xyz, 8)
     d = Cells.from_arrays(c.arrays())
@@ -605,7 +652,7 @@ def test_culling_cells_round_trip_and_stored_cells_are_used(room):
     cache = ScanCache(scans, 2, stored=lambda s: (xyz, rgb), stored_cells=lambda s: calls.append(s) or c.arrays())
     assert cache.get("a")[0] is xyz
     assert cache.cells("a", 8) is not c and np.array_equal(cache.cells("a", 8).order, c.order)
-    assert calls == ["a"]              # read once, then cached
+    assert calls == ["a"]  # read once, then cached
     assert cache.cells("a", 6).grid == 6  # another grid: binned here
 
 
@@ -613,6 +660,7 @@ def test_dense_sift_where_gives_the_same_descriptors():
     """``dense_sift(where=...)`` (DensePV computes only descriptors centred in the mask): the wanted ones are
     bit-identical to the full grid's, the others 0."""
     from inloc.features.dense_sift import descriptor_centres
+
     rng = np.random.default_rng(2)
     g = cv2.GaussianBlur(rng.random((97, 131)).astype(np.float32), (0, 0), 1.5)
     for contrast, thr in (("mass", 0.005), ("l2", 0.5)):

@@ -1,4 +1,5 @@
 """VGG16-NetVLAD: both published weight layouts load and match an independent reference computation."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -10,7 +11,7 @@ import torch.nn.functional as F
 from inloc.errors import InLocError
 from inloc.features.vgg16 import IMAGENET_MEAN, IMAGENET_STD, load_netvlad, random_weights
 
-SMALL = dict(width_div=8, clusters=8)      # widths 8..64, D = 64, K = 8: fast, same code paths
+SMALL = dict(width_div=8, clusters=8)  # widths 8..64, D = 64, K = 8: fast, same code paths
 IMG = (np.add.outer(np.arange(64), np.arange(96))[:, :, None] * np.array([1, 2, 3]) % 256).astype(np.uint8)
 IMG = (IMG.astype(int) + np.random.default_rng(0).integers(0, 40, IMG.shape)).clip(0, 255).astype(np.uint8)
 
@@ -34,8 +35,13 @@ def _file_arrays(fmt: str, path):
     W = None
     if "WPCA.0.weight" in ck:
         W = (ck["WPCA.0.weight"].numpy()[:, :, 0, 0], ck["WPCA.0.bias"].numpy())
-    return (convs, ck["pool.conv.weight"].numpy().reshape(K, -1), ck["pool.centroids"].numpy(), W,
-            (np.array(IMAGENET_MEAN), np.array(IMAGENET_STD), 1 / 255))
+    return (
+        convs,
+        ck["pool.conv.weight"].numpy().reshape(K, -1),
+        ck["pool.centroids"].numpy(),
+        W,
+        (np.array(IMAGENET_MEAN), np.array(IMAGENET_STD), 1 / 255),
+    )
 
 
 def _reference(fmt, path, img, centroid_sign=None, flatten=None):
@@ -44,7 +50,7 @@ def _reference(fmt, path, img, centroid_sign=None, flatten=None):
     centroids = -cents if (centroid_sign or ("neg" if fmt == "matlab" else "pos")) == "neg" else cents
     flatten = flatten or ("D" if fmt == "matlab" else "K")
     x = torch.tensor(((img * scale - mean) / std).transpose(2, 0, 1)[None], dtype=torch.float64)
-    pools_after = {1, 3, 6, 9}          # VGG16: pool after conv1_2, conv2_2, conv3_3, conv4_3
+    pools_after = {1, 3, 6, 9}  # VGG16: pool after conv1_2, conv2_2, conv3_3, conv4_3
     conv3 = None
     for i, (w, b) in enumerate(convs):
         x = F.conv2d(x, torch.tensor(w, dtype=torch.float64), torch.tensor(b, dtype=torch.float64), padding=1)
@@ -57,13 +63,13 @@ def _reference(fmt, path, img, centroid_sign=None, flatten=None):
     f = x[0].numpy()
     f = f / np.linalg.norm(f, axis=0, keepdims=True)
     D = f.shape[0]
-    X = f.reshape(D, -1).T                                   # (N, D)
+    X = f.reshape(D, -1).T  # (N, D)
     s = X @ assign.T
     a = np.exp(s - s.max(1, keepdims=True))
     a /= a.sum(1, keepdims=True)
     V = np.zeros((len(centroids), D))
     for k in range(len(centroids)):
-        V[k] = (a[:, k:k + 1] * (X - centroids[k])).sum(0)
+        V[k] = (a[:, k : k + 1] * (X - centroids[k])).sum(0)
         V[k] /= np.linalg.norm(V[k])
     v = (V.T if flatten == "D" else V).ravel()
     v /= np.linalg.norm(v)
@@ -75,10 +81,11 @@ def _reference(fmt, path, img, centroid_sign=None, flatten=None):
 
 @pytest.mark.parametrize("fmt,whiten", [("matlab", 32), ("pytorch", None), ("pytorch", 48)])
 def test_loader_matches_reference(tmp_path, fmt, whiten):
-    path = random_weights(fmt, tmp_path / ("w.mat" if fmt == "matlab" else "w.pth.tar"), seed=3,
-                          whiten_dim=whiten, **SMALL)
-    torch.load(str(path), weights_only=True) if fmt == "pytorch" else None   # loadable safely
-    model = load_netvlad(path)                                               # fmt from the extension
+    path = random_weights(
+        fmt, tmp_path / ("w.mat" if fmt == "matlab" else "w.pth.tar"), seed=3, whiten_dim=whiten, **SMALL
+    )
+    torch.load(str(path), weights_only=True) if fmt == "pytorch" else None  # loadable safely
+    model = load_netvlad(path)  # fmt from the extension
     assert model.fmt == fmt
     out = model.forward_all(IMG)
     ref = _reference(fmt, path, IMG)
@@ -89,7 +96,7 @@ def test_loader_matches_reference(tmp_path, fmt, whiten):
     np.testing.assert_allclose(np.linalg.norm(out["conv5"], axis=0), 1, atol=1e-5)
     for k in ("conv3", "conv5", "global"):
         np.testing.assert_allclose(out[k], ref[k], atol=2e-4, err_msg=k)
-    np.testing.assert_array_equal(model.forward_all(IMG)["global"], out["global"])   # deterministic
+    np.testing.assert_array_equal(model.forward_all(IMG)["global"], out["global"])  # deterministic
 
 
 def test_matlab_centroid_sign_and_d_major_flattening(tmp_path):

@@ -9,6 +9,7 @@ A query in only one of the logs is a difference. Prints one line per differing q
 (``40/40 records identical``); exits 0 when every record is identical, 1 otherwise (2: unreadable input).
 Used by tools/refactor_check.sh.
 """
+
 from __future__ import annotations
 
 import argparse
@@ -26,8 +27,12 @@ def diff(a, b, path: str = "") -> list[str]:
     if isinstance(a, dict):
         if not isinstance(b, dict):
             return [path]
-        return [d for k in a if k != "timings"
-                for d in ([f"{path}/{k} (missing)"] if k not in b else diff(a[k], b[k], f"{path}/{k}"))]
+        return [
+            d
+            for k in a
+            if k != "timings"
+            for d in ([f"{path}/{k} (missing)"] if k not in b else diff(a[k], b[k], f"{path}/{k}"))
+        ]
     if isinstance(a, list):
         if not isinstance(b, list) or len(a) != len(b):
             return [f"{path} (length)"]
@@ -70,8 +75,10 @@ def main() -> int:
     same, total, lines, extra = compare(old, new, a.show)
     for line in lines:
         print(line)
-    print(f"{same}/{total} records identical (every field of the old log, timings excluded); "
-          f"fields only in the new log: {sorted(extra) or 'none'}")
+    print(
+        f"{same}/{total} records identical (every field of the old log, timings excluded); "
+        f"fields only in the new log: {sorted(extra) or 'none'}"
+    )
     return 0 if same == total and total > 0 else 1
 
 

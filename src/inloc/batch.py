@@ -11,6 +11,7 @@ must not lie inside a database folder, and a log being resumed must have been ma
 and database (its header, ``inloc.runlog``). A query whose image file changed since its record (sha256) runs
 again.
 """
+
 from __future__ import annotations
 
 import contextlib
@@ -68,13 +69,22 @@ def check_outputs(*paths: str | Path | None) -> None:
             continue
         for d in Path(p).resolve().parents:
             if (d / "build.json").is_file() and (d / "names.json").is_file():
-                raise InLocError(f"--out is inside the database folder {d}: it would overwrite the database's "
-                                 "own files; write the results elsewhere", p)
+                raise InLocError(
+                    f"--out is inside the database folder {d}: it would overwrite the database's "
+                    "own files; write the results elsewhere",
+                    p,
+                )
 
 
-def run_batch(queries: Sequence[Query], backend: Backend, config: Config, results_path: str | Path | None = None,
-              log_path: str | Path | None = None, progress: bool = True,
-              database: dict | None = None) -> list[LocalizationResult]:
+def run_batch(
+    queries: Sequence[Query],
+    backend: Backend,
+    config: Config,
+    results_path: str | Path | None = None,
+    log_path: str | Path | None = None,
+    progress: bool = True,
+    database: dict | None = None,
+) -> list[LocalizationResult]:
     """Results of ``queries`` (in their order) computed by ``backend``; one failure never stops the batch.
 
     Writes the submission file (localized queries only, as the benchmark expects; rewritten whole, atomically,
@@ -90,7 +100,7 @@ def run_batch(queries: Sequence[Query], backend: Backend, config: Config, result
         encode_name(q.name)  # a name the results file cannot hold stops the batch now, not after it
     check_outputs(results_path, log_path)
     header = make_header(config.to_dict(), database)
-    with (RunLog(log_path, header) if log_path is not None else contextlib.nullcontext()) as log:
+    with RunLog(log_path, header) if log_path is not None else contextlib.nullcontext() as log:
         done = dict(log.done) if log is not None else {}
         sha = {q.name: query_sha256(q) for q in queries} if log is not None else {}
         todo = [q for q in queries if q.name not in done or _changed(done[q.name], sha.get(q.name))]
@@ -121,26 +131,40 @@ def _changed(record: LocalizationResult, sha: str | None) -> bool:
     return record.query_sha256 is not None and record.query_sha256 != sha
 
 
-def localize_batch(localizer: "Localizer", queries: Sequence[Query], results_path: str | Path | None = None,
-                   log_path: str | Path | None = None, progress: bool = True,
-                   workers: int = 1) -> list[LocalizationResult]:
+def localize_batch(
+    localizer: "Localizer",
+    queries: Sequence[Query],
+    results_path: str | Path | None = None,
+    log_path: str | Path | None = None,
+    progress: bool = True,
+    workers: int = 1,
+) -> list[LocalizationResult]:
     """``run_batch`` with ``local_backend(localizer, workers)``: ``workers`` > 1 runs that many streams on
     ``num_threads=1``, this process and ``workers - 1`` local processes with their own Localizer (results
     identical to one process; the log is in completion order)."""
     localizer.store.check_shards()  # a damaged store stops the batch before its first query
-    return run_batch(queries, local_backend(localizer, workers), localizer.config, results_path, log_path, progress,
-                     database=localizer.store.identity())
+    return run_batch(
+        queries,
+        local_backend(localizer, workers),
+        localizer.config,
+        results_path,
+        log_path,
+        progress,
+        database=localizer.store.identity(),
+    )
 
 
 def local_backend(localizer: "Localizer", workers: int = 1) -> Backend:
     """Results as they finish: here, or on ``workers`` streams: this process (a thread on the Localizer's
     caches with ``num_threads=1``: it starts at once, while the others start up) and ``workers - 1`` local
     processes. Each stream takes the next query when it is free."""
+
     def run(queries: Sequence[Query]) -> Iterator[LocalizationResult]:
         if workers <= 1 or len(queries) <= 1:
             yield from (localizer.localize(q) for q in queries)
             return
         yield from _streams(localizer, queries, workers)
+
     return run
 
 
@@ -164,8 +188,9 @@ def _streams(localizer: "Localizer", queries: Sequence[Query], workers: int) -> 
         try:
             r = LocalizationResult.from_json(f.result())
         except Exception as e:  # a lost worker process: that query fails (re-run on resume)
-            r = LocalizationResult(q.name, "failed", reason=f"worker process failed: {type(e).__name__}: {e}",
-                                   evidence={TASK_FAILED: True})
+            r = LocalizationResult(
+                q.name, "failed", reason=f"worker process failed: {type(e).__name__}: {e}", evidence={TASK_FAILED: True}
+            )
         done.put(r)
         submit()
 
@@ -177,14 +202,16 @@ def _streams(localizer: "Localizer", queries: Sequence[Query], workers: int) -> 
         try:
             pool.submit(_worker_localize, q).add_done_callback(lambda f, q=q: remote(f, q))
         except RuntimeError as e:  # the pool is broken or shut down: this query fails, the stream ends
-            done.put(LocalizationResult(q.name, "failed", reason=f"worker pool failed: {e}",
-                                        evidence={TASK_FAILED: True}))
+            done.put(
+                LocalizationResult(q.name, "failed", reason=f"worker pool failed: {e}", evidence={TASK_FAILED: True})
+            )
             done.put(None)
 
     n_proc = min(workers, len(queries)) - 1
     init = (type(localizer), str(localizer.store.root), cfg, localizer.dataset)
-    with ProcessPoolExecutor(n_proc, mp_context=multiprocessing.get_context("spawn"),
-                             initializer=_init_worker, initargs=init) as pool:
+    with ProcessPoolExecutor(
+        n_proc, mp_context=multiprocessing.get_context("spawn"), initializer=_init_worker, initargs=init
+    ) as pool:
         here = threading.Thread(target=local, daemon=True)
         try:
             streams = 2 * n_proc  # two queries queued per process: it never waits for the next one

@@ -6,6 +6,7 @@ shards (``compute_shard``, on a pluggable shard mapper: this process, local work
 ``inloc.distributed``), then every scan's DensePV points, then the final global descriptors
 (``learn_whitening`` / ``whiten``) and the retrieval index. Resumable at every step.
 """
+
 from __future__ import annotations
 
 import multiprocessing
@@ -39,14 +40,18 @@ from .verify.points import bin_points, check_scans, shuffled
 # anywhere and yields (shard index, records) in any order; the build's process writes them
 ShardMapper = Callable[[list, Config, GlobalDescriber], Iterator[tuple[int, list]]]
 
+
 def _check_same_config(store: Store, config: Config) -> None:
     if store.config_path.is_file():
         old = store.read_config().to_dict()
         new = config.to_dict()
         feat = lambda d: (d["retrieval"]["method"], d["retrieval"]["densevlad"], d["dense"], d["image"])  # noqa: E731
         if feat(old) != feat(new):  # query-time settings (top_k, thresholds) may change freely
-            raise InLocError("an unfinished or finished build with different feature settings is here; "
-                             "use another --out or delete it", store.root)
+            raise InLocError(
+                "an unfinished or finished build with different feature settings is here; "
+                "use another --out or delete it",
+                store.root,
+            )
 
 
 def load_cnn(config: Config):
@@ -72,14 +77,20 @@ def describe_image(rgb: np.ndarray, config: Config, describer, cnn, raw: bool, t
     glob = None
     if cnn is not None:
         maps = cnn.forward_all(cnn_input(rgb, config))
-        g = grids_from_cnn_maps(maps["conv3"], maps["conv5"], (rgb.shape[1], rgb.shape[0]), config.dense) \
-            if config.dense.kind == "vgg16" else extract_grids(rgb, config.dense)
+        g = (
+            grids_from_cnn_maps(maps["conv3"], maps["conv5"], (rgb.shape[1], rgb.shape[0]), config.dense)
+            if config.dense.kind == "vgg16"
+            else extract_grids(rgb, config.dense)
+        )
         glob = np.asarray(maps["global"], np.float32) if config.retrieval.method == "netvlad" else None
     memo = SiftMemo()
     vlad = glob is None and isinstance(describer, DenseVLAD)
     if threads > 1:
-        memo.prefetch((grid_sift_requests(rgb, config.dense) if cnn is None else [])
-                      + (describer.sift_requests(rgb) if vlad else []), threads)
+        memo.prefetch(
+            (grid_sift_requests(rgb, config.dense) if cnn is None else [])
+            + (describer.sift_requests(rgb) if vlad else []),
+            threads,
+        )
     if cnn is None:
         g = extract_grids(rgb, config.dense, memo=memo)
     if glob is None:
@@ -88,9 +99,16 @@ def describe_image(rgb: np.ndarray, config: Config, describer, cnn, raw: bool, t
     return g, glob
 
 
-def build_database(source: str | Path | SourceSpec | Dataset, config: Config | str = "default",
-                   out_dir: str | Path = "db", shard_size: int = 32, progress: bool = True,
-                   max_shards: int | None = None, map_shards=None, workers: int = 1) -> Store:
+def build_database(
+    source: str | Path | SourceSpec | Dataset,
+    config: Config | str = "default",
+    out_dir: str | Path = "db",
+    shard_size: int = 32,
+    progress: bool = True,
+    max_shards: int | None = None,
+    map_shards=None,
+    workers: int = 1,
+) -> Store:
     """Compute and persist everything localization needs. Resumable: re-running the same call after an
     interruption continues with the first missing shard. ``max_shards`` stops early (tests of resumption).
 
@@ -127,11 +145,10 @@ def build_database(source: str | Path | SourceSpec | Dataset, config: Config | s
     todo = [i for i in range(n_shards) if not store.shard_path(i).is_file()]
     if max_shards is not None:
         todo = todo[:max_shards]
-    tasks = [(i, db[i * shard_size:(i + 1) * shard_size]) for i in todo]
+    tasks = [(i, db[i * shard_size : (i + 1) * shard_size]) for i in todo]
     with _worker_pool(workers if map_shards is None else 1) as pool:
         mapper = map_shards or (pool_mapper(pool) if pool is not None else in_process_mapper(cnn))
-        bar = tqdm(total=len(db), desc="features", disable=not progress,
-                   initial=(n_shards - len(todo)) * shard_size)
+        bar = tqdm(total=len(db), desc="features", disable=not progress, initial=(n_shards - len(todo)) * shard_size)
         for i, recs in mapper(tasks, config, describer):  # the caller's process is the only writer
             store.write_shard(i, recs)
             bar.update(len(recs))
@@ -178,8 +195,11 @@ def _store_scan_points(store: Store, dataset: Dataset, config: Config, progress:
     for s, pts in tqdm(zip(todo, points), total=len(todo), desc="scan points", disable=not progress):
         store.write_points(s, *pts)
     if config.pv.cull_grid > 0:  # culling cells (``verify.points.Cells``), also for scans stored before them
-        for s in tqdm([s for s in names if store.has_points(s) and store.read_cells(s) is None],
-                      desc="scan cells", disable=not progress):
+        for s in tqdm(
+            [s for s in names if store.has_points(s) and store.read_cells(s) is None],
+            desc="scan cells",
+            disable=not progress,
+        ):
             store.write_cells(s, bin_points(store.read_points(s)[0], config.pv.cull_grid).arrays())
 
 
@@ -194,17 +214,20 @@ def _worker_pool(workers: int) -> Iterator[ProcessPoolExecutor | None]:
     if workers <= 1:
         yield None
         return
-    with ProcessPoolExecutor(workers, mp_context=multiprocessing.get_context("spawn"),
-                             initializer=pin_library_threads) as pool:
+    with ProcessPoolExecutor(
+        workers, mp_context=multiprocessing.get_context("spawn"), initializer=pin_library_threads
+    ) as pool:
         yield pool
 
 
 def pool_mapper(pool: ProcessPoolExecutor) -> ShardMapper:
     """A ``ShardMapper`` on a local process pool: (shard index, records) as shards finish."""
+
     def mapper(tasks, config: Config, describer):
         futures = {pool.submit(compute_shard, imgs, config, describer): i for i, imgs in tasks}
         for f in as_completed(futures):
             yield futures[f], f.result()
+
     return mapper
 
 
@@ -212,6 +235,7 @@ def in_process_mapper(cnn=None) -> ShardMapper:
     """The in-process ``ShardMapper`` (``cnn``: the build's network, shared): every shard is computed; the
     bad images of all of them are reported together at the end (the good shards are written by then, so a
     fixed re-run resumes)."""
+
     def mapper(tasks, config: Config, describer):
         bad = []
         for i, imgs in tasks:
@@ -222,13 +246,17 @@ def in_process_mapper(cnn=None) -> ShardMapper:
                 continue
             yield i, recs
         if bad:
-            raise InLocError("database images that cannot be read (fix or remove them, then run the build again; "
-                             "finished shards are kept):\n  " + "\n  ".join(bad))
+            raise InLocError(
+                "database images that cannot be read (fix or remove them, then run the build again; "
+                "finished shards are kept):\n  " + "\n  ".join(bad)
+            )
+
     return mapper
 
 
-def _learned_describer(config: Config, store: Store, db: Sequence[DatabaseImage], progress: bool,
-                       cnn=None) -> GlobalDescriber:
+def _learned_describer(
+    config: Config, store: Store, db: Sequence[DatabaseImage], progress: bool, cnn=None
+) -> GlobalDescriber:
     """The global describer ready to give raw descriptors: what it learns before them (DenseVLAD: its
     vocabulary) is learned on a spread sample of the database first and saved, so a resumed build reuses it."""
     describer = make_global_describer(config, cnn)

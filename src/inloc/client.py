@@ -4,6 +4,7 @@
 >>> r = localize("http://127.0.0.1:8000", "photo.jpg")          # doctest: +SKIP
 >>> r["status"], r["pose"]["q_wxyz"], r["pose"]["t"], r["camera_center"]  # doctest: +SKIP
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -26,8 +27,15 @@ def _check(resp, url: str):
     raise cls(f"{url} answered {resp.status_code}: {detail}")
 
 
-def localize(url: str, image: str | Path | bytes, intrinsics: str | tuple[float, float, float, float] | None = None,
-             floor: str | None = None, name: str | None = None, timeout_s: float = 300.0, client=None) -> dict:
+def localize(
+    url: str,
+    image: str | Path | bytes,
+    intrinsics: str | tuple[float, float, float, float] | None = None,
+    floor: str | None = None,
+    name: str | None = None,
+    timeout_s: float = 300.0,
+    client=None,
+) -> dict:
     """POST ``image`` (a file path or encoded bytes) to ``url``/localize. ``intrinsics``: "fx,fy,cx,cy" or a
     4-tuple (pixels of this image). Returns the JSON answer (``status``, ``pose`` world->camera as
     ``q_wxyz`` + ``t``, ``camera_center``, ``database_image``, ``inliers``, ...). Raises InLocError for a

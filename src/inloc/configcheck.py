@@ -12,6 +12,7 @@ Every field is checked against its annotation, so a new field is validated by de
 parses a command-line string (``--set key=value``) to the field's type. Errors are ``InLocError``s that
 name the dotted key and the allowed values.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -111,8 +112,9 @@ def coerce(value: Any, hint: Any, key: str) -> Any:
     if get_origin(t) is Literal:
         choices = get_args(t)
         if isinstance(value, bool) or value not in choices:
-            raise InLocError(f"config {key}: {value!r} is not allowed; choose {describe(t)}"
-                             + did_you_mean(value, choices))
+            raise InLocError(
+                f"config {key}: {value!r} is not allowed; choose {describe(t)}" + did_you_mean(value, choices)
+            )
         return value
     if is_dataclass(t):
         if is_dataclass(value) and not isinstance(value, type):
@@ -180,8 +182,7 @@ def parse_text(text: str, hint: Any, key: str) -> Any:
         elem = [args[0]] * len(parts) if len(args) == 2 and args[1] is Ellipsis else list(args)
         if len(elem) != len(parts):
             raise InLocError(f"config {key}: expected {len(elem)} comma-separated values, got {text!r}")
-        return coerce(tuple(parse_text(p, a, f"{key}[{i}]") for i, (p, a) in enumerate(zip(parts, elem))),
-                      hint, key)
+        return coerce(tuple(parse_text(p, a, f"{key}[{i}]") for i, (p, a) in enumerate(zip(parts, elem))), hint, key)
     try:
         if t is bool:
             if s.lower() not in _TRUE + _FALSE:

@@ -1,4 +1,5 @@
 """`inloc demo`: the whole pipeline on a generated building, end to end."""
+
 from __future__ import annotations
 
 import os
@@ -23,8 +24,9 @@ def retrieval_only(results: list[LocalizationResult], loc: Localizer) -> dict:
     return {r.query: (db[r.shortlist[0][0]].pose if r.shortlist else None) for r in results}
 
 
-def run_demo(out: Path, building: str = "demo", seed: int = 0, config: Config | None = None,
-             workers: int | None = None) -> dict:
+def run_demo(
+    out: Path, building: str = "demo", seed: int = 0, config: Config | None = None, workers: int | None = None
+) -> dict:
     """``workers``: local processes for the build and the batch (default: the CPU cores, at most 4)."""
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
@@ -49,8 +51,9 @@ def run_demo(out: Path, building: str = "demo", seed: int = 0, config: Config | 
     reports = {
         "retrieval top-1": evaluate(retrieval_only(res, loc), ref, floors, ecfg),
         f"inloc ({loc.config.name}), all answers": evaluate({r.query: r.pose for r in res}, ref, floors, ecfg),
-        f"inloc ({loc.config.name})": evaluate({r.query: (r.pose if r.localized else None) for r in res},
-                                               ref, floors, ecfg),
+        f"inloc ({loc.config.name})": evaluate(
+            {r.query: (r.pose if r.localized else None) for r in res}, ref, floors, ecfg
+        ),
     }
     for name, rep in reports.items():
         print(f"\n== {name}\n{format_table(rep)}")

@@ -10,6 +10,7 @@ resumes (the store's missing shards; the queries not in the log).
 Point it at a cluster with ``--scheduler tcp://host:8786`` (e.g. a ``dask-jobqueue`` SLURMCluster's
 ``scheduler_address``), or ``--workers N`` for a local cluster on this machine.
 """
+
 from __future__ import annotations
 
 import json
@@ -38,8 +39,7 @@ def client_for(scheduler: str | None = None, workers: int | None = None) -> Iter
         client = Client(scheduler)
         cluster = None
     else:
-        cluster = LocalCluster(n_workers=workers or 2, threads_per_worker=1, processes=True,
-                               dashboard_address=None)
+        cluster = LocalCluster(n_workers=workers or 2, threads_per_worker=1, processes=True, dashboard_address=None)
         client = Client(cluster)
     try:
         yield client
@@ -93,8 +93,11 @@ def dask_shard_mapper(client, retries: int = 2) -> ShardMapper:
             client.cancel(list(futures))
             raise
         if failed:
-            raise InLocError(f"{len(failed)} feature shard(s) failed (the others are stored; fix and re-run to "
-                             "resume): " + "; ".join(f"shard {i}: {m}" for i, m in sorted(failed.items())))
+            raise InLocError(
+                f"{len(failed)} feature shard(s) failed (the others are stored; fix and re-run to "
+                "resume): " + "; ".join(f"shard {i}: {m}" for i, m in sorted(failed.items()))
+            )
+
     return mapper
 
 
@@ -132,23 +135,41 @@ def dask_backend(client, db_dir: str | Path, config: Config) -> Backend:
                 try:
                     yield LocalizationResult.from_json(fut.result())
                 except Exception as e:  # the task raised or its worker was lost: this query fails alone
-                    yield LocalizationResult(q.name, "failed", reason=f"distributed task failed: "
-                                             f"{type(e).__name__}: {e}", evidence={TASK_FAILED: type(e).__name__},
-                                             camera=q.camera)
+                    yield LocalizationResult(
+                        q.name,
+                        "failed",
+                        reason=f"distributed task failed: {type(e).__name__}: {e}",
+                        evidence={TASK_FAILED: type(e).__name__},
+                        camera=q.camera,
+                    )
         except BaseException:  # KeyboardInterrupt, or closed early: stop the cluster's work
             client.cancel(list(futures))
             raise
+
     return run
 
 
-def localize_distributed(db_dir: str | Path, queries: Sequence[Query], client, config: Config | None = None,
-                         results_path: str | Path | None = None, progress: bool = True,
-                         log_path: str | Path | None = None) -> list[LocalizationResult]:
+def localize_distributed(
+    db_dir: str | Path,
+    queries: Sequence[Query],
+    client,
+    config: Config | None = None,
+    results_path: str | Path | None = None,
+    progress: bool = True,
+    log_path: str | Path | None = None,
+) -> list[LocalizationResult]:
     """Localize ``queries`` with one dask task each (``dask_backend``): ``inloc.batch.run_batch``'s log,
     resumption and results file, written by this process; results in query order."""
     loc = Localizer(db_dir, config)  # validates the store here, and gives the effective config
     loc.store.check_shards()
     database = loc.store.identity()
     loc.close()
-    return run_batch(queries, dask_backend(client, db_dir, loc.config), loc.config, results_path, log_path, progress,
-                     database=database)
+    return run_batch(
+        queries,
+        dask_backend(client, db_dir, loc.config),
+        loc.config,
+        results_path,
+        log_path,
+        progress,
+        database=database,
+    )

@@ -1,4 +1,5 @@
 """The one exception type users catch."""
+
 from __future__ import annotations
 
 import warnings
@@ -21,5 +22,8 @@ def report_bad(bad: list[InLocError], skip: bool, root: Path) -> None:
         for e in bad:
             warnings.warn(f"skipped: {e}", stacklevel=3)
         return
-    raise InLocError(f"{len(bad)} bad input(s), fix them or pass --skip-bad (skip_bad=True) to leave them out:\n  "
-                     + "\n  ".join(str(e) for e in bad), root)
+    raise InLocError(
+        f"{len(bad)} bad input(s), fix them or pass --skip-bad (skip_bad=True) to leave them out:\n  "
+        + "\n  ".join(str(e) for e in bad),
+        root,
+    )

@@ -7,6 +7,7 @@ Convention (everywhere, converted only in dataset readers/writers):
   * quaternions are ``(w, x, y, z)``, Hamilton convention, of the world -> camera rotation,
     as in the benchmark submission format ``name qw qx qy qz tx ty tz``.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -55,8 +56,9 @@ class Camera:
     def scaled(self, width: int, height: int) -> "Camera":
         """The same camera resampled to ``width x height`` (pixel-centre convention preserved)."""
         sx, sy = width / self.width, height / self.height
-        return Camera(self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5,
-                      int(width), int(height))
+        return Camera(
+            self.fx * sx, self.fy * sy, (self.cx + 0.5) * sx - 0.5, (self.cy + 0.5) * sy - 0.5, int(width), int(height)
+        )
 
     def scaled_by(self, s: float) -> "Camera":
         return self.scaled(max(1, int(round(self.width * s))), max(1, int(round(self.height * s))))

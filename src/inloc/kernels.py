@@ -24,6 +24,7 @@ Where numba finds no writable cache directory (a read-only install and no writab
 locator available"), the kernels are cached in a fresh temporary directory (``NUMBA_CACHE_DIR``), else
 compiled without a cache: a read-only machine costs the compile, never a failed query.
 """
+
 from __future__ import annotations
 
 import functools

@@ -6,6 +6,7 @@ top-n -> one P3P-LO-RANSAC per candidate -> DensePV score per candidate pose -> 
 -> ``LocalizationResult`` (localized | rejected | failed) holding every stage's evidence. The shortlist is
 searched in stages (``inloc.search.ProgressiveSearch``: its head first). Many queries: ``inloc.batch``.
 """
+
 from __future__ import annotations
 
 import copy
@@ -27,8 +28,13 @@ from .errors import InLocError
 from .features.grids import DenseGrids
 from .geometry import Camera, Pose
 from .matching.coarse_cache import CoarseCellsCache
-from .matching.coarse_to_fine import (CoarseCells, Matches, coarse_cell_matches, coarse_mutual_nn_many,
-                                      match_coarse_to_fine)
+from .matching.coarse_to_fine import (
+    CoarseCells,
+    Matches,
+    coarse_cell_matches,
+    coarse_mutual_nn_many,
+    match_coarse_to_fine,
+)
 from .matching.homography import inlier_matches, rerank, verify
 from .pose.pnp import PoseEstimate, estimate_pose, estimate_pose_points
 from .results import CandidateResult, LocalizationResult
@@ -69,16 +75,16 @@ class _QueryState:
 
     rgb: np.ndarray
     camera: Camera
-    grids: DenseGrids                     # the query's dense grids
-    idx: np.ndarray                       # shortlist: database indices in retrieval order
-    scores: np.ndarray                    # ... and their retrieval scores
-    n_h: np.ndarray = None                # homography inliers per shortlisted image, -1 = not verified
-    cells: CoarseCells | None = None      # the query's coarse cells (coarse re-ranking)
-    coarse: dict[int, np.ndarray] = field(default_factory=dict)    # coarse mutual-NN pairs found re-ranking
-    fine: dict[int, Matches] = field(default_factory=dict)         # fine matches of candidates
-    pnp_in: dict[int, Matches] = field(default_factory=dict)       # the matches each P3P got (pnp.input)
-    poses: dict[int, PoseEstimate] = field(default_factory=dict)   # P3P-LO-RANSAC per candidate
-    pv: dict[int, PVResult] = field(default_factory=dict)          # DensePV per candidate
+    grids: DenseGrids  # the query's dense grids
+    idx: np.ndarray  # shortlist: database indices in retrieval order
+    scores: np.ndarray  # ... and their retrieval scores
+    n_h: np.ndarray = None  # homography inliers per shortlisted image, -1 = not verified
+    cells: CoarseCells | None = None  # the query's coarse cells (coarse re-ranking)
+    coarse: dict[int, np.ndarray] = field(default_factory=dict)  # coarse mutual-NN pairs found re-ranking
+    fine: dict[int, Matches] = field(default_factory=dict)  # fine matches of candidates
+    pnp_in: dict[int, Matches] = field(default_factory=dict)  # the matches each P3P got (pnp.input)
+    poses: dict[int, PoseEstimate] = field(default_factory=dict)  # P3P-LO-RANSAC per candidate
+    pv: dict[int, PVResult] = field(default_factory=dict)  # DensePV per candidate
 
     def __post_init__(self) -> None:
         if self.n_h is None:
@@ -88,16 +94,21 @@ class _QueryState:
 class Localizer:
     """Localize query images against a built database (``build_database``)."""
 
-    def __init__(self, db_dir: str | Path, config: Config | str | None = None,
-                 dataset: Dataset | None = None) -> None:
+    def __init__(self, db_dir: str | Path, config: Config | str | None = None, dataset: Dataset | None = None) -> None:
         self.store = Store(db_dir)
         self.store.require_complete()
         built = self.store.read_config()
         cfg = built if config is None else (get_config(config) if isinstance(config, str) else config)
         # Feature settings are fixed at build time: always use the built ones (in a new Config: the
         # caller's object is never modified).
-        cfg = cfg.replace(**{"retrieval.method": built.retrieval.method, "retrieval.densevlad": built.retrieval.densevlad,
-                             "dense": built.dense, "image": built.image})
+        cfg = cfg.replace(
+            **{
+                "retrieval.method": built.retrieval.method,
+                "retrieval.densevlad": built.retrieval.densevlad,
+                "dense": built.dense,
+                "image": built.image,
+            }
+        )
         self.config = cfg
         if dataset is None:
             dataset = load_source(self.store.read_source())
@@ -106,8 +117,10 @@ class Localizer:
         by_name = dataset.db_by_name()
         missing = [n for n in self.names if n not in by_name]
         if missing:
-            raise InLocError(f"{len(missing)} database images of the store are not in the dataset "
-                             f"(first: {missing[0]})", self.store.root)
+            raise InLocError(
+                f"{len(missing)} database images of the store are not in the dataset (first: {missing[0]})",
+                self.store.root,
+            )
         self.db = [by_name[n] for n in self.names]
         self.floors = np.array([d.floor for d in self.db])
         self.cnn = load_cnn(cfg)
@@ -115,8 +128,9 @@ class Localizer:
             self.store.check_weights(self.cnn.source)
         self.describer = open_global_describer(cfg, self.store.describer_path, self.cnn)
         self.index = GlobalIndex.load(self.store.index_path)
-        self._points = CandidatePoints(dataset.scans, self.db, cfg.pv, stored=self.store.read_points,
-                                       stored_cells=self.store.read_cells)
+        self._points = CandidatePoints(
+            dataset.scans, self.db, cfg.pv, stored=self.store.read_points, stored_cells=self.store.read_cells
+        )
         self._coarse = CoarseCellsCache()
         if cfg.pin_library_threads:
             pin_library_threads()
@@ -131,8 +145,9 @@ class Localizer:
     def __exit__(self, *exc) -> None:
         self.close()
 
-    def points_for(self, db_image: DatabaseImage, pose: Pose | None,
-                   camera: Camera | None = None) -> tuple[np.ndarray, np.ndarray]:
+    def points_for(
+        self, db_image: DatabaseImage, pose: Pose | None, camera: Camera | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """The coloured points DensePV renders for a candidate (config ``pv.point_source``); with the render
         ``camera``, only those that can appear in its image (``pv.cull_grid``)."""
         return self._points(db_image, pose, camera)
@@ -142,8 +157,9 @@ class Localizer:
         config's ``retrieval.restrict_to_floor``, restricts the search to that floor)."""
         floor = floor or self.config.retrieval.restrict_to_floor
         allowed = None if floor is None else (self.floors == floor)
-        idx, scores = self.index.search(global_descriptor, min(self.config.retrieval.top_k, len(self.db)),
-                                        allowed=allowed)
+        idx, scores = self.index.search(
+            global_descriptor, min(self.config.retrieval.top_k, len(self.db)), allowed=allowed
+        )
         idx, scores = np.asarray(idx).ravel(), np.asarray(scores).ravel()
         keep = idx >= 0
         return idx[keep], scores[keep]
@@ -161,8 +177,11 @@ class Localizer:
 
     def _coarse_cells(self, i: int) -> CoarseCells:
         """Coarse-level matching input of database image ``i``, through the byte-bounded LRU."""
-        return self._coarse.get(i, lambda: CoarseCells.of(self.store.read_grids(i, coarse_only=True)),
-                                self.config.matching.coarse_cache_mb * 2**20)
+        return self._coarse.get(
+            i,
+            lambda: CoarseCells.of(self.store.read_grids(i, coarse_only=True)),
+            self.config.matching.coarse_cache_mb * 2**20,
+        )
 
     def with_threads(self, n: int) -> "Localizer":
         """This Localizer with ``num_threads = n``: the same store, database, models and caches (all
@@ -195,8 +214,12 @@ class Localizer:
         except InLocError as e:
             res = LocalizationResult(query.name, "failed", reason=str(e), evidence={RETRY: True})
         except Exception as e:  # a bug or a library failure must not kill a batch
-            res = LocalizationResult(query.name, "failed", reason=f"{type(e).__name__}: {e}",
-                                     evidence={"traceback": traceback.format_exc(limit=5), RETRY: True})
+            res = LocalizationResult(
+                query.name,
+                "failed",
+                reason=f"{type(e).__name__}: {e}",
+                evidence={"traceback": traceback.format_exc(limit=5), RETRY: True},
+            )
         try:  # the camera of the pixels the pose and inliers refer to (scaled when image.max_side shrank it)
             res.camera = query.working_camera(self.config.image.max_side)
         except InLocError:
@@ -219,8 +242,9 @@ class Localizer:
             idx, scores = self.search(glob, floor)
         shortlist = [(self.names[i], float(s)) for i, s in zip(idx, scores)]
         if len(idx) == 0:
-            return LocalizationResult(query.name, "failed", reason="retrieval returned no candidates",
-                                      timings=timer.timings)
+            return LocalizationResult(
+                query.name, "failed", reason="retrieval returned no candidates", timings=timer.timings
+            )
         st = _QueryState(rgb, cam, grids, idx, scores)
         search = ProgressiveSearch.of(cfg.homography)
         for stage in search.stages(len(idx)):  # the head of the shortlist first, the rest if needed
@@ -230,8 +254,9 @@ class Localizer:
                 self._fine_matches(st, order)
             with timer("pnp"):
                 self._poses(st, order)
-            if not search.worth_scoring(stage, lambda: [c.evidence() for c in self._candidates(st, order)],
-                                        cfg.acceptance):
+            if not search.worth_scoring(
+                stage, lambda: [c.evidence() for c in self._candidates(st, order)], cfg.acceptance
+            ):
                 continue  # no early answer possible: the head's DensePV would be wasted
             with timer("pv"):
                 self._densepv(st, order)
@@ -240,9 +265,14 @@ class Localizer:
             if search.stops(stage, dec):
                 break
         timer.timings["total"] = time.perf_counter() - t0
-        res = LocalizationResult(query.name, "failed", candidates=cands, shortlist=shortlist,
-                                 evidence={**dec.evidence, "n_verified": int(np.sum(st.n_h >= 0))},
-                                 timings=timer.timings)
+        res = LocalizationResult(
+            query.name,
+            "failed",
+            candidates=cands,
+            shortlist=shortlist,
+            evidence={**dec.evidence, "n_verified": int(np.sum(st.n_h >= 0))},
+            timings=timer.timings,
+        )
         if dec.best_index is None:
             res.reason = dec.reason or "no candidate produced a pose"
             return res
@@ -273,11 +303,13 @@ class Localizer:
             return
         thr = cfg.num_threads
         if cfg.homography.rerank_level != "coarse":
+
             def fine_verified(k: int) -> int:
                 dbg = self.store.read_grids(int(st.idx[k]), fine_float16=True)
                 m = match_coarse_to_fine(st.grids, dbg, cfg.matching)
                 st.fine[k] = m
                 return verify(m, st.grids.image_size, dbg.image_size, len(dbg.fine), cfg.homography).n_inliers
+
             with timer("matching"):  # matching and verification interleave per image here
                 st.n_h[todo] = thread_map(fine_verified, todo, thr)
             return
@@ -288,10 +320,12 @@ class Localizer:
             pairs = thread_map(lambda c: coarse_mutual_nn_many(st.cells, [c])[0], cells, thr)
             st.coarse.update((k, pr) for k, (pr, _) in zip(todo, pairs))  # the fine level starts from them
         with timer("homography"):
+
             def inliers(j: int) -> int:
                 c, (pr, sim) = cells[j], pairs[j]
                 m = coarse_cell_matches(st.grids, pr, c.all_xy, sim)
                 return verify(m, st.grids.image_size, c.image_size, c.n_cells, cfg.homography).n_inliers
+
             st.n_h[todo] = thread_map(inliers, list(range(len(todo))), thr)
 
     def _ranked(self, st: "_QueryState", top: int | None = None) -> np.ndarray:
@@ -304,10 +338,17 @@ class Localizer:
         todo = [int(k) for k in order if int(k) not in st.fine]
         # fine level read as stored (float16 by default): the matcher converts only the cells it compares
         # longest first: the fine level's cost grows with the coarse pairs it starts from
-        ms = thread_map(lambda k: match_coarse_to_fine(
-            st.grids, self.store.read_grids(int(st.idx[k]), fine_float16=True),
-            self.config.matching, st.coarse.get(k)), todo, self.config.num_threads,
-            cost=lambda k: len(st.coarse.get(k, ())))
+        ms = thread_map(
+            lambda k: match_coarse_to_fine(
+                st.grids,
+                self.store.read_grids(int(st.idx[k]), fine_float16=True),
+                self.config.matching,
+                st.coarse.get(k),
+            ),
+            todo,
+            self.config.num_threads,
+            cost=lambda k: len(st.coarse.get(k, ())),
+        )
         st.fine.update(zip(todo, ms))
 
     def _poses(self, st: "_QueryState", order: np.ndarray) -> None:
@@ -318,8 +359,9 @@ class Localizer:
             m, i = st.fine[k], int(st.idx[k])
             if cfg.pnp.input == "homography_inliers":  # authors: a fresh verification of the fine matches
                 d = self.db[i]
-                m = inlier_matches(m, st.grids.image_size, (d.camera.width, d.camera.height),
-                                   self.store.fine_cells(i), cfg.homography)
+                m = inlier_matches(
+                    m, st.grids.image_size, (d.camera.width, d.camera.height), self.store.fine_cells(i), cfg.homography
+                )
             st.pnp_in[k] = m
             X = self._fine_points(i, m)
             if X is not None:
@@ -337,13 +379,23 @@ class Localizer:
         if not cfg.pv.enabled:
             return
         todo = [int(k) for k in order if int(k) not in st.pv]
-        render, share = dedup_poses(todo, list(st.pv), {k: e.pose for k, e in st.poses.items()},
-                                    {k: self.db[int(st.idx[k])].floor for k in st.poses}, cfg.pv)
+        render, share = dedup_poses(
+            todo,
+            list(st.pv),
+            {k: e.pose for k, e in st.poses.items()},
+            {k: self.db[int(st.idx[k])].floor for k in st.poses},
+            cfg.pv,
+        )
         poses = [st.poses[k].pose for k in render]
         cam = render_camera(st.camera, cfg.pv)
-        pvs = verify_candidates(st.rgb, st.camera, poses,
-                                lambda j: self.points_for(self.db[int(st.idx[render[j]])], poses[j], cam),
-                                cfg.pv, cfg.num_threads)
+        pvs = verify_candidates(
+            st.rgb,
+            st.camera,
+            poses,
+            lambda j: self.points_for(self.db[int(st.idx[render[j]])], poses[j], cam),
+            cfg.pv,
+            cfg.num_threads,
+        )
         st.pv.update(zip(render, pvs))
         for k, rep in share.items():
             st.pv[k] = st.pv[rep]
@@ -354,25 +406,47 @@ class Localizer:
         out = []
         for k in (int(k) for k in order):
             est, d = st.poses[k], self.db[int(st.idx[k])]
-            cov, hull = inlier_spread(est.q_xy[est.inlier_mask] if est.ok else np.zeros((0, 2)), st.camera.width,
-                                      st.camera.height, cfg.acceptance.coverage_grid)
+            cov, hull = inlier_spread(
+                est.q_xy[est.inlier_mask] if est.ok else np.zeros((0, 2)),
+                st.camera.width,
+                st.camera.height,
+                cfg.acceptance.coverage_grid,
+            )
             pv = st.pv.get(k)
-            out.append(CandidateResult(
-                db_name=d.name, retrieval_rank=k, retrieval_score=float(st.scores[k]),
-                n_tentatives=int(len(st.fine[k].q_xy)), n_homography_inliers=int(st.n_h[k]),
-                rerank_score=float(cfg.homography.retrieval_weight * st.scores[k] + st.n_h[k]),
-                pose=est.pose, n_inliers=int(est.n_inliers), inlier_ratio=float(est.inlier_ratio),
-                pnp_reason=est.reason, pv_score=float(pv.score) if pv is not None else 0.0,
-                db_pose=d.pose, db_floor=d.floor, db_scan=d.scan, inlier_coverage=cov, inlier_hull=hull,
-                pv_mask_fraction=float(pv.mask_fraction) if pv is not None else 0.0))
+            out.append(
+                CandidateResult(
+                    db_name=d.name,
+                    retrieval_rank=k,
+                    retrieval_score=float(st.scores[k]),
+                    n_tentatives=int(len(st.fine[k].q_xy)),
+                    n_homography_inliers=int(st.n_h[k]),
+                    rerank_score=float(cfg.homography.retrieval_weight * st.scores[k] + st.n_h[k]),
+                    pose=est.pose,
+                    n_inliers=int(est.n_inliers),
+                    inlier_ratio=float(est.inlier_ratio),
+                    pnp_reason=est.reason,
+                    pv_score=float(pv.score) if pv is not None else 0.0,
+                    db_pose=d.pose,
+                    db_floor=d.floor,
+                    db_scan=d.scan,
+                    inlier_coverage=cov,
+                    inlier_hull=hull,
+                    pv_mask_fraction=float(pv.mask_fraction) if pv is not None else 0.0,
+                )
+            )
         return out
 
     def _decide(self, cands: list[CandidateResult]) -> Decision:
         return decide([c.evidence() for c in cands], self.config.acceptance, use_pv=self.config.pv.enabled)
 
-    def localize_batch(self, queries: Sequence[Query], results_path: str | Path | None = None,
-                       log_path: str | Path | None = None, progress: bool = True,
-                       workers: int = 1) -> list[LocalizationResult]:
+    def localize_batch(
+        self,
+        queries: Sequence[Query],
+        results_path: str | Path | None = None,
+        log_path: str | Path | None = None,
+        progress: bool = True,
+        workers: int = 1,
+    ) -> list[LocalizationResult]:
         """Localize many queries: ``inloc.batch.localize_batch`` (one log, resume and results path;
         ``workers`` local streams)."""
         return localize_batch(self, queries, results_path, log_path, progress, workers)

@@ -1,6 +1,7 @@
 """What localization returns: ``LocalizationResult`` (one query) and ``CandidateResult`` (one re-ranked
 database image), with their JSON form (one line of the run log, ``inloc.runlog``; ``from_json`` reads it back).
 """
+
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass, field
@@ -11,6 +12,7 @@ from .geometry import Camera, Pose
 from .verify.acceptance import CandidateEvidence
 
 STATUSES = ("localized", "rejected", "failed")
+
 
 @dataclass
 class CandidateResult:
@@ -28,12 +30,12 @@ class CandidateResult:
     pnp_reason: str | None = None
     pv_score: float = 0.0
     # acceptance evidence (issue 17), in the log so that ``decide`` can be replayed offline
-    db_pose: Pose | None = None      # the database image's camera pose (are two candidates distinct views?)
+    db_pose: Pose | None = None  # the database image's camera pose (are two candidates distinct views?)
     db_floor: str | None = None
     db_scan: str | None = None
-    inlier_coverage: float = 0.0     # fraction of the query's acceptance.coverage_grid cells holding a PnP inlier
-    inlier_hull: float = 0.0         # convex hull area of the PnP inliers / query image area
-    pv_mask_fraction: float = 0.0    # fraction of the query the DensePV rendering covers
+    inlier_coverage: float = 0.0  # fraction of the query's acceptance.coverage_grid cells holding a PnP inlier
+    inlier_hull: float = 0.0  # convex hull area of the PnP inliers / query image area
+    pv_mask_fraction: float = 0.0  # fraction of the query the DensePV rendering covers
 
     def to_json(self) -> dict:
         d = asdict(self)
@@ -43,27 +45,37 @@ class CandidateResult:
 
     def evidence(self) -> CandidateEvidence:
         """What the acceptance rule sees of this candidate (also from a log: ``decide`` replays)."""
-        return CandidateEvidence(self.pose, self.n_inliers, self.inlier_ratio, self.pv_score, self.retrieval_score,
-                                 self.db_name, self.db_floor, db_pose=self.db_pose, scan=self.db_scan,
-                                 coverage=self.inlier_coverage, hull=self.inlier_hull,
-                                 pv_mask_fraction=self.pv_mask_fraction)
+        return CandidateEvidence(
+            self.pose,
+            self.n_inliers,
+            self.inlier_ratio,
+            self.pv_score,
+            self.retrieval_score,
+            self.db_name,
+            self.db_floor,
+            db_pose=self.db_pose,
+            scan=self.db_scan,
+            coverage=self.inlier_coverage,
+            hull=self.inlier_hull,
+            pv_mask_fraction=self.pv_mask_fraction,
+        )
 
 
 @dataclass
 class LocalizationResult:
     query: str
-    status: str                                   # "localized" | "rejected" | "failed"
-    pose: Pose | None = None                      # best pose (kept for rejected queries too, as evidence)
-    db_name: str | None = None                    # database image of the best pose
-    reason: str | None = None                     # why rejected / failed
+    status: str  # "localized" | "rejected" | "failed"
+    pose: Pose | None = None  # best pose (kept for rejected queries too, as evidence)
+    db_name: str | None = None  # database image of the best pose
+    reason: str | None = None  # why rejected / failed
     candidates: list[CandidateResult] = field(default_factory=list)
     shortlist: list[tuple[str, float]] = field(default_factory=list)
-    inlier_q_xy: np.ndarray | None = None         # best candidate's PnP inliers: query pixels
-    inlier_db_xy: np.ndarray | None = None        # ... and the matching database pixels
+    inlier_q_xy: np.ndarray | None = None  # best candidate's PnP inliers: query pixels
+    inlier_db_xy: np.ndarray | None = None  # ... and the matching database pixels
     evidence: dict = field(default_factory=dict)
     timings: dict[str, float] = field(default_factory=dict)
-    camera: Camera | None = None                  # the query camera used
-    query_sha256: str | None = None               # sha256 of the query's image file (the run log: resume)
+    camera: Camera | None = None  # the query camera used
+    query_sha256: str | None = None  # sha256 of the query's image file (the run log: resume)
 
     @property
     def localized(self) -> bool:
@@ -71,13 +83,19 @@ class LocalizationResult:
 
     def to_json(self) -> dict:
         return {
-            "query": self.query, "status": self.status, "pose": _pose_json(self.pose), "db_name": self.db_name,
-            "reason": self.reason, "candidates": [c.to_json() for c in self.candidates],
+            "query": self.query,
+            "status": self.status,
+            "pose": _pose_json(self.pose),
+            "db_name": self.db_name,
+            "reason": self.reason,
+            "candidates": [c.to_json() for c in self.candidates],
             "shortlist": [[n, float(s)] for n, s in self.shortlist],
             "inlier_q_xy": None if self.inlier_q_xy is None else np.round(self.inlier_q_xy, 2).tolist(),
             "inlier_db_xy": None if self.inlier_db_xy is None else np.round(self.inlier_db_xy, 2).tolist(),
-            "evidence": _jsonable(self.evidence), "timings": self.timings,
-            "camera": None if self.camera is None else asdict(self.camera), "query_sha256": self.query_sha256,
+            "evidence": _jsonable(self.evidence),
+            "timings": self.timings,
+            "camera": None if self.camera is None else asdict(self.camera),
+            "query_sha256": self.query_sha256,
         }
 
     @classmethod
@@ -89,10 +107,21 @@ class LocalizationResult:
             c["db_pose"] = _pose_from_json(c.get("db_pose"))
             cands.append(CandidateResult(**c))
         arr = lambda v: None if v is None else np.asarray(v, float).reshape(-1, 2)  # noqa: E731
-        return cls(d["query"], d["status"], _pose_from_json(d.get("pose")), d.get("db_name"), d.get("reason"),
-                   cands, [tuple(x) for x in d.get("shortlist", [])], arr(d.get("inlier_q_xy")),
-                   arr(d.get("inlier_db_xy")), d.get("evidence", {}), d.get("timings", {}),
-                   Camera(**d["camera"]) if d.get("camera") else None, d.get("query_sha256"))
+        return cls(
+            d["query"],
+            d["status"],
+            _pose_from_json(d.get("pose")),
+            d.get("db_name"),
+            d.get("reason"),
+            cands,
+            [tuple(x) for x in d.get("shortlist", [])],
+            arr(d.get("inlier_q_xy")),
+            arr(d.get("inlier_db_xy")),
+            d.get("evidence", {}),
+            d.get("timings", {}),
+            Camera(**d["camera"]) if d.get("camera") else None,
+            d.get("query_sha256"),
+        )
 
 
 def _pose_json(p: Pose | None) -> dict | None:

@@ -18,6 +18,7 @@ Records that are not a verdict on the query are run again on resume: a task that
 worker process or dask task) and a failure of the store or the environment (``RETRY``: an unreadable store
 file, a numba or memory error; ``inloc.localizer.Localizer.localize`` classifies).
 """
+
 from __future__ import annotations
 
 import fcntl
@@ -63,8 +64,10 @@ def header_differences(old: dict, new: dict) -> list[str]:
     out = []
     if old.get("database") != new.get("database"):
         a, b = old.get("database") or {}, new.get("database") or {}
-        out.append(f"the database (log: {a.get('path')} sha256 {str(a.get('sha256'))[:12]}, now: {b.get('path')} "
-                   f"sha256 {str(b.get('sha256'))[:12]}: another or a rebuilt database)")
+        out.append(
+            f"the database (log: {a.get('path')} sha256 {str(a.get('sha256'))[:12]}, now: {b.get('path')} "
+            f"sha256 {str(b.get('sha256'))[:12]}: another or a rebuilt database)"
+        )
     fa, fb = _flat(old.get("settings") or {}), _flat(new.get("settings") or {})
     for k in sorted(set(fa) | set(fb)):
         if k.split(".")[0] in UNCHECKED or fa.get(k) == fb.get(k):
@@ -144,8 +147,10 @@ class RunLog:
             fcntl.flock(self._fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             self._fh.close()
-            raise InLocError("another run is writing this log right now (it holds its lock); wait for it, "
-                             "or write to another --out", self.path) from None
+            raise InLocError(
+                "another run is writing this log right now (it holds its lock); wait for it, or write to another --out",
+                self.path,
+            ) from None
         self._fh.seek(0)
         text = self._fh.read()
         if text and not text.endswith("\n"):  # cut short by a kill: drop the partial record
@@ -158,11 +163,17 @@ class RunLog:
                 diff = header_differences(old, header)
                 if diff:
                     self._fh.close()
-                    raise InLocError("this log was made with other settings: " + "; ".join(diff) + f". Delete "
-                                     f"{self.path.name} (and re-run every query) or use another --out", self.path)
+                    raise InLocError(
+                        "this log was made with other settings: " + "; ".join(diff) + f". Delete "
+                        f"{self.path.name} (and re-run every query) or use another --out",
+                        self.path,
+                    )
             elif text.strip():
-                warnings.warn(f"{self.path}: a log written by an older inloc (no settings header): resuming it "
-                              "without checking that its answers were made with these settings", stacklevel=3)
+                warnings.warn(
+                    f"{self.path}: a log written by an older inloc (no settings header): resuming it "
+                    "without checking that its answers were made with these settings",
+                    stacklevel=3,
+                )
         self.header = old
         records = parse_log(text, self.path)
         self.done = {r.query: r for r in latest(records) if is_final(r)}

@@ -12,6 +12,7 @@ queries are answered by the head of the shortlist. The search therefore runs in 
 
 ``rerank_first`` = 0, or a shortlist no longer than it: one stage, the whole shortlist (the paper).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -35,9 +36,9 @@ class Stage:
 class ProgressiveSearch:
     """The stages of one query's search and the rules between them (module docstring)."""
 
-    first: int             # homography.rerank_first: images of the head stage (0 = no head stage)
-    early_top: int         # homography.early_top: candidates the head stage poses
-    min_agreeing: int      # homography.early_min_agreeing: agreeing candidates an early answer needs
+    first: int  # homography.rerank_first: images of the head stage (0 = no head stage)
+    early_top: int  # homography.early_top: candidates the head stage poses
+    min_agreeing: int  # homography.early_min_agreeing: agreeing candidates an early answer needs
 
     @classmethod
     def of(cls, cfg: HomographyConfig) -> "ProgressiveSearch":
@@ -49,15 +50,17 @@ class ProgressiveSearch:
             return [Stage(self.first, self.early_top, False), Stage(n_shortlist, None, True)]
         return [Stage(n_shortlist, None, True)]
 
-    def worth_scoring(self, stage: Stage, evidence: Callable[[], Sequence[CandidateEvidence]],
-                      acceptance: AcceptanceConfig) -> bool:
+    def worth_scoring(
+        self, stage: Stage, evidence: Callable[[], Sequence[CandidateEvidence]], acceptance: AcceptanceConfig
+    ) -> bool:
         """Should DensePV score this stage's candidates? Always in the final stage; in the head only when an
         early answer is possible: ``min_agreeing`` poses that agree (``evidence()`` is called only then)."""
         if stage.final:
             return True
         ev = list(evidence())
-        return any(len(agreeing(ev, i, acceptance)) >= self.min_agreeing for i, e in enumerate(ev)
-                   if e.pose is not None)
+        return any(
+            len(agreeing(ev, i, acceptance)) >= self.min_agreeing for i, e in enumerate(ev) if e.pose is not None
+        )
 
     def stops(self, stage: Stage, decision: Decision) -> bool:
         """Does the search end after ``stage`` with ``decision``? After the final stage, or with an accepted

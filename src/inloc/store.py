@@ -30,6 +30,7 @@ threads do not queue on h5py's global lock); datasets that are not plain contigu
 checked reads (``os.pread`` / ``np.load``) instead of maps, so a file truncated or rewritten in place while
 it is open gives an InLocError instead of killing the process with SIGBUS (a read past the end of a map).
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -76,6 +77,7 @@ class _Layout:
     Reading through file maps instead of h5py: h5py serialises every call behind one global lock, so the
     threads of a query (coarse re-ranking reads ~100 grids, fine matching ~10-20 fine levels) queued on it;
     a mapped array is read without a call, and fine matching touches only its windows' cells."""
+
     path: Path
     extents: dict[str, tuple[int, tuple[int, ...], np.dtype]]
     shapes: dict[str, tuple[int, ...]]
@@ -114,12 +116,12 @@ class Store:
     def __init__(self, root: str | Path, mapped: bool = True) -> None:
         self.root = Path(root)
         self.mapped = mapped  # False: checked reads, no file maps (see the module docstring)
-        self._fds: dict[Path, int] = {}                 # shard file -> descriptor (mapped = False)
+        self._fds: dict[Path, int] = {}  # shard file -> descriptor (mapped = False)
         self._handles: dict[threading.Thread, dict[int, h5py.File]] = {}  # thread -> shard index -> open file
         self._lock = threading.Lock()
         self._layouts: dict[int, _Layout | None] = {}  # image index -> where its arrays are (see read_grids)
-        self._maps: dict[Path, mmap.mmap] = {}          # shard file -> read-only map
-        self._shard_size: int | None = None             # from build.json, read once (``shard_size``)
+        self._maps: dict[Path, mmap.mmap] = {}  # shard file -> read-only map
+        self._shard_size: int | None = None  # from build.json, read once (``shard_size``)
 
     def __enter__(self) -> "Store":
         return self
@@ -141,8 +143,9 @@ class Store:
     # layout ------------------------------------------------------------------------------------
     def write_build_info(self, shard_size: int, n_images: int, source: bool) -> None:
         """The store's layout (``build.json``): readers find an image's shard from it (``shard_size``)."""
-        self.write_json(self.build_path, {"shard_size": int(shard_size), "n_images": int(n_images),
-                                          "source": bool(source)})
+        self.write_json(
+            self.build_path, {"shard_size": int(shard_size), "n_images": int(n_images), "source": bool(source)}
+        )
         self._shard_size = None
 
     @property
@@ -164,20 +167,26 @@ class Store:
         """InLocError unless ``weights_file`` has the sha256 recorded at build time."""
         rec = self.read_json(self.weights_path) if self.weights_path.is_file() else None
         if rec is None:
-            raise InLocError("this database records no CNN weights (built without a CNN, or by an older "
-                             "version): rebuild it with the weights to localize with them", self.root)
+            raise InLocError(
+                "this database records no CNN weights (built without a CNN, or by an older "
+                "version): rebuild it with the weights to localize with them",
+                self.root,
+            )
         got = file_sha256(weights_file)
         if got != rec["sha256"]:
-            raise InLocError(f"CNN weights {weights_file} (sha256 {got[:12]}...) are not the ones this database "
-                             f"was built with ({rec['path']}, sha256 {rec['sha256'][:12]}...): features would not "
-                             "match; use those weights (retrieval.netvlad_weights) or rebuild", self.root)
+            raise InLocError(
+                f"CNN weights {weights_file} (sha256 {got[:12]}...) are not the ones this database "
+                f"was built with ({rec['path']}, sha256 {rec['sha256'][:12]}...): features would not "
+                "match; use those weights (retrieval.netvlad_weights) or rebuild",
+                self.root,
+            )
 
     def points_paths(self, scan: str) -> tuple[Path, Path]:
         safe = re.sub(r"[^A-Za-z0-9_.-]", "_", scan)[-60:] + "-" + hashlib.sha1(scan.encode()).hexdigest()[:10]
         return self.root / "points" / f"{safe}.xyz.npy", self.root / "points" / f"{safe}.rgb.npy"
 
     def cells_path(self, scan: str) -> Path:
-        return self.points_paths(scan)[0].with_name(self.points_paths(scan)[0].name[:-len(".xyz.npy")] + ".cells.npz")
+        return self.points_paths(scan)[0].with_name(self.points_paths(scan)[0].name[: -len(".xyz.npy")] + ".cells.npz")
 
     def write_cells(self, scan: str, arrays: dict[str, np.ndarray]) -> None:
         """A scan's culling cells (``verify.points.Cells`` as arrays), next to its points."""
@@ -227,9 +236,12 @@ class Store:
             raise InLocError("database build is unfinished (run `inloc build` again to resume it)", self.root)
         missing = self.missing_files()
         if missing:
-            raise InLocError(f"database is damaged: {len(missing)} store file(s) missing (first: "
-                             f"{missing[0].relative_to(self.root)}); delete COMPLETE and run `inloc build` again "
-                             "with the same arguments to recompute them", self.root)
+            raise InLocError(
+                f"database is damaged: {len(missing)} store file(s) missing (first: "
+                f"{missing[0].relative_to(self.root)}); delete COMPLETE and run `inloc build` again "
+                "with the same arguments to recompute them",
+                self.root,
+            )
 
     def missing_files(self) -> list[Path]:
         """Files a complete store must hold that are not there (e.g. a folder deleted half-way)."""
@@ -241,8 +253,11 @@ class Store:
                 missing.append(self.source_path)
             n_shards = -(-int(b["n_images"]) // int(b["shard_size"]))
             missing += [self.shard_path(i) for i in range(n_shards) if not self.shard_path(i).is_file()]
-        if self.config_path.is_file() and self.read_config().retrieval.method == "densevlad" \
-                and not self.describer_path.is_file():
+        if (
+            self.config_path.is_file()
+            and self.read_config().retrieval.method == "densevlad"
+            and not self.describer_path.is_file()
+        ):
             missing.append(self.describer_path)
         return missing
 
@@ -296,11 +311,17 @@ class Store:
                 with h5py.File(path, "r") as f:
                     got = len(f.keys())
             except OSError as e:
-                raise InLocError(f"database is damaged: feature shard cannot be read ({e}); delete it and "
-                                 "COMPLETE and run `inloc build` again with the same arguments", path) from None
+                raise InLocError(
+                    f"database is damaged: feature shard cannot be read ({e}); delete it and "
+                    "COMPLETE and run `inloc build` again with the same arguments",
+                    path,
+                ) from None
             if got != want:
-                raise InLocError(f"database is damaged: feature shard holds {got} images, build.json says "
-                                 f"{want}; delete it and COMPLETE and run `inloc build` again", path)
+                raise InLocError(
+                    f"database is damaged: feature shard holds {got} images, build.json says "
+                    f"{want}; delete it and COMPLETE and run `inloc build` again",
+                    path,
+                )
 
     # feature shards ------------------------------------------------------------------------------
     def write_shard(self, i: int, records: list[tuple]) -> None:
@@ -403,8 +424,11 @@ class Store:
         except OSError as e:
             raise InLocError(f"cannot read store file ({e.strerror})", lay.path) from None
         if len(buf) != want:
-            raise InLocError(f"store file is shorter than its datasets ({off + len(buf)} < {off + want} bytes): "
-                             "truncated or rewritten while in use?", lay.path)
+            raise InLocError(
+                f"store file is shorter than its datasets ({off + len(buf)} < {off + want} bytes): "
+                "truncated or rewritten while in use?",
+                lay.path,
+            )
         return np.frombuffer(buf, dtype, n).reshape(shape)
 
     def _item(self, index: int) -> h5py.Group:
@@ -423,8 +447,9 @@ class Store:
             return read_grids(self._item(index)["grids"], coarse_only, fine_float16)
         names = GRID_ARRAYS[:3] if coarse_only else GRID_ARRAYS
         fine = lay.extents["fine"]
-        return grids_from_arrays({n: self._view(lay, n) for n in names}, lay.shapes, fine[1][1], fine[2],
-                                 coarse_only, fine_float16)
+        return grids_from_arrays(
+            {n: self._view(lay, n) for n in names}, lay.shapes, fine[1][1], fine[2], coarse_only, fine_float16
+        )
 
     def fine_cells(self, index: int) -> int:
         """Number of fine grid cells of image ``index`` (from the dataset's shape: nothing is read)."""

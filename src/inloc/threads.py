@@ -4,6 +4,7 @@ The per-candidate stages (XYZ loading + PnP, DensePV rendering + DenseRootSIFT) 
 numpy, OpenCV, zlib and poselib calls that release the GIL, so two threads use the two cores without
 the pickling cost of processes. Results keep the order of the items.
 """
+
 from __future__ import annotations
 
 import sys
@@ -35,8 +36,9 @@ def pin_this_thread() -> None:
             torch.set_num_threads(1)
 
 
-def thread_map(fn: Callable[[A], B], items: Sequence[A], threads: int,
-               cost: Callable[[A], float] | None = None) -> list[B]:
+def thread_map(
+    fn: Callable[[A], B], items: Sequence[A], threads: int, cost: Callable[[A], float] | None = None
+) -> list[B]:
     """``[fn(x) for x in items]`` on ``threads`` threads, each taking the next item when it is free.
 
     ``cost``: an estimate of each item's run time; the items then start in decreasing cost (longest first),
@@ -65,5 +67,5 @@ def pin_library_threads() -> None:
     faiss.omp_set_num_threads(1)
     _OMP_PINNED = True
     torch = sys.modules.get("torch")  # not imported for this: the default pipeline runs without torch; the
-    if torch is not None:             # modules that import it pin it then (``pin_this_thread``)
+    if torch is not None:  # modules that import it pin it then (``pin_this_thread``)
         torch.set_num_threads(1)

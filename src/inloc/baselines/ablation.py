@@ -14,6 +14,7 @@ so "failures" are queries for which no pose at all was found. The database's spa
 computed once and cached in ``<db>/baselines/``; the G + DensePE rows come from one Localizer run with
 DensePV on (the DensePE answer is its best candidate by inliers).
 """
+
 from __future__ import annotations
 
 import csv
@@ -38,14 +39,18 @@ from ..verify.acceptance import CandidateEvidence, best_candidate
 from ..verify.pv import verify_candidates
 from .bow import BoWRetriever
 from .direct_2d3d import Direct2D3D
-from .sparse_pe import (SparsePEResult, extract_database_features, extract_sparse, features_signature,
-                        sparse_pe)
+from .sparse_pe import SparsePEResult, extract_database_features, extract_sparse, features_signature, sparse_pe
 
-ROWS = ("direct", "bow_sparse", "bow_sparse_pv", "global_sparse", "global_sparse_pv", "global_dense",
-        "global_dense_pv")
-_LABELS = {"direct": "Direct 2D-3D", "bow_sparse": "BoW+SparsePE", "bow_sparse_pv": "BoW+SparsePE+DensePV",
-           "global_sparse": "{G}+SparsePE", "global_sparse_pv": "{G}+SparsePE+DensePV",
-           "global_dense": "{G}+DensePE", "global_dense_pv": "{G}+DensePE+DensePV (InLoc)"}
+ROWS = ("direct", "bow_sparse", "bow_sparse_pv", "global_sparse", "global_sparse_pv", "global_dense", "global_dense_pv")
+_LABELS = {
+    "direct": "Direct 2D-3D",
+    "bow_sparse": "BoW+SparsePE",
+    "bow_sparse_pv": "BoW+SparsePE+DensePV",
+    "global_sparse": "{G}+SparsePE",
+    "global_sparse_pv": "{G}+SparsePE+DensePV",
+    "global_dense": "{G}+DensePE",
+    "global_dense_pv": "{G}+DensePE+DensePV (InLoc)",
+}
 
 
 def row_label(row: str, cfg: Config) -> str:
@@ -57,10 +62,10 @@ def row_label(row: str, cfg: Config) -> str:
 class AblationResult:
     rows: list[str]
     labels: dict[str, str]
-    estimates: dict[str, dict[str, Pose | None]]     # row -> query -> pose
+    estimates: dict[str, dict[str, Pose | None]]  # row -> query -> pose
     reports: dict[str, EvalReport]
-    time_s: dict[str, float]                         # row -> seconds per query (stage times of that row)
-    table: str                                       # markdown
+    time_s: dict[str, float]  # row -> seconds per query (stage times of that row)
+    table: str  # markdown
     out_dir: Path | None = None
     extra: dict = field(default_factory=dict)
 
@@ -86,14 +91,17 @@ def _bow_for(path: Path, cfg: Config, db, db_feats) -> BoWRetriever:
 
 
 def _pick(poses: Sequence[Pose | None], inliers: Sequence[int], pv: Sequence[float] | None) -> Pose | None:
-    ev = [CandidateEvidence(p, int(n), 0.0, float(s)) for p, n, s in
-          zip(poses, inliers, pv if pv is not None else [0.0] * len(poses))]
+    ev = [
+        CandidateEvidence(p, int(n), 0.0, float(s))
+        for p, n, s in zip(poses, inliers, pv if pv is not None else [0.0] * len(poses))
+    ]
     i = best_candidate(ev)
     return None if i is None else ev[i].pose
 
 
-def _sparse_answers(loc, rgb: np.ndarray, query: Query, r: SparsePEResult, with_pv: bool
-                    ) -> tuple[Pose | None, Pose | None, float]:
+def _sparse_answers(
+    loc, rgb: np.ndarray, query: Query, r: SparsePEResult, with_pv: bool
+) -> tuple[Pose | None, Pose | None, float]:
     """(SparsePE pose, SparsePE+DensePV pose, seconds of DensePV)."""
     posed = r.posed
     plain = r.pose
@@ -101,16 +109,24 @@ def _sparse_answers(loc, rgb: np.ndarray, query: Query, r: SparsePEResult, with_
         return plain, None, 0.0
     t = time.perf_counter()
     poses = [c.estimate.pose for c in posed]
-    pvs = verify_candidates(rgb, query.camera, poses,
-                            lambda i: loc.points_for(loc.db[posed[i].db_index], poses[i]), loc.config.pv)
+    pvs = verify_candidates(
+        rgb, query.camera, poses, lambda i: loc.points_for(loc.db[posed[i].db_index], poses[i]), loc.config.pv
+    )
     best = _pick(poses, [c.estimate.n_inliers for c in posed], [p.score for p in pvs])
     return plain, best, time.perf_counter() - t
 
 
-def run_ablation(db_dir: str | Path, queries: Sequence[Query], reference: dict[str, Pose],
-                 out_dir: str | Path | None = None, config: Config | str | None = None,
-                 floors: dict[str, str] | None = None, rows: Sequence[str] | None = None,
-                 dataset=None, progress: bool = True) -> AblationResult:
+def run_ablation(
+    db_dir: str | Path,
+    queries: Sequence[Query],
+    reference: dict[str, Pose],
+    out_dir: str | Path | None = None,
+    config: Config | str | None = None,
+    floors: dict[str, str] | None = None,
+    rows: Sequence[str] | None = None,
+    dataset=None,
+    progress: bool = True,
+) -> AblationResult:
     """Run the chosen ``rows`` on ``queries`` against the database built in ``db_dir``; evaluate against
     ``reference``; write table.md / table.csv / curves.png / per-row results under ``out_dir``."""
     from tqdm import tqdm
@@ -177,8 +193,10 @@ def run_ablation(db_dir: str | Path, queries: Sequence[Query], reference: dict[s
                 est["direct"][q.name] = None
                 errors.append(f"direct {q.name}: {e}")
             timing["direct"] += time.perf_counter() - t
-        for prefix, active in (("bow", bow is not None),
-                               ("global", bool({"global_sparse", "global_sparse_pv"} & set(rows)))):
+        for prefix, active in (
+            ("bow", bow is not None),
+            ("global", bool({"global_sparse", "global_sparse_pv"} & set(rows))),
+        ):
             if not active:
                 continue
             t = time.perf_counter()
@@ -206,8 +224,9 @@ def run_ablation(db_dir: str | Path, queries: Sequence[Query], reference: dict[s
                 est["global_dense"][q.name] = _pick([x.pose for x in c], [x.n_inliers for x in c], None)
                 timing["global_dense"] += dt - pv_time
             if "global_dense_pv" in rows:
-                est["global_dense_pv"][q.name] = _pick([x.pose for x in c], [x.n_inliers for x in c],
-                                                       [x.pv_score for x in c])
+                est["global_dense_pv"][q.name] = _pick(
+                    [x.pose for x in c], [x.n_inliers for x in c], [x.pv_score for x in c]
+                )
                 timing["global_dense_pv"] += dt
 
     labels = {r: row_label(r, cfg) for r in rows}
@@ -224,19 +243,36 @@ def _cells(rep: EvalReport, cfg_th: list[tuple[float, float]]) -> list[str]:
     s = rep.overall
     fmt_m = lambda v: "inf" if np.isinf(v) else "-" if np.isnan(v) else f"{v:.3f}"  # noqa: E731
     fmt_d = lambda v: "inf" if np.isinf(v) else "-" if np.isnan(v) else f"{v:.2f}"  # noqa: E731
-    return ([f"{100 * s.recall[t]:.1f}" for t in cfg_th]
-            + [fmt_m(s.median_position_m), fmt_d(s.median_rotation_deg), fmt_m(s.median_position_m_localized),
-               fmt_d(s.median_rotation_deg_localized), str(s.n - s.n_localized)])
+    return [f"{100 * s.recall[t]:.1f}" for t in cfg_th] + [
+        fmt_m(s.median_position_m),
+        fmt_d(s.median_rotation_deg),
+        fmt_m(s.median_position_m_localized),
+        fmt_d(s.median_rotation_deg_localized),
+        str(s.n - s.n_localized),
+    ]
 
 
 def _header(reports: dict[str, EvalReport]) -> tuple[list[str], list[tuple[float, float]]]:
     th = next(iter(reports.values())).thresholds
-    return (["method", "n", *[f"{d:g}m,{a:g}deg %" for d, a in th], "med pos m", "med rot deg",
-             "med pos m (loc)", "med rot deg (loc)", "failures", "s/query"], th)
+    return (
+        [
+            "method",
+            "n",
+            *[f"{d:g}m,{a:g}deg %" for d, a in th],
+            "med pos m",
+            "med rot deg",
+            "med pos m (loc)",
+            "med rot deg (loc)",
+            "failures",
+            "s/query",
+        ],
+        th,
+    )
 
 
-def format_ablation_table(rows: Sequence[str], labels: dict[str, str], reports: dict[str, EvalReport],
-                          per_query_s: dict[str, float]) -> str:
+def format_ablation_table(
+    rows: Sequence[str], labels: dict[str, str], reports: dict[str, EvalReport], per_query_s: dict[str, float]
+) -> str:
     """Markdown table, one line per row (recall over all queries; failures count as misses / inf)."""
     head, th = _header(reports)
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -258,16 +294,18 @@ def write_ablation(res: AblationResult, out_dir: str | Path, cfg: Config) -> Pat
     w = csv.writer(buf)
     w.writerow(["row", *head])
     for r in res.rows:
-        w.writerow([r, res.labels[r], res.reports[r].overall.n, *_cells(res.reports[r], th),
-                    f"{res.time_s[r]:.3f}"])
+        w.writerow([r, res.labels[r], res.reports[r].overall.n, *_cells(res.reports[r], th), f"{res.time_s[r]:.3f}"])
     write_text(out / "table.csv", buf.getvalue())
     plot_recall_curves({res.labels[r]: res.reports[r] for r in res.rows}, out / "curves.png")
     for r in res.rows:
         write_results(out / "results" / f"{r}.txt", {k: p for k, p in res.estimates[r].items() if p is not None})
     finite = lambda v: v if not isinstance(v, float) or np.isfinite(v) else None  # noqa: E731  (JSON has no inf)
-    errors = {r: [{k: finite(v) for k, v in dataclasses.asdict(e).items()} for e in res.reports[r].rows]
-              for r in res.rows}
-    write_text(out / "errors.json", json.dumps({"labels": res.labels, "errors": errors, "extra": res.extra},
-                                               indent=1, default=float) + "\n")
+    errors = {
+        r: [{k: finite(v) for k, v in dataclasses.asdict(e).items()} for e in res.reports[r].rows] for r in res.rows
+    }
+    write_text(
+        out / "errors.json",
+        json.dumps({"labels": res.labels, "errors": errors, "extra": res.extra}, indent=1, default=float) + "\n",
+    )
     cfg.save(out / "config.json")
     return out

@@ -17,6 +17,7 @@ Not implemented: DisLoc's adaptive per-descriptor weights from the local density
 (the "distinctiveness" it is named for), multiple assignment, inter-image burstiness and any spatial
 re-ranking inside retrieval (SparsePE does the spatial verification afterwards).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -74,8 +75,15 @@ class BoWRetriever:
         rng = np.random.default_rng(c.seed)
         sample = D[rng.choice(len(D), min(len(D), c.bow_train_descriptors), replace=False)]
         k = int(max(1, min(c.bow_vocab_size, len(sample) // 16)))
-        km = faiss.Kmeans(128, k, niter=c.bow_kmeans_iters, seed=c.seed, verbose=False,
-                          min_points_per_centroid=16, max_points_per_centroid=max(256, len(sample) // k + 1))
+        km = faiss.Kmeans(
+            128,
+            k,
+            niter=c.bow_kmeans_iters,
+            seed=c.seed,
+            verbose=False,
+            min_points_per_centroid=16,
+            max_points_per_centroid=max(256, len(sample) // k + 1),
+        )
         km.train(np.ascontiguousarray(sample))
         self.centroids = km.centroids.copy()
         self._quantizer = faiss.IndexFlatL2(128)
@@ -109,8 +117,12 @@ class BoWRetriever:
             raise InLocError("BoWRetriever.save called before fit")
         with atomic_path(path) as tmp:
             with open(tmp, "wb") as fh:
-                np.savez(fh, n_images=self.n_images, config=json.dumps(dataclasses.asdict(self.cfg)),
-                         **{k: getattr(self, k) for k in self._STATE})
+                np.savez(
+                    fh,
+                    n_images=self.n_images,
+                    config=json.dumps(dataclasses.asdict(self.cfg)),
+                    **{k: getattr(self, k) for k in self._STATE},
+                )
 
     @classmethod
     def load(cls, path: str | Path, cfg: Config | BaselineConfig) -> "BoWRetriever":
@@ -173,7 +185,7 @@ class BoWRetriever:
             h = np.bitwise_count(qsig[pq] ^ self.inv_sig[pdb]).sum(axis=1, dtype=np.int64)
             ok = h <= c.bow_he_threshold
             pq, pdb, h = pq[ok], pdb[ok], h[ok]
-            w = np.exp(-(h.astype(np.float64) ** 2) / c.bow_he_sigma ** 2)
+            w = np.exp(-(h.astype(np.float64) ** 2) / c.bow_he_sigma**2)
             img = self.inv_image[pdb]
             if c.bow_burstiness:  # matches of one query descriptor in one image: S -> sqrt(S)
                 key, inv = np.unique(pq * self.n_images + img, return_inverse=True)

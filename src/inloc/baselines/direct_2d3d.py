@@ -9,6 +9,7 @@ Differences to the paper: OpenCV SIFT instead of affine-covariant features (see 
 faiss search by default (the paper used FLANN; ``direct_index`` takes any faiss index_factory string),
 and pooling is restricted to the floor of the best image, since floors have separate coordinate frames.
 """
+
 from __future__ import annotations
 
 import time
@@ -22,17 +23,16 @@ from ..config import Config
 from ..datasets.model import DatabaseImage
 from ..errors import InLocError
 from ..geometry import Camera, Pose
-from ..pose.pnp import PoseEstimate, lift_points
-from ..pose.pnp import estimate_pose_points
+from ..pose.pnp import PoseEstimate, estimate_pose_points, lift_points
 from .sparse_pe import SparseFeatures
 
 
 @dataclass
 class Direct2D3DResult:
-    estimate: PoseEstimate | None      # None if no pose was tried
-    images: list[int]                  # database indices whose matches were pooled
-    match_counts: list[int]            # matches per pooled image
-    n_matches: int                     # query descriptors matched (before pooling)
+    estimate: PoseEstimate | None  # None if no pose was tried
+    images: list[int]  # database indices whose matches were pooled
+    match_counts: list[int]  # matches per pooled image
+    n_matches: int  # query descriptors matched (before pooling)
     floor: str | None
     reason: str = ""
     time_s: dict[str, float] = field(default_factory=dict)
@@ -52,8 +52,7 @@ class Direct2D3D:
         self.image_of = np.zeros(0, np.int64)
         self.floors: list[str] = []
 
-    def fit(self, database: Sequence[DatabaseImage], db_feats: Mapping[str, SparseFeatures]
-            ) -> "Direct2D3D":
+    def fit(self, database: Sequence[DatabaseImage], db_feats: Mapping[str, SparseFeatures]) -> "Direct2D3D":
         """Lift every database keypoint to 3D and index the descriptors that have a point."""
         descs, Xs, owners = [], [], []
         for i, d in enumerate(database):
@@ -65,7 +64,9 @@ class Direct2D3D:
                 X, ok = lift_points(f.xy, d.load_xyz(), self.cfg.pnp.xyz_interpolation)
                 X = np.where(ok[:, None], X, np.nan)
             ok = np.isfinite(X).all(axis=1)
-            descs.append(f.desc[ok]); Xs.append(X[ok]); owners.append(np.full(int(ok.sum()), i))
+            descs.append(f.desc[ok])
+            Xs.append(X[ok])
+            owners.append(np.full(int(ok.sum()), i))
         if not descs or sum(len(x) for x in Xs) == 0:
             raise InLocError("Direct 2D-3D: no database keypoint has a 3D point")
         D = np.ascontiguousarray(np.concatenate(descs), np.float32)
@@ -102,5 +103,12 @@ class Direct2D3D:
         t1 = time.perf_counter()
         est = estimate_pose_points(q_xy, X, query_camera, self.cfg.pnp)
         t2 = time.perf_counter()
-        return Direct2D3DResult(est, top, [int(counts[i]) for i in top], len(qi), best_floor,
-                                est.reason if est.pose is None else "", {"match": t1 - t0, "pose": t2 - t1})
+        return Direct2D3DResult(
+            est,
+            top,
+            [int(counts[i]) for i in top],
+            len(qi),
+            best_floor,
+            est.reason if est.pose is None else "",
+            {"match": t1 - t0, "pose": t2 - t1},
+        )

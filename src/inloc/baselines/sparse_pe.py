@@ -13,6 +13,7 @@ Database features (keypoints, RootSIFT and the world point under each keypoint) 
 (``extract_database_features``) and cached in one HDF5 file, so neither SparsePE nor Direct 2D-3D reads
 a database XYZ image at query time.
 """
+
 from __future__ import annotations
 
 import hashlib
@@ -42,9 +43,9 @@ class SparseFeatures:
     """Keypoints of one image (pixel coordinates of the ORIGINAL image), their RootSIFT and, for database
     images, the world point at each keypoint (NaN where the image has no 3D there)."""
 
-    xy: np.ndarray             # (N, 2) float32 (u, v), pixel-centre convention of inloc.geometry
-    desc: np.ndarray           # (N, 128) float32 RootSIFT (unit L2 norm)
-    size: tuple[int, int]      # (width, height) of the original image
+    xy: np.ndarray  # (N, 2) float32 (u, v), pixel-centre convention of inloc.geometry
+    desc: np.ndarray  # (N, 128) float32 RootSIFT (unit L2 norm)
+    size: tuple[int, int]  # (width, height) of the original image
     X: np.ndarray | None = None  # (N, 3) float32 world points (database images), NaN = none
 
     def __len__(self) -> int:
@@ -68,8 +69,9 @@ def extract_sparse(img: np.ndarray, cfg: BaselineConfig) -> SparseFeatures:
     s = min(1.0, cfg.sift_max_side / max(h, w))
     if s < 1.0:  # antialiased downsampling, as for every other feature of the pipeline
         gray = cv2.resize(gray, (max(1, round(w * s)), max(1, round(h * s))), interpolation=cv2.INTER_AREA)
-    sift = cv2.SIFT_create(nfeatures=int(cfg.sift_max_features), contrastThreshold=cfg.sift_contrast,
-                           edgeThreshold=cfg.sift_edge)
+    sift = cv2.SIFT_create(
+        nfeatures=int(cfg.sift_max_features), contrastThreshold=cfg.sift_contrast, edgeThreshold=cfg.sift_edge
+    )
     kps, desc = sift.detectAndCompute(gray, None)
     if desc is None or not kps:
         return SparseFeatures(np.zeros((0, 2), np.float32), np.zeros((0, 128), np.float32), (w, h))
@@ -120,8 +122,11 @@ def load_features(path: str | Path, signature: str | None = None) -> dict[str, S
             out = {}
             for g in f.values():
                 out[str(g.attrs["name"])] = SparseFeatures(
-                    g["xy"][()].astype(np.float32), g["desc"][()].astype(np.float32),
-                    tuple(int(v) for v in g.attrs["size"]), g["X"][()] if "X" in g else None)
+                    g["xy"][()].astype(np.float32),
+                    g["desc"][()].astype(np.float32),
+                    tuple(int(v) for v in g.attrs["size"]),
+                    g["X"][()] if "X" in g else None,
+                )
             return out
     except (OSError, KeyError) as e:
         raise InLocError(f"corrupt sparse features file ({e})", path) from None
@@ -136,9 +141,9 @@ def database_features(d: DatabaseImage, cfg: Config) -> SparseFeatures:
     return SparseFeatures(f.xy, f.desc, f.size, X)
 
 
-def extract_database_features(database: Sequence[DatabaseImage], cfg: Config,
-                              cache: str | Path | None = None, progress: bool = False
-                              ) -> dict[str, SparseFeatures]:
+def extract_database_features(
+    database: Sequence[DatabaseImage], cfg: Config, cache: str | Path | None = None, progress: bool = False
+) -> dict[str, SparseFeatures]:
     """SparseFeatures (with 3D) of every database image, computed once: images already in ``cache`` are
     read back, missing ones extracted and the cache rewritten. A cache made with other parameters or
     unreadable is recomputed."""
@@ -180,12 +185,12 @@ def match_descriptors(q_desc: np.ndarray, db_desc: np.ndarray, cfg: BaselineConf
     col_best = np.full(len(d), -np.inf, np.float32)
     col_arg = np.zeros(len(d), np.int64)
     for a in range(0, len(q), _ROW_CHUNK):  # blocks of rows, each one BLAS product
-        S = q[a:a + _ROW_CHUNK] @ d.T
+        S = q[a : a + _ROW_CHUNK] @ d.T
         r = np.arange(len(S))
-        nn[a:a + len(S)] = S.argmax(axis=1)
-        s1[a:a + len(S)] = S[r, nn[a:a + len(S)]]
+        nn[a : a + len(S)] = S.argmax(axis=1)
+        s1[a : a + len(S)] = S[r, nn[a : a + len(S)]]
         if cfg.match_ratio is not None and len(d) >= 2:
-            s2[a:a + len(S)] = np.partition(S, len(d) - 2, axis=1)[:, len(d) - 2]
+            s2[a : a + len(S)] = np.partition(S, len(d) - 2, axis=1)[:, len(d) - 2]
         cb = S.argmax(axis=0)
         better = S[cb, np.arange(len(d))] > col_best
         col_best[better] = S[cb, np.arange(len(d))][better]
@@ -203,12 +208,13 @@ def match_descriptors(q_desc: np.ndarray, db_desc: np.ndarray, cfg: BaselineConf
 @dataclass
 class VerifyResult:
     n_inliers: int
-    inlier_mask: np.ndarray   # (M,) bool over the tentatives
+    inlier_mask: np.ndarray  # (M,) bool over the tentatives
     model: np.ndarray | None  # 3x3 F or H (query -> database, in the coordinates used), None if failed
 
 
-def spatial_verify(q_xy: np.ndarray, db_xy: np.ndarray, q_size: tuple[int, int], db_size: tuple[int, int],
-                   cfg: BaselineConfig) -> VerifyResult:
+def spatial_verify(
+    q_xy: np.ndarray, db_xy: np.ndarray, q_size: tuple[int, int], db_size: tuple[int, int], cfg: BaselineConfig
+) -> VerifyResult:
     """Fundamental matrix or homography by OpenCV USAC (LO-RANSAC with SPRT; plain RANSAC was 10x slower
     on unrelated pairs) on tentatives; fewer than ``verify_min_inliers`` verified -> 0.
 
@@ -225,13 +231,13 @@ def spatial_verify(q_xy: np.ndarray, db_xy: np.ndarray, q_size: tuple[int, int],
     thr = cfg.verify_threshold_rel * db_size[0]
     cv2.setRNGSeed(cfg.seed)
     if cfg.verify_model == "fundamental":
-        model, mask = cv2.findFundamentalMat(src, dst, cv2.USAC_DEFAULT, thr, cfg.verify_confidence,
-                                             cfg.verify_iters)
+        model, mask = cv2.findFundamentalMat(src, dst, cv2.USAC_DEFAULT, thr, cfg.verify_confidence, cfg.verify_iters)
         if model is not None and model.shape != (3, 3):  # several solutions stacked: keep the first
             model = model[:3]
     elif cfg.verify_model == "homography":
-        model, mask = cv2.findHomography(src, dst, cv2.USAC_DEFAULT, thr, maxIters=cfg.verify_iters,
-                                         confidence=cfg.verify_confidence)
+        model, mask = cv2.findHomography(
+            src, dst, cv2.USAC_DEFAULT, thr, maxIters=cfg.verify_iters, confidence=cfg.verify_confidence
+        )
     else:
         raise InLocError(f"unknown baselines.verify_model {cfg.verify_model!r} (fundamental | homography)")
     if model is None or mask is None:
@@ -247,23 +253,23 @@ def spatial_verify(q_xy: np.ndarray, db_xy: np.ndarray, q_size: tuple[int, int],
 class SparseCandidate:
     """Evidence for one shortlisted database image."""
 
-    db_index: int                 # index into the database list
+    db_index: int  # index into the database list
     name: str
     retrieval_rank: int
     retrieval_score: float
     n_tentatives: int
     n_verified: int
-    q_xy: np.ndarray              # verified matches (query pixels)
-    db_xy: np.ndarray             # ... and database pixels
-    X: np.ndarray | None          # ... and their cached world points (None: read the XYZ image)
+    q_xy: np.ndarray  # verified matches (query pixels)
+    db_xy: np.ndarray  # ... and database pixels
+    X: np.ndarray | None  # ... and their cached world points (None: read the XYZ image)
     estimate: PoseEstimate | None = None  # once a pose was tried
 
 
 @dataclass
 class SparsePEResult:
-    candidates: list[SparseCandidate]          # re-ranked: most verified matches first
-    best: int | None                           # index into candidates of the answer, None if no pose
-    reason: str = ""                           # why no pose, if best is None
+    candidates: list[SparseCandidate]  # re-ranked: most verified matches first
+    best: int | None  # index into candidates of the answer, None if no pose
+    reason: str = ""  # why no pose, if best is None
     time_s: dict[str, float] = field(default_factory=dict)
 
     @property
@@ -276,9 +282,14 @@ class SparsePEResult:
         return [c for c in self.candidates if c.estimate is not None and c.estimate.pose is not None]
 
 
-def verify_shortlist(query: SparseFeatures, shortlist: Sequence[int], database: Sequence[DatabaseImage],
-                     db_feats: Mapping[str, SparseFeatures], cfg: BaselineConfig,
-                     scores: Sequence[float] | None = None) -> list[SparseCandidate]:
+def verify_shortlist(
+    query: SparseFeatures,
+    shortlist: Sequence[int],
+    database: Sequence[DatabaseImage],
+    db_feats: Mapping[str, SparseFeatures],
+    cfg: BaselineConfig,
+    scores: Sequence[float] | None = None,
+) -> list[SparseCandidate]:
     """Match + spatially verify every shortlisted image; return them re-ranked by verified matches
     (ties keep the retrieval order)."""
     out = []
@@ -288,16 +299,32 @@ def verify_shortlist(query: SparseFeatures, shortlist: Sequence[int], database: 
         m = match_descriptors(query.desc, f.desc, cfg)
         v = spatial_verify(query.xy[m[:, 0]], f.xy[m[:, 1]], query.size, f.size, cfg)
         mm = m[v.inlier_mask]
-        out.append(SparseCandidate(int(i), d.name, rank, float(scores[rank]) if scores is not None else 0.0,
-                                   len(m), v.n_inliers, query.xy[mm[:, 0]], f.xy[mm[:, 1]],
-                                   None if f.X is None else f.X[mm[:, 1]]))
+        out.append(
+            SparseCandidate(
+                int(i),
+                d.name,
+                rank,
+                float(scores[rank]) if scores is not None else 0.0,
+                len(m),
+                v.n_inliers,
+                query.xy[mm[:, 0]],
+                f.xy[mm[:, 1]],
+                None if f.X is None else f.X[mm[:, 1]],
+            )
+        )
     order = sorted(range(len(out)), key=lambda j: (-out[j].n_verified, out[j].retrieval_rank))
     return [out[j] for j in order]
 
 
-def sparse_pe(query: SparseFeatures, query_camera: Camera, shortlist: Sequence[int],
-              database: Sequence[DatabaseImage], db_feats: Mapping[str, SparseFeatures], cfg: Config,
-              scores: Sequence[float] | None = None) -> SparsePEResult:
+def sparse_pe(
+    query: SparseFeatures,
+    query_camera: Camera,
+    shortlist: Sequence[int],
+    database: Sequence[DatabaseImage],
+    db_feats: Mapping[str, SparseFeatures],
+    cfg: Config,
+    scores: Sequence[float] | None = None,
+) -> SparsePEResult:
     """SparsePE for one query: verify + re-rank ``shortlist`` (database indices, retrieval order), then
     P3P-LO-RANSAC on the verified matches of the top ``cfg.baselines.pose_top`` candidates."""
     b = cfg.baselines
@@ -307,20 +334,40 @@ def sparse_pe(query: SparseFeatures, query_camera: Camera, shortlist: Sequence[i
     for c in cands[: b.pose_top]:
         if c.n_verified == 0:
             continue  # not verified: no 2D-3D evidence worth a RANSAC
-        c.estimate = estimate_pose_points(c.q_xy, c.X, query_camera, cfg.pnp) if c.X is not None else \
-            estimate_pose(c.q_xy, c.db_xy, database[c.db_index].load_xyz(), query_camera, cfg.pnp)
+        c.estimate = (
+            estimate_pose_points(c.q_xy, c.X, query_camera, cfg.pnp)
+            if c.X is not None
+            else estimate_pose(c.q_xy, c.db_xy, database[c.db_index].load_xyz(), query_camera, cfg.pnp)
+        )
     t2 = time.perf_counter()
     posed = [j for j, c in enumerate(cands) if c.estimate is not None and c.estimate.pose is not None]
     timing = {"verify": t1 - t0, "pose": t2 - t1}
     if not posed:
-        reason = ("no shortlisted image passed spatial verification" if not any(c.n_verified for c in cands)
-                  else "P3P-LO-RANSAC failed on every verified candidate")
+        reason = (
+            "no shortlisted image passed spatial verification"
+            if not any(c.n_verified for c in cands)
+            else "P3P-LO-RANSAC failed on every verified candidate"
+        )
         return SparsePEResult(cands, None, reason if cands else "empty shortlist", timing)
     best = max(posed, key=lambda j: (cands[j].estimate.n_inliers, -j))
     return SparsePEResult(cands, best, "", timing)
 
 
-__all__ = ["SparseFeatures", "rootsift", "extract_sparse", "features_signature", "save_features",
-           "load_features", "database_features", "extract_database_features", "estimate_pose_points",
-           "match_descriptors", "VerifyResult", "spatial_verify", "SparseCandidate", "SparsePEResult",
-           "verify_shortlist", "sparse_pe"]
+__all__ = [
+    "SparseFeatures",
+    "rootsift",
+    "extract_sparse",
+    "features_signature",
+    "save_features",
+    "load_features",
+    "database_features",
+    "extract_database_features",
+    "estimate_pose_points",
+    "match_descriptors",
+    "VerifyResult",
+    "spatial_verify",
+    "SparseCandidate",
+    "SparsePEResult",
+    "verify_shortlist",
+    "sparse_pe",
+]

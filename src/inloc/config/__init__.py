@@ -10,16 +10,45 @@ Modules: ``pipeline`` (one section per stage), ``serve`` (``inloc serve``), ``ba
 comparison methods), ``root`` (``Config``: all sections, validation, JSON I/O, ``replace``), ``presets``.
 Every section stays reachable from the one ``Config`` (``cfg.serve.port``, ``--set serve.port=8080``).
 """
+
 from __future__ import annotations
 
 from .baselines import BaselineConfig
-from .pipeline import (AcceptanceConfig, DenseFeatureConfig, DenseVLADConfig, EvalConfig, HomographyConfig,
-                       ImageConfig, MatchingConfig, PnPConfig, PVConfig, QueryCameraConfig, RetrievalConfig,
-                       RetrievalGTConfig)
+from .pipeline import (
+    AcceptanceConfig,
+    DenseFeatureConfig,
+    DenseVLADConfig,
+    EvalConfig,
+    HomographyConfig,
+    ImageConfig,
+    MatchingConfig,
+    PnPConfig,
+    PVConfig,
+    QueryCameraConfig,
+    RetrievalConfig,
+    RetrievalGTConfig,
+)
 from .presets import PRESETS, get_config
 from .root import REMOVED, Config
 from .serve import ServeConfig
 
-__all__ = ["AcceptanceConfig", "BaselineConfig", "Config", "DenseFeatureConfig", "DenseVLADConfig", "EvalConfig",
-           "HomographyConfig", "ImageConfig", "MatchingConfig", "PnPConfig", "PRESETS", "PVConfig",
-           "QueryCameraConfig", "REMOVED", "RetrievalConfig", "RetrievalGTConfig", "ServeConfig", "get_config"]
+__all__ = [
+    "AcceptanceConfig",
+    "BaselineConfig",
+    "Config",
+    "DenseFeatureConfig",
+    "DenseVLADConfig",
+    "EvalConfig",
+    "HomographyConfig",
+    "ImageConfig",
+    "MatchingConfig",
+    "PnPConfig",
+    "PRESETS",
+    "PVConfig",
+    "QueryCameraConfig",
+    "REMOVED",
+    "RetrievalConfig",
+    "RetrievalGTConfig",
+    "ServeConfig",
+    "get_config",
+]

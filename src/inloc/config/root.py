@@ -1,4 +1,5 @@
 """``Config``: every section of the configuration in one validated, JSON-serialisable object."""
+
 from __future__ import annotations
 
 import copy
@@ -12,8 +13,18 @@ from .. import configcheck
 from ..configcheck import PosInt
 from ..errors import InLocError
 from .baselines import BaselineConfig
-from .pipeline import (AcceptanceConfig, DenseFeatureConfig, EvalConfig, HomographyConfig, ImageConfig,
-                       MatchingConfig, PnPConfig, PVConfig, QueryCameraConfig, RetrievalConfig)
+from .pipeline import (
+    AcceptanceConfig,
+    DenseFeatureConfig,
+    EvalConfig,
+    HomographyConfig,
+    ImageConfig,
+    MatchingConfig,
+    PnPConfig,
+    PVConfig,
+    QueryCameraConfig,
+    RetrievalConfig,
+)
 from .serve import ServeConfig
 
 # Options removed in issue 25 (benchmarks/RESULTS.md "Options removed in issue 25"): a config file written
@@ -22,8 +33,10 @@ from .serve import ServeConfig
 REMOVED: dict[str, tuple[Callable[[Any], bool], str]] = {
     "matching.fine_gemm": (lambda v: v == "numpy", "the fine products always use numpy's BLAS"),
     "matching.compact_windows": (lambda v: v is True, "fine windows are always compacted"),
-    "matching.chunk": (lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 16,
-                       "matching.compact_batch bounds the fine batches"),
+    "matching.chunk": (
+        lambda v: isinstance(v, int) and not isinstance(v, bool) and v >= 16,
+        "matching.compact_batch bounds the fine batches",
+    ),
     "matching.fine_subsample": (lambda v: v == 1, "the fine level is always matched at full resolution"),
     "pv.shared_query_grid": (lambda v: v is False, "the query is always described per candidate mask"),
     "pv.contrast_measure": (lambda v: v == "mass", "DensePV's contrast is always VLFeat's (\"mass\")"),
@@ -59,7 +72,7 @@ def _drop_removed(d: dict[str, Any]) -> dict[str, Any]:
 
 @dataclass
 class Config:
-    name: str = "default"                 # preset name (logs and reports)
+    name: str = "default"  # preset name (logs and reports)
     image: ImageConfig = field(default_factory=ImageConfig)
     retrieval: RetrievalConfig = field(default_factory=RetrievalConfig)
     dense: DenseFeatureConfig = field(default_factory=DenseFeatureConfig)
@@ -72,8 +85,8 @@ class Config:
     baselines: BaselineConfig = field(default_factory=BaselineConfig)  # issue 8
     query_camera: QueryCameraConfig = field(default_factory=QueryCameraConfig)
     serve: ServeConfig = field(default_factory=ServeConfig)  # issue 15
-    num_threads: PosInt = 2               # threads the Localizer runs its stages on (results do not depend on it)
-    pin_library_threads: bool = True      # a Localizer pins BLAS / torch / faiss / OpenCV pools to one thread
+    num_threads: PosInt = 2  # threads the Localizer runs its stages on (results do not depend on it)
+    pin_library_threads: bool = True  # a Localizer pins BLAS / torch / faiss / OpenCV pools to one thread
 
     def __post_init__(self) -> None:
         configcheck.check(self)  # every field against its type hint (``inloc.configcheck``)
@@ -123,5 +136,6 @@ class Config:
     def replace_text(self, overrides: dict[str, str]) -> "Config":
         """``replace`` with command-line strings (``--set key=value``), each parsed to its field's type:
         int, float (``inf``), bool (true/false), ``none``, tuples (``4,6,8`` or ``[4,6,8]``), choices."""
-        return self.replace(**{k: configcheck.parse_text(v, configcheck.hint_of(Config, k), k)
-                               for k, v in overrides.items()})
+        return self.replace(
+            **{k: configcheck.parse_text(v, configcheck.hint_of(Config, k), k) for k, v in overrides.items()}
+        )

@@ -1,4 +1,5 @@
 """Dataset readers/writers and the in-memory model."""
+
 from .model import ArrayPoints, ArrayXYZ, DatabaseImage, Dataset, Query, Scan
 
 __all__ = ["ArrayPoints", "ArrayXYZ", "DatabaseImage", "Dataset", "Query", "Scan"]

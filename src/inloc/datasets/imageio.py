@@ -1,4 +1,5 @@
 """Image and small-file I/O at the edge, with errors that name the file (OpenCV underneath)."""
+
 from __future__ import annotations
 
 import os
@@ -12,11 +13,14 @@ import numpy as np
 
 from ..errors import InLocError
 
-
 # EXIF orientation (tag 0x0112) -> the transform that shows the image upright (as PIL's exif_transpose)
 _ORIENT = {
-    2: lambda a: a[:, ::-1], 3: lambda a: a[::-1, ::-1], 4: lambda a: a[::-1],
-    5: lambda a: a.swapaxes(0, 1), 6: lambda a: np.rot90(a, -1), 7: lambda a: a.swapaxes(0, 1)[::-1, ::-1],
+    2: lambda a: a[:, ::-1],
+    3: lambda a: a[::-1, ::-1],
+    4: lambda a: a[::-1],
+    5: lambda a: a.swapaxes(0, 1),
+    6: lambda a: np.rot90(a, -1),
+    7: lambda a: a.swapaxes(0, 1)[::-1, ::-1],
     8: lambda a: np.rot90(a, 1),
 }
 

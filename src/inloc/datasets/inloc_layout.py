@@ -23,6 +23,7 @@ Optional sidecars written by our writer (absent in the real InLoc data, where de
   query/reference_poses.txt  results format, floor frame
   query/floors.txt       ``name floor``
 """
+
 from __future__ import annotations
 
 import os
@@ -108,8 +109,11 @@ def read_scan_mat(path: Path) -> tuple[np.ndarray, np.ndarray]:
         if len(rgb) != len(xyz):
             raise InLocError(f"XYZ has {len(xyz)} points but RGB {len(rgb)}", path)
     else:
-        raise InLocError(f"scan .mat needs a cell array 'A' (A{{1..3}} XYZ, A{{5..7}} RGB) or variables "
-                         f"'XYZ' and 'RGB'; it has {names}", path)
+        raise InLocError(
+            f"scan .mat needs a cell array 'A' (A{{1..3}} XYZ, A{{5..7}} RGB) or variables "
+            f"'XYZ' and 'RGB'; it has {names}",
+            path,
+        )
     if rgb.dtype != np.uint8:  # doubles 0-255 (authors) or 0-1
         rgb = np.asarray(rgb, np.float64)
         scale = 255.0 if rgb.size and np.nanmax(rgb) <= 1.0 else 1.0
@@ -146,8 +150,9 @@ class MatScanPoints:
         """Cheap readability check (variable headers only): InLocError naming the file."""
         names = mat_variables(self.path)
         if "A" not in names and not {"XYZ", "RGB"} <= set(names):
-            raise InLocError(f"scan .mat needs a cell array 'A' or variables 'XYZ' and 'RGB'; it has {names}",
-                             self.path)
+            raise InLocError(
+                f"scan .mat needs a cell array 'A' or variables 'XYZ' and 'RGB'; it has {names}", self.path
+            )
 
     def load(self) -> tuple[np.ndarray, np.ndarray]:
         xyz, rgb = read_scan_mat(self.path)
@@ -194,8 +199,13 @@ def _read_cameras(path: Path) -> dict[str, Camera]:
 
 def _write_cameras(path: Path, cams: dict[str, Camera]) -> None:
     # float(): numpy scalars repr as 'np.float64(...)' (numpy >= 2), which the reader cannot parse
-    imageio.write_text(path, "".join(f"{n} {c.width} {c.height} {float(c.fx)!r} {float(c.fy)!r} "
-                                     f"{float(c.cx)!r} {float(c.cy)!r}\n" for n, c in cams.items()))
+    imageio.write_text(
+        path,
+        "".join(
+            f"{n} {c.width} {c.height} {float(c.fx)!r} {float(c.fy)!r} {float(c.cx)!r} {float(c.cy)!r}\n"
+            for n, c in cams.items()
+        ),
+    )
 
 
 def _read_floors(path: Path) -> dict[str, str]:
@@ -205,8 +215,9 @@ def _read_floors(path: Path) -> dict[str, str]:
 
 
 # ------------------------------------------------------------------------------------------ reader
-def read_inloc_layout(root: str | Path, query_camera: Camera | None = None,
-                      query_dir: str = "query/iphone7", skip_bad: bool = False) -> Dataset:
+def read_inloc_layout(
+    root: str | Path, query_camera: Camera | None = None, query_dir: str = "query/iphone7", skip_bad: bool = False
+) -> Dataset:
     """Read an InLoc-layout folder (real InLoc data or one written by ``InLocWriter``).
 
     Bad database inputs (a cutout name out of pattern, a missing .mat, an unreadable image header, a
@@ -228,15 +239,19 @@ def read_inloc_layout(root: str | Path, query_camera: Camera | None = None,
         for scan_dir in sorted(p for p in floor_dir.iterdir() if p.is_dir()):
             jpgs = sorted(scan_dir.glob("*.jpg")) + sorted(scan_dir.glob("*.JPG"))
             named = [(j, CUTOUT_RE.match(j.name)) for j in jpgs]
-            bad += [InLocError("cutout name does not match <scene>_cutout_<scan>_<yaw>_<pitch>.jpg", j)
-                    for j, m in named if not m]
+            bad += [
+                InLocError("cutout name does not match <scene>_cutout_<scan>_<yaw>_<pitch>.jpg", j)
+                for j, m in named
+                if not m
+            ]
             named = [(j, m) for j, m in named if m]
             if not named:
                 continue
             scene, scan_id = named[0][1]["scene"], named[0][1]["scan"]
             try:
-                P = read_alignment(root / "database/alignments" / floor / "transformations" /
-                                   f"{scene}_trans_{scan_id}.txt")
+                P = read_alignment(
+                    root / "database/alignments" / floor / "transformations" / f"{scene}_trans_{scan_id}.txt"
+                )
             except InLocError as e:
                 bad.append(InLocError(f"{e} (needed by the {len(named)} cutouts of scan {floor}/{scan_id})"))
                 continue
@@ -316,21 +331,37 @@ class InLocWriter:
         else:
             shutil.rmtree(self.stage, ignore_errors=True)
 
-    def add_scan(self, floor: str, scene: str, scan_id: str, P_after: np.ndarray,
-                 xyz_scan: np.ndarray | None = None, rgb: np.ndarray | None = None) -> None:
+    def add_scan(
+        self,
+        floor: str,
+        scene: str,
+        scan_id: str,
+        P_after: np.ndarray,
+        xyz_scan: np.ndarray | None = None,
+        rgb: np.ndarray | None = None,
+    ) -> None:
         """Alignment (scan -> floor) and optionally the scan's point cloud in the scan frame."""
         P = np.asarray(P_after, dtype=float)
         self.alignments[(floor, scan_id)] = P
         d = self.stage / "database/alignments" / floor / "transformations"
         d.mkdir(parents=True, exist_ok=True)
         fmt = lambda M: "".join(" ".join(f"{v:.17g}" for v in row) + "\n" for row in M)  # noqa: E731
-        (d / f"{scene}_trans_{scan_id}.txt").write_text(
-            "P_before\n" + fmt(P) + "\nP_after\n" + fmt(P))
+        (d / f"{scene}_trans_{scan_id}.txt").write_text("P_before\n" + fmt(P) + "\nP_after\n" + fmt(P))
         if xyz_scan is not None:
             write_scan_mat(self.stage / "database/scans" / floor / f"{scene}_scan_{scan_id}.ptx.mat", xyz_scan, rgb)
 
-    def add_cutout(self, floor: str, scene: str, scan_id: str, yaw: int, pitch: int, rgb: np.ndarray,
-                   xyz_scan: np.ndarray, camera: Camera, pose_floor: Pose) -> str:
+    def add_cutout(
+        self,
+        floor: str,
+        scene: str,
+        scan_id: str,
+        yaw: int,
+        pitch: int,
+        rgb: np.ndarray,
+        xyz_scan: np.ndarray,
+        camera: Camera,
+        pose_floor: Pose,
+    ) -> str:
         """One database view; ``xyz_scan`` in the scan frame (NaN = none). Returns its name."""
         if (floor, scan_id) not in self.alignments:
             raise InLocError(f"add_scan({floor!r}, ..., {scan_id!r}) must come before its cutouts")
@@ -339,15 +370,24 @@ class InLocWriter:
         fname = f"{scene}_cutout_{scan_id}_{int(yaw)}_{int(pitch)}.jpg"
         path = self.stage / "database/cutouts" / floor / scan_id / fname
         imageio.write_rgb(path, rgb, quality=95)
-        scipy.io.savemat(str(path) + ".mat", {"RGBcut": np.asarray(rgb, np.uint8),
-                                              "XYZcut": np.asarray(xyz_scan, np.float32)},
-                         do_compression=True)
+        scipy.io.savemat(
+            str(path) + ".mat",
+            {"RGBcut": np.asarray(rgb, np.uint8), "XYZcut": np.asarray(xyz_scan, np.float32)},
+            do_compression=True,
+        )
         name = f"{floor}/{scan_id}/{fname}"
         self.db_cams[name], self.db_poses[name] = camera, pose_floor
         return name
 
-    def add_query(self, name: str, rgb: np.ndarray | None, camera: Camera, pose: Pose | None = None,
-                  floor: str | None = None, src_path: Path | None = None) -> None:
+    def add_query(
+        self,
+        name: str,
+        rgb: np.ndarray | None,
+        camera: Camera,
+        pose: Pose | None = None,
+        floor: str | None = None,
+        src_path: Path | None = None,
+    ) -> None:
         path = self.stage / "query/iphone7" / name
         if src_path is not None:
             path.parent.mkdir(parents=True, exist_ok=True)
@@ -366,8 +406,7 @@ class InLocWriter:
         if self.q_cams:
             _write_cameras(self.stage / "query/cameras.txt", self.q_cams)
             write_results(self.stage / "query/reference_poses.txt", self.q_poses)
-            imageio.write_text(self.stage / "query/floors.txt",
-                               "".join(f"{n} {f}\n" for n, f in self.q_floors.items()))
+            imageio.write_text(self.stage / "query/floors.txt", "".join(f"{n} {f}\n" for n, f in self.q_floors.items()))
         if self.root.exists():
             shutil.rmtree(self.root)
         os.replace(self.stage, self.root)
@@ -393,8 +432,7 @@ def export_dataset(dataset: Dataset, out: str | Path, overwrite: bool = False) -
             done_scans[(d.floor, scan_id)] = k + 1
             xyz = d.load_xyz()
             xyz_s = ((xyz.reshape(-1, 3) - P[:3, 3]) @ P[:3, :3]).reshape(xyz.shape)
-            w.add_cutout(d.floor, d.floor, scan_id, k, 0, d.load_image(), xyz_s.astype(np.float32),
-                         d.camera, d.pose)
+            w.add_cutout(d.floor, d.floor, scan_id, k, 0, d.load_image(), xyz_s.astype(np.float32), d.camera, d.pose)
         for q in dataset.queries:
             w.add_query(Path(q.name).name, None, q.camera, q.pose, q.floor, src_path=q.image_path)
     return Path(out)

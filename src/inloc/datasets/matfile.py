@@ -9,6 +9,7 @@ references (same reversed shape), each pointing at the element's dataset under t
 an empty array is stored as its dimensions with ``MATLAB_empty = 1``. No library reads these for us
 (scipy: v5 only; hdf5storage / mat73 are not dependencies and do the same few lines), hence this module.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -19,13 +20,23 @@ import scipy.io.matlab
 
 from ..errors import InLocError
 
-_NUMERIC = {"double": np.float64, "single": np.float32, "int8": np.int8, "uint8": np.uint8, "int16": np.int16,
-            "uint16": np.uint16, "int32": np.int32, "uint32": np.uint32, "int64": np.int64, "uint64": np.uint64,
-            "logical": np.bool_}
+_NUMERIC = {
+    "double": np.float64,
+    "single": np.float32,
+    "int8": np.int8,
+    "uint8": np.uint8,
+    "int16": np.int16,
+    "uint16": np.uint16,
+    "int32": np.int32,
+    "uint32": np.uint32,
+    "int64": np.int64,
+    "uint64": np.uint64,
+    "logical": np.bool_,
+}
 
 
 def mat_version(path: Path) -> str:
-    """"v5" (v4-v7: scipy) or "v7.3" (HDF5); InLocError naming the file when it is neither."""
+    """ "v5" (v4-v7: scipy) or "v7.3" (HDF5); InLocError naming the file when it is neither."""
     path = Path(path)
     if not path.is_file():
         raise InLocError("file not found", path)
@@ -49,8 +60,11 @@ def load_mat(path: str | Path, variables: list[str] | None = None) -> dict[str, 
 
     try:
         with h5py.File(path, "r") as f:
-            names = [n for n in f.keys() if not n.startswith("#")] if variables is None else \
-                [n for n in variables if n in f]
+            names = (
+                [n for n in f.keys() if not n.startswith("#")]
+                if variables is None
+                else [n for n in variables if n in f]
+            )
             return {n: _h5_value(f, f[n], path) for n in names}
     except InLocError:
         raise

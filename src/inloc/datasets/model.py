@@ -4,6 +4,7 @@ Everything is world(floor) -> camera (see ``inloc.geometry``). Pixel data and 3D
 lazily through small picklable "source" objects so a Dataset of 10k images costs kilobytes and can be
 shipped to dask workers.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -52,28 +53,31 @@ class ArrayPoints:
 class DatabaseImage:
     """A database view with known pose and per-pixel 3D."""
 
-    name: str                 # unique within the dataset (a relative path for the InLoc layout)
+    name: str  # unique within the dataset (a relative path for the InLoc layout)
     image_path: Path
     camera: Camera
-    pose: Pose                # world(floor) -> camera
-    floor: str                # floor / scene id; poses of different floors live in different frames
-    scan: str | None          # the scan (point cloud) this view was cut from, if any
+    pose: Pose  # world(floor) -> camera
+    floor: str  # floor / scene id; poses of different floors live in different frames
+    scan: str | None  # the scan (point cloud) this view was cut from, if any
     xyz_source: XYZSource
 
     def load_image(self) -> np.ndarray:
         """HxWx3 uint8 RGB."""
         img = imageio.read_rgb(self.image_path)
         if img.shape[:2] != (self.camera.height, self.camera.width):
-            raise InLocError(f"image is {img.shape[1]}x{img.shape[0]}, camera says "
-                             f"{self.camera.width}x{self.camera.height}", self.image_path)
+            raise InLocError(
+                f"image is {img.shape[1]}x{img.shape[0]}, camera says {self.camera.width}x{self.camera.height}",
+                self.image_path,
+            )
         return img
 
     def load_xyz(self) -> np.ndarray:
         """HxWx3 float32 world points, NaN where there is no 3D point."""
         xyz = np.asarray(self.xyz_source.load(), dtype=np.float32)
         if xyz.shape != (self.camera.height, self.camera.width, 3):
-            raise InLocError(f"XYZ has shape {xyz.shape}, expected "
-                             f"{(self.camera.height, self.camera.width, 3)}", self.image_path)
+            raise InLocError(
+                f"XYZ has shape {xyz.shape}, expected {(self.camera.height, self.camera.width, 3)}", self.image_path
+            )
         return xyz
 
 
@@ -81,7 +85,7 @@ class DatabaseImage:
 class Query:
     name: str
     image_path: Path
-    camera: Camera | None     # None: could not be determined (``problem`` says why; the query fails alone)
+    camera: Camera | None  # None: could not be determined (``problem`` says why; the query fails alone)
     pose: Pose | None = None  # reference pose, if known (never read by the localizer)
     floor: str | None = None
     problem: str | None = None  # why this query cannot be localized, found while listing it (e.g. no header)
@@ -104,12 +108,16 @@ class Query:
         cam = self.working_camera(max_side)
         w, h = imageio.image_size(self.image_path)
         if (w, h) != (self.camera.width, self.camera.height):
-            raise InLocError(f"query image is {w}x{h} but its camera is {self.camera.width}x{self.camera.height} "
-                             "(wrong intrinsics?)", self.image_path)
+            raise InLocError(
+                f"query image is {w}x{h} but its camera is {self.camera.width}x{self.camera.height} "
+                "(wrong intrinsics?)",
+                self.image_path,
+            )
         rgb = imageio.read_rgb(self.image_path, max_side)
         if (rgb.shape[1], rgb.shape[0]) != (cam.width, cam.height):  # cannot happen: one size rule (fit_size)
-            raise InLocError(f"decoded {rgb.shape[1]}x{rgb.shape[0]}, expected {cam.width}x{cam.height}",
-                             self.image_path)
+            raise InLocError(
+                f"decoded {rgb.shape[1]}x{rgb.shape[0]}, expected {cam.width}x{cam.height}", self.image_path
+            )
         return rgb, cam
 
 
@@ -130,8 +138,11 @@ class ArrayQuery(Query):
 
         rgb, cam = self.load_image(), self.working_camera(max_side)
         if (rgb.shape[1], rgb.shape[0]) != (self.camera.width, self.camera.height):
-            raise InLocError(f"query image is {rgb.shape[1]}x{rgb.shape[0]} but its camera is "
-                             f"{self.camera.width}x{self.camera.height} (wrong intrinsics?)", self.name)
+            raise InLocError(
+                f"query image is {rgb.shape[1]}x{rgb.shape[0]} but its camera is "
+                f"{self.camera.width}x{self.camera.height} (wrong intrinsics?)",
+                self.name,
+            )
         if (cam.width, cam.height) != (rgb.shape[1], rgb.shape[0]):
             rgb = cv2.resize(rgb, (cam.width, cam.height), interpolation=cv2.INTER_AREA)
         return rgb, cam
@@ -163,7 +174,7 @@ class Dataset:
     scans: dict[str, Scan] = field(default_factory=dict)
     query_floors: tuple[str, ...] = ()  # floors on which queries were taken (others are confusers)
     missing_scans: dict[str, Path] = field(default_factory=dict)  # scan -> its expected point-cloud file,
-                                                                  # absent on disk (``build_database`` decides)
+    # absent on disk (``build_database`` decides)
 
     def __post_init__(self) -> None:
         names = [d.name for d in self.database]

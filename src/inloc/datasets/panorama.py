@@ -9,6 +9,7 @@ Cutout orientation (as in the InLoc code): the scan -> camera rotation ``R0 = [[
 pitch about its horizontal axis: ``R = Rx(-pitch) @ Ry(yaw) @ R0`` (positive pitch looks up).
 The cutout camera sits at the scan origin.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -70,13 +71,12 @@ class Cutout:
     yaw: int
     pitch: int
     camera: Camera
-    pose_in_scan: Pose     # scan -> camera
-    rgb: np.ndarray        # HxWx3 uint8
-    xyz: np.ndarray        # HxWx3 float32 in the SCAN frame, NaN = no point
+    pose_in_scan: Pose  # scan -> camera
+    rgb: np.ndarray  # HxWx3 uint8
+    xyz: np.ndarray  # HxWx3 float32 in the SCAN frame, NaN = no point
 
 
-def make_cutout(rgb_pano: np.ndarray, xyz_pano: np.ndarray, yaw: float, pitch: float,
-                camera: Camera) -> Cutout:
+def make_cutout(rgb_pano: np.ndarray, xyz_pano: np.ndarray, yaw: float, pitch: float, camera: Camera) -> Cutout:
     """One perspective cutout. RGB is sampled bilinearly, XYZ by nearest neighbour (no blending
     across depth edges)."""
     R = cutout_rotation(yaw, pitch)
@@ -89,9 +89,13 @@ def make_cutout(rgb_pano: np.ndarray, xyz_pano: np.ndarray, yaw: float, pitch: f
     return Cutout(int(yaw), int(pitch), camera, Pose(R, np.zeros(3)), rgb, xyz)
 
 
-def panorama_to_cutouts(rgb_pano: np.ndarray, depth_or_xyz: np.ndarray, camera: Camera | None = None,
-                        yaws: tuple[float, ...] = DEFAULT_YAWS,
-                        pitches: tuple[float, ...] = DEFAULT_PITCHES) -> list[Cutout]:
+def panorama_to_cutouts(
+    rgb_pano: np.ndarray,
+    depth_or_xyz: np.ndarray,
+    camera: Camera | None = None,
+    yaws: tuple[float, ...] = DEFAULT_YAWS,
+    pitches: tuple[float, ...] = DEFAULT_PITCHES,
+) -> list[Cutout]:
     """Equirectangular RGB (HxWx3) + range along the ray (HxW, metres; <=0/NaN = none) or XYZ
     (HxWx3, scan frame) -> cutouts (default: the paper's 36 views of 60 deg FoV at 1600x1200)."""
     rgb_pano = np.asarray(rgb_pano)

@@ -14,6 +14,7 @@ Reference poses are never read here (a query carries only its name, image and ca
 layout's / dataset's own cameras, and for plain images EXIF or InLoc's iPhone 7 intrinsics scaled
 (``inloc.datasets.query_camera``). A query that cannot be read gets ``problem`` set and fails alone.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -25,10 +26,18 @@ from .model import Query
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
 
 
-def load_queries(path: str | Path, intrinsics: str | None = None, *, frames: str | None = None,
-                 color_intrinsics: str | None = None, depth_intrinsics: str | None = None,
-                 depth_to_color: str | None = None, registered: bool = False, skip_bad: bool = False,
-                 query_camera: QueryCameraConfig | None = None) -> list[Query]:
+def load_queries(
+    path: str | Path,
+    intrinsics: str | None = None,
+    *,
+    frames: str | None = None,
+    color_intrinsics: str | None = None,
+    depth_intrinsics: str | None = None,
+    depth_to_color: str | None = None,
+    registered: bool = False,
+    skip_bad: bool = False,
+    query_camera: QueryCameraConfig | None = None,
+) -> list[Query]:
     """The queries at ``path`` (see the module docstring). ``frames`` .. ``skip_bad``: an RGB-D frames
     folder's selection and calibration (as ``inloc.datasets.source.make_spec``; ``intrinsics``, when given,
     is the colour camera's); ``query_camera``: how plain images without intrinsics get a camera."""
@@ -42,9 +51,19 @@ def load_queries(path: str | Path, intrinsics: str | None = None, *, frames: str
     elif q.is_dir() and (q / "database" / "cutouts").is_dir():
         return _layout_queries(q, intrinsics, query_camera)
     elif q.is_dir():
-        found = _dataset_queries(q, intrinsics, query_camera, dict(frames=frames, color_intrinsics=color_intrinsics,
-                                                     depth_intrinsics=depth_intrinsics, depth_to_color=depth_to_color,
-                                                     registered=registered, skip_bad=skip_bad))
+        found = _dataset_queries(
+            q,
+            intrinsics,
+            query_camera,
+            dict(
+                frames=frames,
+                color_intrinsics=color_intrinsics,
+                depth_intrinsics=depth_intrinsics,
+                depth_to_color=depth_to_color,
+                registered=registered,
+                skip_bad=skip_bad,
+            ),
+        )
         if found is not None:
             return found
         files = sorted(p for p in q.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES)
@@ -55,8 +74,9 @@ def load_queries(path: str | Path, intrinsics: str | None = None, *, frames: str
     return image_queries(files, intrinsics, query_camera)
 
 
-def image_queries(files: list[Path], intrinsics: str | None = None,
-                  query_camera: QueryCameraConfig | None = None) -> list[Query]:
+def image_queries(
+    files: list[Path], intrinsics: str | None = None, query_camera: QueryCameraConfig | None = None
+) -> list[Query]:
     """One query per image file, named by its file name; an unreadable image gets a query that fails alone
     (``problem``: the reason) instead of stopping the others."""
     from .query_camera import camera_for_file
@@ -76,15 +96,23 @@ def _layout_queries(root: Path, intrinsics: str | None, cfg: QueryCameraConfig |
 
     qs = inloc_layout.read_inloc_layout(root).queries
     if intrinsics:  # the same plausibility check as every other query camera
-        qs = [Query(x.name, x.image_path, check_intrinsics(
-                  rgbd_frames.parse_intrinsics(intrinsics, x.camera.width, x.camera.height), cfg))
-              if x.camera is not None else x for x in qs]
+        qs = [
+            Query(
+                x.name,
+                x.image_path,
+                check_intrinsics(rgbd_frames.parse_intrinsics(intrinsics, x.camera.width, x.camera.height), cfg),
+            )
+            if x.camera is not None
+            else x
+            for x in qs
+        ]
     # reference poses are dropped; a query without a camera carries its problem (it fails alone)
     return [Query(x.name, x.image_path, x.camera, problem=x.problem) for x in qs]
 
 
-def _dataset_queries(root: Path, intrinsics: str | None, cfg: QueryCameraConfig | None,
-                     rgbd: dict) -> list[Query] | None:
+def _dataset_queries(
+    root: Path, intrinsics: str | None, cfg: QueryCameraConfig | None, rgbd: dict
+) -> list[Query] | None:
     """A kapture or RGB-D frames folder's queries; None for a folder of another kind (plain images)."""
     from .source import detect_kind, load_source, make_spec
 
@@ -96,8 +124,14 @@ def _dataset_queries(root: Path, intrinsics: str | None, cfg: QueryCameraConfig 
         from .query_camera import query_camera
 
         qs = load_source(make_spec(root), as_queries=True).queries
-        return [Query(x.name, x.image_path, query_camera(x.camera.width, x.camera.height, intrinsics, cfg=cfg)[0]
-                      if intrinsics else x.camera) for x in qs]
+        return [
+            Query(
+                x.name,
+                x.image_path,
+                query_camera(x.camera.width, x.camera.height, intrinsics, cfg=cfg)[0] if intrinsics else x.camera,
+            )
+            for x in qs
+        ]
     if kind == "rgbd":
         spec = make_spec(str(root), **rgbd)
         if intrinsics:

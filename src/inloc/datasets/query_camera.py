@@ -11,6 +11,7 @@ principal point inside the image. Given intrinsics that fail answer an error; an
 length is ignored (the default applies). ``inloc serve`` parses its ``intrinsics`` field with
 ``parse_intrinsics_values`` (numbers only: it never opens a file named by a request).
 """
+
 from __future__ import annotations
 
 import io
@@ -22,9 +23,9 @@ from ..config import QueryCameraConfig
 from ..errors import InLocError
 from ..geometry import Camera
 
-EXIF_IFD = 0x8769          # pointer to the Exif sub-IFD
-FOCAL_35MM = 0xA405        # FocalLengthIn35mmFilm (mm), in the Exif sub-IFD
-ORIENTATION = 0x0112       # 5..8: stored rotated by 90 degrees
+EXIF_IFD = 0x8769  # pointer to the Exif sub-IFD
+FOCAL_35MM = 0xA405  # FocalLengthIn35mmFilm (mm), in the Exif sub-IFD
+ORIENTATION = 0x0112  # 5..8: stored rotated by 90 degrees
 FULL_FRAME_WIDTH_MM = 36.0  # the 35 mm-equivalent focal refers to a 36 mm wide frame (as InLoc's 28/36 * 4032)
 
 
@@ -71,8 +72,10 @@ def parse_intrinsics_values(text: str, width: int, height: int) -> Camera:
     except ValueError:
         vals = None
     if vals is None or len(vals) not in (4, 9):
-        raise InLocError(f"intrinsics {_shown(s)}: expected four numbers 'fx,fy,cx,cy' or the nine numbers of "
-                         "the 3x3 K matrix (row by row)")
+        raise InLocError(
+            f"intrinsics {_shown(s)}: expected four numbers 'fx,fy,cx,cy' or the nine numbers of "
+            "the 3x3 K matrix (row by row)"
+        )
     if not all(math.isfinite(v) for v in vals):
         raise InLocError(f"intrinsics {_shown(s)}: NaN or infinite values")
     if len(vals) == 4:
@@ -91,23 +94,32 @@ def check_intrinsics(cam: Camera, cfg: QueryCameraConfig | None = None) -> Camer
     cfg = cfg or QueryCameraConfig()
     w, h = cam.width, cam.height
     if not (0 <= cam.cx <= w and 0 <= cam.cy <= h):
-        raise InLocError(f"intrinsics: principal point ({cam.cx:g}, {cam.cy:g}) is outside the {w}x{h} image "
-                         "(intrinsics for another image size?)")
+        raise InLocError(
+            f"intrinsics: principal point ({cam.cx:g}, {cam.cy:g}) is outside the {w}x{h} image "
+            "(intrinsics for another image size?)"
+        )
     f_long, side = (cam.fx, w) if w >= h else (cam.fy, h)
     fov = math.degrees(2 * math.atan(side / (2 * f_long)))
     if not (cfg.min_fov_deg <= fov <= cfg.max_fov_deg):
-        raise InLocError(f"intrinsics: focal length {f_long:g} px gives a {fov:.3g} degree field of view across the "
-                         f"{side} px side, outside {cfg.min_fov_deg:g}..{cfg.max_fov_deg:g} (query_camera.min_fov_deg / "
-                         "max_fov_deg; intrinsics for another image size?)")
+        raise InLocError(
+            f"intrinsics: focal length {f_long:g} px gives a {fov:.3g} degree field of view across the "
+            f"{side} px side, outside {cfg.min_fov_deg:g}..{cfg.max_fov_deg:g} (query_camera.min_fov_deg / "
+            "max_fov_deg; intrinsics for another image size?)"
+        )
     ratio, a = cam.fx / cam.fy, max(cfg.max_focal_aspect, 1 / cfg.max_focal_aspect)
     if not (1 / a <= ratio <= a):
-        raise InLocError(f"intrinsics: fx / fy = {ratio:.3g} is outside 1/{a:g}..{a:g} "
-                         "(query_camera.max_focal_aspect)")
+        raise InLocError(f"intrinsics: fx / fy = {ratio:.3g} is outside 1/{a:g}..{a:g} (query_camera.max_focal_aspect)")
     return cam
 
 
-def query_camera(width: int, height: int, intrinsics: str | Path | None = None, focal_35mm: float | None = None,
-                 cfg: QueryCameraConfig | None = None, allow_files: bool = True) -> tuple[Camera, str]:
+def query_camera(
+    width: int,
+    height: int,
+    intrinsics: str | Path | None = None,
+    focal_35mm: float | None = None,
+    cfg: QueryCameraConfig | None = None,
+    allow_files: bool = True,
+) -> tuple[Camera, str]:
     """(Camera, where it came from: "given" | "exif" | "default") for a ``width x height`` query.
     ``allow_files=False`` (``inloc serve``): ``intrinsics`` is numbers only, a path is never opened."""
     from .inloc_layout import iphone7_camera
@@ -129,8 +141,9 @@ def query_camera(width: int, height: int, intrinsics: str | Path | None = None, 
     return iphone7_camera(width, height), "default"
 
 
-def camera_for_file(path: str | Path, intrinsics: str | Path | None = None,
-                    cfg: QueryCameraConfig | None = None) -> Camera:
+def camera_for_file(
+    path: str | Path, intrinsics: str | Path | None = None, cfg: QueryCameraConfig | None = None
+) -> Camera:
     """``query_camera`` of an image file (header read only)."""
     from . import imageio
 

@@ -5,6 +5,7 @@ leading ``#`` becomes ``%XX`` per UTF-8 byte (``mein foto.jpg`` -> ``mein%20foto
 ``100%25.jpg``); ``read_results`` maps them back (``decode_name``), so every name a file system can hold
 round-trips. A name without those characters is written as it is.
 """
+
 from __future__ import annotations
 
 from pathlib import Path

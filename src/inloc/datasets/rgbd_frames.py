@@ -19,6 +19,7 @@ camera's centre in the depth frame): on redkitchen, depth edges land 1.9 px from
 sign, 2.9 px with no translation and 4.0 px with the opposite sign (benchmarks/rgbd_registration.py).
 Sub-5 cm / 5 deg results on this data measure this calibration as much as the method.
 """
+
 from __future__ import annotations
 
 import re
@@ -41,8 +42,8 @@ class KinectCalibration:
     """A colour/depth rig: colour intrinsics, fallback depth intrinsics, depth -> colour extrinsic."""
 
     color_camera: Camera
-    depth_camera: Camera      # used only when the folder has no camera-intrinsics.txt
-    depth_to_color: Pose      # X_color = R X_depth + t (metres)
+    depth_camera: Camera  # used only when the folder has no camera-intrinsics.txt
+    depth_to_color: Pose  # X_color = R X_depth + t (metres)
 
 
 SEVEN_SCENES_KINECT = KinectCalibration(
@@ -164,14 +165,14 @@ def read_frame_pose(path: Path) -> Pose:
 
 
 # -------------------------------------------------------------------------------------- registration
-def register_depth(depth_m: np.ndarray, depth_camera: Camera, color_camera: Camera,
-                   depth_to_color: Pose | None) -> np.ndarray:
+def register_depth(
+    depth_m: np.ndarray, depth_camera: Camera, color_camera: Camera, depth_to_color: Pose | None
+) -> np.ndarray:
     """Depth map (metres, <=0/NaN = none) of the depth camera -> HxWx3 COLOUR-camera-frame points
     on the colour pixel grid (NaN = no depth). Z-buffered: the nearest point wins a pixel."""
     depth_m = np.asarray(depth_m, dtype=float)
     if depth_m.shape != (depth_camera.height, depth_camera.width):
-        raise InLocError(f"depth is {depth_m.shape[::-1]}, depth camera is "
-                         f"{depth_camera.width}x{depth_camera.height}")
+        raise InLocError(f"depth is {depth_m.shape[::-1]}, depth camera is {depth_camera.width}x{depth_camera.height}")
     uv_d = depth_camera.pixel_grid().reshape(-1, 2)
     d = depth_m.reshape(-1)
     ok = np.isfinite(d) & (d > 0)
@@ -183,7 +184,7 @@ def register_depth(depth_m: np.ndarray, depth_camera: Camera, color_camera: Came
     inb = (z > 0) & (ui >= 0) & (ui < color_camera.width) & (vi >= 0) & (vi < color_camera.height)
     pix = (vi[inb] * color_camera.width + ui[inb]).astype(np.int64)
     z = z[inb]
-    order = np.lexsort((z, pix))                     # by pixel, then nearest first
+    order = np.lexsort((z, pix))  # by pixel, then nearest first
     pix_s = pix[order]
     first = np.r_[True, pix_s[1:] != pix_s[:-1]]
     win_pix, win_z = pix_s[first], z[order][first]
@@ -196,8 +197,7 @@ def register_depth(depth_m: np.ndarray, depth_camera: Camera, color_camera: Came
 def load_depth_m(path: Path, camera: Camera, depth_scale: float) -> np.ndarray:
     d = imageio.read_depth_png(path)
     if d.shape != (camera.height, camera.width):
-        raise InLocError(f"depth is {d.shape[1]}x{d.shape[0]}, depth camera is {camera.width}x{camera.height}",
-                         path)
+        raise InLocError(f"depth is {d.shape[1]}x{d.shape[0]}, depth camera is {camera.width}x{camera.height}", path)
     out = d.astype(np.float64) / depth_scale
     out[d == 0] = np.nan
     return out
@@ -210,8 +210,8 @@ class RegisteredDepthXYZ:
     depth_path: Path
     depth_camera: Camera
     color_camera: Camera
-    depth_to_color: Pose | None   # None: depth already in the colour camera (same pixel)
-    color_pose: Pose              # world -> colour camera
+    depth_to_color: Pose | None  # None: depth already in the colour camera (same pixel)
+    color_pose: Pose  # world -> colour camera
     depth_scale: float = 1000.0
 
     def load(self) -> np.ndarray:
@@ -244,10 +244,18 @@ class FramePoints:
 
 
 # ------------------------------------------------------------------------------------------- reader
-def read_rgbd_frames(root: str | Path, frames: slice | range | None, color_camera: Camera,
-                     depth_camera: Camera, depth_to_color: Pose | None = None, registered: bool = False,
-                     depth_scale: float = 1000.0, floor: str = "scene", as_queries: bool = False,
-                     skip_bad: bool = False) -> Dataset:
+def read_rgbd_frames(
+    root: str | Path,
+    frames: slice | range | None,
+    color_camera: Camera,
+    depth_camera: Camera,
+    depth_to_color: Pose | None = None,
+    registered: bool = False,
+    depth_scale: float = 1000.0,
+    floor: str = "scene",
+    as_queries: bool = False,
+    skip_bad: bool = False,
+) -> Dataset:
     """RGB-D frames -> Dataset. Database images carry the COLOUR camera's world -> camera pose
     (``depth_to_color @ depth pose``) and registered world XYZ; each frame is also a Scan named like the
     frame (``frame-000300``). ``registered=True``: depth already in the colour camera (extrinsic ignored).
@@ -270,8 +278,10 @@ def read_rgbd_frames(root: str | Path, frames: slice | range | None, color_camer
         raise InLocError("registered depth must have the colour image size", root)
     first = all_frames[chosen[0]]
     if imageio.image_size(first) != (color_camera.width, color_camera.height):
-        raise InLocError(f"colour image is {imageio.image_size(first)}, colour camera is "
-                         f"{color_camera.width}x{color_camera.height}", first)
+        raise InLocError(
+            f"colour image is {imageio.image_size(first)}, colour camera is {color_camera.width}x{color_camera.height}",
+            first,
+        )
     database: list[DatabaseImage] = []
     queries: list[Query] = []
     scans: dict[str, Scan] = {}
@@ -295,8 +305,9 @@ def read_rgbd_frames(root: str | Path, frames: slice | range | None, color_camer
         if not dpath.is_file():
             bad.append(InLocError("depth file not found", dpath))
             continue
-        src = RegisteredDepthXYZ(dpath, color_camera if registered else depth_camera, color_camera, d2c,
-                                 pose, float(depth_scale))
+        src = RegisteredDepthXYZ(
+            dpath, color_camera if registered else depth_camera, color_camera, d2c, pose, float(depth_scale)
+        )
         database.append(DatabaseImage(cpath.name, cpath, color_camera, pose, floor, stem, src))
         scans[stem] = Scan(stem, floor, FramePoints(src, cpath))
     report_bad(bad, skip_bad, root)

@@ -7,6 +7,7 @@ Kinds:
   * ``kapture`` - a kapture dataset with depth maps (``inloc.interchange.kapture_io``), or a folder of them
     (one per floor).
 """
+
 from __future__ import annotations
 
 from dataclasses import asdict, dataclass
@@ -24,15 +25,15 @@ from .model import Dataset
 
 @dataclass
 class SourceSpec:
-    kind: str                              # "inloc" | "rgbd" | "kapture"
+    kind: str  # "inloc" | "rgbd" | "kapture"
     root: str
-    frames: str | None = None              # rgbd: "START:STOP:STEP"
-    color_intrinsics: str | None = None    # rgbd: K file or "fx,fy,cx,cy" (default: 7-Scenes Kinect colour)
-    depth_intrinsics: str | None = None    # rgbd: K file or "fx,fy,cx,cy" (default: root's camera-intrinsics.txt)
-    depth_to_color: str | None = None      # rgbd: "tx,ty,tz" metres or a 4x4 file (default: 7-Scenes Kinect)
-    registered: bool = False               # rgbd: depth already in the colour camera
+    frames: str | None = None  # rgbd: "START:STOP:STEP"
+    color_intrinsics: str | None = None  # rgbd: K file or "fx,fy,cx,cy" (default: 7-Scenes Kinect colour)
+    depth_intrinsics: str | None = None  # rgbd: K file or "fx,fy,cx,cy" (default: root's camera-intrinsics.txt)
+    depth_to_color: str | None = None  # rgbd: "tx,ty,tz" metres or a 4x4 file (default: 7-Scenes Kinect)
+    registered: bool = False  # rgbd: depth already in the colour camera
     floor: str = "scene"
-    skip_bad: bool = False                 # leave out bad inputs with a warning (default: list them all, stop)
+    skip_bad: bool = False  # leave out bad inputs with a warning (default: list them all, stop)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -45,10 +46,14 @@ def detect_kind(root: str | Path) -> str:
     if any(root.glob("frame-*.color.*")) or any((root / "frames").glob("frame-*.color.*")):
         return "rgbd"
     if (root / "sensors" / "sensors.txt").is_file() or (
-            root.is_dir() and any((p / "sensors" / "sensors.txt").is_file() for p in root.iterdir() if p.is_dir())):
+        root.is_dir() and any((p / "sensors" / "sensors.txt").is_file() for p in root.iterdir() if p.is_dir())
+    ):
         return "kapture"
-    raise InLocError("not a dataset: expected an InLoc layout (database/cutouts/), RGB-D frames "
-                     "(frame-N.color.*, directly or under frames/) or a kapture (sensors/sensors.txt)", root)
+    raise InLocError(
+        "not a dataset: expected an InLoc layout (database/cutouts/), RGB-D frames "
+        "(frame-N.color.*, directly or under frames/) or a kapture (sensors/sensors.txt)",
+        root,
+    )
 
 
 def make_spec(root: str | Path, **kw) -> SourceSpec:
@@ -62,10 +67,17 @@ def load_source(spec: SourceSpec, as_queries: bool = False) -> Dataset:
         return read_inloc_layout(spec.root, skip_bad=spec.skip_bad)
     if spec.kind == "rgbd":
         color, depth, d2c = _rgbd_calibration(spec)
-        return rf.read_rgbd_frames(spec.root, rf.parse_frame_range(spec.frames), color_camera=color,
-                                   depth_camera=depth, depth_to_color=d2c, registered=spec.registered,
-                                   floor=spec.floor, as_queries=as_queries,
-                                   skip_bad=spec.skip_bad)
+        return rf.read_rgbd_frames(
+            spec.root,
+            rf.parse_frame_range(spec.frames),
+            color_camera=color,
+            depth_camera=depth,
+            depth_to_color=d2c,
+            registered=spec.registered,
+            floor=spec.floor,
+            as_queries=as_queries,
+            skip_bad=spec.skip_bad,
+        )
     if spec.kind == "kapture":
         from ..interchange.kapture_io import read_kapture  # optional: the kapture package
 
@@ -78,8 +90,11 @@ def _rgbd_calibration(spec: SourceSpec):
     7-Scenes Kinect calibration (colour) and ``camera-intrinsics.txt`` of the folder (depth)."""
     root = Path(spec.root)
     w, h = rf.frame_size(root)
-    color = (rf.parse_intrinsics(spec.color_intrinsics, w, h) if spec.color_intrinsics
-             else rf.SEVEN_SCENES_KINECT.color_camera.scaled(w, h))
+    color = (
+        rf.parse_intrinsics(spec.color_intrinsics, w, h)
+        if spec.color_intrinsics
+        else rf.SEVEN_SCENES_KINECT.color_camera.scaled(w, h)
+    )
     k_file = root / "camera-intrinsics.txt"
     if spec.depth_intrinsics:
         depth = rf.parse_intrinsics(spec.depth_intrinsics, w, h)

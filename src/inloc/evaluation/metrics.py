@@ -8,6 +8,7 @@
 * Groups: ``"all"`` plus one per floor/scene when ``floors`` is given (queries without a floor are in
   ``"all"`` only). Estimates for names absent from the reference are ignored and counted (``n_extra``).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -27,7 +28,7 @@ class QueryError:
     name: str
     floor: str | None
     localized: bool
-    position_m: float    # inf when not localized
+    position_m: float  # inf when not localized
     rotation_deg: float  # inf when not localized
 
 
@@ -35,22 +36,22 @@ class QueryError:
 class GroupSummary:
     n: int
     n_localized: int
-    recall: dict[tuple[float, float], float]   # (metres, degrees) -> fraction in [0, 1]
-    median_position_m: float                   # failures count as +inf
+    recall: dict[tuple[float, float], float]  # (metres, degrees) -> fraction in [0, 1]
+    median_position_m: float  # failures count as +inf
     median_rotation_deg: float
-    median_position_m_localized: float         # localized queries only (nan if none)
+    median_position_m_localized: float  # localized queries only (nan if none)
     median_rotation_deg_localized: float
-    curve_m: np.ndarray                        # distance thresholds 0..curve_max_m
-    curve_recall: np.ndarray                   # recall at (d, curve angle) for each d
+    curve_m: np.ndarray  # distance thresholds 0..curve_max_m
+    curve_recall: np.ndarray  # recall at (d, curve angle) for each d
 
 
 @dataclass
 class EvalReport:
     rows: list[QueryError]
-    groups: dict[str, GroupSummary]            # "all" first, then floors sorted
+    groups: dict[str, GroupSummary]  # "all" first, then floors sorted
     thresholds: list[tuple[float, float]]
     curve_deg: float
-    n_extra: int = 0                           # estimates whose name is not in the reference
+    n_extra: int = 0  # estimates whose name is not in the reference
     meta: dict = field(default_factory=dict)
 
     @property
@@ -58,8 +59,9 @@ class EvalReport:
         return self.groups[ALL]
 
 
-def query_errors(estimates: dict[str, Pose | None], reference: dict[str, Pose],
-                 floors: dict[str, str] | None = None) -> list[QueryError]:
+def query_errors(
+    estimates: dict[str, Pose | None], reference: dict[str, Pose], floors: dict[str, str] | None = None
+) -> list[QueryError]:
     """One row per reference query (reference order); missing/None estimates are failures."""
     floors = floors or {}
     rows = []
@@ -88,15 +90,17 @@ def summarize(rows: list[QueryError], cfg: EvalConfig) -> GroupSummary:
     recall = {(d, a): float(np.mean((pos <= d) & (rot <= a))) if n else 0.0 for d, a in thresholds_of(cfg)}
     curve_m = np.linspace(0.0, cfg.curve_max_m, cfg.curve_points)
     ok_rot = rot <= cfg.threshold_deg
-    curve = (np.mean((pos[None, :] <= curve_m[:, None]) & ok_rot[None, :], axis=1) if n
-             else np.zeros_like(curve_m))
+    curve = np.mean((pos[None, :] <= curve_m[:, None]) & ok_rot[None, :], axis=1) if n else np.zeros_like(curve_m)
     med = lambda a: float(np.median(a)) if len(a) else float("nan")  # noqa: E731
-    return GroupSummary(n, int(loc.sum()), recall, med(pos), med(rot), med(pos[loc]), med(rot[loc]),
-                        curve_m, curve)
+    return GroupSummary(n, int(loc.sum()), recall, med(pos), med(rot), med(pos[loc]), med(rot[loc]), curve_m, curve)
 
 
-def evaluate(estimates: dict[str, Pose | None], reference: dict[str, Pose],
-             floors: dict[str, str] | None = None, cfg: EvalConfig | None = None) -> EvalReport:
+def evaluate(
+    estimates: dict[str, Pose | None],
+    reference: dict[str, Pose],
+    floors: dict[str, str] | None = None,
+    cfg: EvalConfig | None = None,
+) -> EvalReport:
     """Per-query errors and summary tables ("all" + per floor) of ``estimates`` against ``reference``."""
     cfg = cfg or EvalConfig()
     if not reference:
@@ -123,13 +127,20 @@ def format_table(report: EvalReport) -> str:
     head = ["group", "n", "loc%", *th_cols, "med pos", "med rot°", "med pos(loc)", "med rot°(loc)"]
     lines = [head]
     for g, s in report.groups.items():
-        lines.append([g, str(s.n), f"{100 * s.n_localized / max(s.n, 1):.1f}",
-                      *[f"{100 * s.recall[t]:.1f}" for t in report.thresholds],
-                      _fmt_m(s.median_position_m), _fmt_deg(s.median_rotation_deg),
-                      _fmt_m(s.median_position_m_localized), _fmt_deg(s.median_rotation_deg_localized)])
+        lines.append(
+            [
+                g,
+                str(s.n),
+                f"{100 * s.n_localized / max(s.n, 1):.1f}",
+                *[f"{100 * s.recall[t]:.1f}" for t in report.thresholds],
+                _fmt_m(s.median_position_m),
+                _fmt_deg(s.median_rotation_deg),
+                _fmt_m(s.median_position_m_localized),
+                _fmt_deg(s.median_rotation_deg_localized),
+            ]
+        )
     widths = [max(len(r[i]) for r in lines) for i in range(len(head))]
-    out = ["  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths)))
-           for r in lines]
+    out = ["  ".join(c.ljust(w) if i == 0 else c.rjust(w) for i, (c, w) in enumerate(zip(r, widths))) for r in lines]
     notes = ["recall = % of all reference queries; failures count as misses and as inf in 'med'"]
     if report.n_extra:
         notes.append(f"{report.n_extra} estimate(s) not in the reference were ignored")

@@ -1,5 +1,6 @@
 """Recall-vs-distance curves (as in the InLoc paper's figures) as a PNG, with matplotlib's Agg canvas
 (no global backend switch, no display needed)."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -28,8 +29,13 @@ def plot_recall_curves(reports: dict[str, EvalReport], out_png: str | Path) -> P
             if s is not None:
                 ax.plot(s.curve_m, 100 * s.curve_recall, label=f"{method} (n={s.n})")
         deg = next(iter(reports.values())).curve_deg
-        ax.set(title=g, xlabel="distance threshold [m]", ylabel=f"localized within {deg:g}° [%]",
-               ylim=(0, 100), xlim=(0, None))
+        ax.set(
+            title=g,
+            xlabel="distance threshold [m]",
+            ylabel=f"localized within {deg:g}° [%]",
+            ylim=(0, 100),
+            xlim=(0, None),
+        )
         ax.grid(alpha=0.3)
         ax.legend(loc="lower right", fontsize=8)
     fig.tight_layout()

@@ -4,6 +4,7 @@ Per query: the query image, the chosen database image with the PnP inlier matche
 synthesized from the estimated pose, the DensePV error map, and the pose error (failures and rejections
 too, with their reason). A summary with recall curves (one line per method) and the recall table.
 """
+
 from __future__ import annotations
 
 import html
@@ -33,14 +34,15 @@ def _thumb(img: np.ndarray, width: int = THUMB_W) -> np.ndarray:
     return cv2.resize(img, (width, max(1, round(h * width / w))), interpolation=cv2.INTER_AREA)
 
 
-def draw_matches(q_img: np.ndarray, db_img: np.ndarray, q_xy: np.ndarray | None,
-                 db_xy: np.ndarray | None, max_lines: int = 150) -> np.ndarray:
+def draw_matches(
+    q_img: np.ndarray, db_img: np.ndarray, q_xy: np.ndarray | None, db_xy: np.ndarray | None, max_lines: int = 150
+) -> np.ndarray:
     """Query | database side by side (each THUMB_W wide) with inlier matches as green lines/dots."""
     a, b = _thumb(q_img), _thumb(db_img)
     h = max(a.shape[0], b.shape[0])
     canvas = np.zeros((h, a.shape[1] + b.shape[1], 3), np.uint8)
     canvas[: a.shape[0], : a.shape[1]] = a
-    canvas[: b.shape[0], a.shape[1]:] = b
+    canvas[: b.shape[0], a.shape[1] :] = b
     if q_xy is not None and db_xy is not None and len(q_xy) and len(db_xy) == len(q_xy):
         sa, sb = a.shape[1] / q_img.shape[1], b.shape[1] / db_img.shape[1]
         pick = np.linspace(0, len(q_xy) - 1, min(max_lines, len(q_xy))).astype(int)
@@ -84,14 +86,23 @@ def _query_panels(r: "LocalizationResult", loc: "Localizer", qimg: np.ndarray, o
     write_rgb(out / f"{stem}_synth.png", _thumb(rend.rgb))
     files["synth"] = f"img/{stem}_synth.png"
     pv = pv_score(cv2.resize(qimg, (rcam.width, rcam.height), interpolation=cv2.INTER_AREA), rend, loc.config.pv)
-    write_rgb(out / f"{stem}_error.png", error_map_image(pv.error_map, (THUMB_W, round(THUMB_W * rcam.height / rcam.width))))
+    write_rgb(
+        out / f"{stem}_error.png", error_map_image(pv.error_map, (THUMB_W, round(THUMB_W * rcam.height / rcam.width)))
+    )
     files["error"] = f"img/{stem}_error.png"
     return files
 
 
-def write_report(results: list["LocalizationResult"], loc: "Localizer", reference: dict[str, Pose],
-                 floors: dict[str, str], out_dir: str | Path, methods: dict[str, EvalReport] | None = None,
-                 max_queries: int = 60, query_images: dict[str, Path] | None = None) -> Path:
+def write_report(
+    results: list["LocalizationResult"],
+    loc: "Localizer",
+    reference: dict[str, Pose],
+    floors: dict[str, str],
+    out_dir: str | Path,
+    methods: dict[str, EvalReport] | None = None,
+    max_queries: int = 60,
+    query_images: dict[str, Path] | None = None,
+) -> Path:
     """Write ``out_dir/index.html`` (+ ``img/``). ``query_images`` maps query names to files when the
     localizer's dataset does not hold the queries."""
     out = Path(out_dir)
@@ -104,8 +115,9 @@ def write_report(results: list["LocalizationResult"], loc: "Localizer", referenc
     summary = ""
     if methods:
         plot_recall_curves(methods, img_dir / "recall.png")
-        tables = "".join(f"<h3>{html.escape(n)}</h3><pre>{html.escape(format_table(m))}</pre>"
-                         for n, m in methods.items())
+        tables = "".join(
+            f"<h3>{html.escape(n)}</h3><pre>{html.escape(format_table(m))}</pre>" for n, m in methods.items()
+        )
         summary = f'<img src="img/recall.png" width="560"><div>{tables}</div>'
     paths = dict(query_images or {})
     paths.update({q.name: q.image_path for q in loc.dataset.queries})
@@ -127,22 +139,22 @@ def write_report(results: list["LocalizationResult"], loc: "Localizer", referenc
         else:
             err = "no reference" if r.query not in reference else "no pose"
         best = next((c for c in r.candidates if c.db_name == r.db_name), None)
-        ev = (f"inliers {best.n_inliers} (ratio {best.inlier_ratio:.2f}), PV {best.pv_score:.3f}"
-              if best else "")
+        ev = f"inliers {best.n_inliers} (ratio {best.inlier_ratio:.2f}), PV {best.pv_score:.3f}" if best else ""
         cell = lambda k: f'<img src="{panels[k]}">' if k in panels else "&ndash;"  # noqa: E731
         rows.append(
             f"<tr class='{r.status}'><td><b>{html.escape(r.query)}</b><br>{r.status}"
             f"<br>{html.escape(r.reason or '')}<br>{err}<br>{html.escape(panels.get('note', ''))}<br><small>{ev}<br>db: {html.escape(r.db_name or '-')}"
             f"</small></td><td>{cell('query')}</td><td>{cell('matches')}</td><td>{cell('synth')}</td>"
-            f"<td>{cell('error')}</td></tr>")
+            f"<td>{cell('error')}</td></tr>"
+        )
     page = f"""<!doctype html><html><head><meta charset="utf-8"><title>inloc report</title>
 <style>body{{font-family:sans-serif;margin:20px}} td{{vertical-align:top;padding:4px}}
 tr.localized td:first-child{{background:#e6ffe6}} tr.rejected td:first-child{{background:#fff3cd}}
 tr.failed td:first-child{{background:#ffe0e0}} img{{max-width:640px}}</style></head><body>
 <h1>inloc localization report</h1><p>{len(results)} queries: {sum(r.localized for r in results)} localized,
-{sum(r.status == 'rejected' for r in results)} rejected, {sum(r.status == 'failed' for r in results)} failed.
+{sum(r.status == "rejected" for r in results)} rejected, {sum(r.status == "failed" for r in results)} failed.
 Preset: {html.escape(loc.config.name)}.</p>{summary}
 <h2>Per query</h2><table><tr><th>query</th><th>query image</th><th>best database image + inlier matches</th>
-<th>synthesized view</th><th>DensePV error map</th></tr>{''.join(rows)}</table></body></html>"""
+<th>synthesized view</th><th>DensePV error map</th></tr>{"".join(rows)}</table></body></html>"""
     write_text(out / "index.html", page)
     return out / "index.html"

@@ -5,14 +5,15 @@ RootSIFT is non-negative, so its plain sign is all ones; ``threshold="mean"`` ta
 Hamming distances use ``np.bitwise_count`` (vectorised popcount) on XOR-ed packed bytes; the
 all-against-all coarse level uses faiss' binary flat index when the arrays are large.
 """
+
 from __future__ import annotations
 
 import numpy as np
 
 from ..errors import InLocError
 
-_FAISS_MIN_PAIRS = 10_000      # above this many pairs faiss' binary index beats numpy (30x at 1000^2)
-_CHUNK_BYTES = 64 << 20        # memory bound of one numpy XOR block
+_FAISS_MIN_PAIRS = 10_000  # above this many pairs faiss' binary index beats numpy (30x at 1000^2)
+_CHUNK_BYTES = 64 << 20  # memory bound of one numpy XOR block
 
 
 def binarize(desc: np.ndarray, threshold: str = "zero") -> np.ndarray:
@@ -48,9 +49,9 @@ def _nn_numpy(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.
     best_ba = np.full(len(b), np.iinfo(np.int32).max, np.int32)
     nn_ba = np.zeros(len(b), np.int64)
     for s in range(0, len(a), rows):  # memory-bounded blocks of rows, not a per-descriptor loop
-        D = hamming_distances(a[s:s + rows], b)
-        nn_ab[s:s + rows] = D.argmin(1)
-        d_ab[s:s + rows] = D.min(1)
+        D = hamming_distances(a[s : s + rows], b)
+        nn_ab[s : s + rows] = D.argmin(1)
+        d_ab[s : s + rows] = D.min(1)
         col_arg = D.argmin(0)
         col_min = D[col_arg, np.arange(len(b))]
         better = col_min < best_ba

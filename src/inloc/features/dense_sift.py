@@ -21,6 +21,7 @@ Definition (per descriptor: 4x4 spatial bins of ``bin_size`` px, 8 orientations,
 Grid: bin centres of the first descriptor at pixel 0 (VLFeat's default bounds); descriptor centres at
 ``1.5 * bin_size + k * step`` along each axis, as many as fit so that the last bin centre is inside.
 """
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -40,10 +41,10 @@ WINDOW_SIZE = 2.0
 
 @dataclass(frozen=True)
 class DenseDescriptors:
-    desc: np.ndarray   # (ny, nx, 128) float32
-    xs: np.ndarray     # (nx,) descriptor centre x (pixels)
-    ys: np.ndarray     # (ny,) descriptor centre y
-    norm: np.ndarray   # (ny, nx) raw (pre-normalisation) descriptor norm: the contrast
+    desc: np.ndarray  # (ny, nx, 128) float32
+    xs: np.ndarray  # (nx,) descriptor centre x (pixels)
+    ys: np.ndarray  # (ny,) descriptor centre y
+    norm: np.ndarray  # (ny, nx) raw (pre-normalisation) descriptor norm: the contrast
 
     @property
     def grid_shape(self) -> tuple[int, int]:
@@ -96,9 +97,9 @@ def orientation_planes(gray: np.ndarray, smooth_sigma: float | None = None) -> n
     t *= np.float32(N_ORI / (2 * np.pi))
     mag = np.hypot(gx, gy)
     f = np.floor(t)
-    w1 = np.subtract(t, f, out=t)    # share of the upper bin (exact: t and floor(t) are close)
+    w1 = np.subtract(t, f, out=t)  # share of the upper bin (exact: t and floor(t) are close)
     b0 = f.astype(np.int8)
-    b0[b0 == N_ORI] = 0              # t rounded up to N_ORI: bin 0
+    b0[b0 == N_ORI] = 0  # t rounded up to N_ORI: bin 0
     lower = np.subtract(1, w1, out=f)
     lower *= mag
     upper = np.multiply(mag, w1, out=mag)
@@ -154,14 +155,19 @@ def _histograms_kernel(planes, ys, xs, bin_size, wprod, out):
                     out[i, d + o] = planes[o, y, x] * wt
 
 
-def sift_histograms(planes: np.ndarray, ys: np.ndarray, xs: np.ndarray, bin_size: int, wprod: np.ndarray
-                    ) -> np.ndarray:
+def sift_histograms(planes: np.ndarray, ys: np.ndarray, xs: np.ndarray, bin_size: int, wprod: np.ndarray) -> np.ndarray:
     """(n, 128) raw dense SIFT histograms whose first bin sits at pixel (ys[i], xs[i]) of the filtered
     orientation ``planes`` (8, H, W), bin (by, bx) weighted by ``wprod[by, bx]`` (float32 4 x 4), in the
     descriptor layout (by, bx, orientation), by the compiled kernel: written in that order, no transpose."""
     out = np.empty((len(ys), wprod.size * planes.shape[0]), np.float32)
-    _histograms_kernel(planes, np.asarray(ys, np.int64), np.asarray(xs, np.int64), int(bin_size),
-                       np.ascontiguousarray(wprod, np.float32), out)
+    _histograms_kernel(
+        planes,
+        np.asarray(ys, np.int64),
+        np.asarray(xs, np.int64),
+        int(bin_size),
+        np.ascontiguousarray(wprod, np.float32),
+        out,
+    )
     return out
 
 
@@ -178,11 +184,12 @@ def grid_positions(length: int, bin_size: int, step: int) -> np.ndarray:
 
 def bin_weights() -> np.ndarray:
     o = np.arange(N_BINS) - (N_BINS - 1) / 2
-    return np.exp(-o**2 / (2 * WINDOW_SIZE**2)).astype(np.float32)
+    return np.exp(-(o**2) / (2 * WINDOW_SIZE**2)).astype(np.float32)
 
 
-def normalize_sift(raw: np.ndarray, contrast_threshold: float = 0.0,
-                   root: bool = True) -> tuple[np.ndarray, np.ndarray]:
+def normalize_sift(
+    raw: np.ndarray, contrast_threshold: float = 0.0, root: bool = True
+) -> tuple[np.ndarray, np.ndarray]:
     """(..., 128) raw histograms -> (normalised descriptors, raw norms) (step 5)."""
     raw = np.asarray(raw, np.float32)
     norm = np.sqrt(np.einsum("...i,...i->...", raw, raw))  # float32 throughout, in place below
@@ -202,9 +209,16 @@ def descriptor_centres(shape: tuple[int, int], bin_size: int, step: int) -> tupl
     return grid_positions(shape[1], bin_size, step) + half, grid_positions(shape[0], bin_size, step) + half
 
 
-def dense_sift(gray: np.ndarray, bin_size: int, step: int, smooth_sigma: float | None = None,
-               contrast_threshold: float = 0.0, root: bool = True, contrast: str = "l2",
-               where: np.ndarray | None = None) -> DenseDescriptors:
+def dense_sift(
+    gray: np.ndarray,
+    bin_size: int,
+    step: int,
+    smooth_sigma: float | None = None,
+    contrast_threshold: float = 0.0,
+    root: bool = True,
+    contrast: str = "l2",
+    where: np.ndarray | None = None,
+) -> DenseDescriptors:
     """Dense (Root)SIFT of a float gray image (see the module docstring for the exact definition).
 
     ``where``: (ny, nx) bool, the descriptors wanted; the others come back 0 with norm 0 (the wanted ones are
@@ -252,8 +266,9 @@ def dense_sift(gray: np.ndarray, bin_size: int, step: int, smooth_sigma: float |
     return DenseDescriptors(desc, x0 + half, y0 + half, norm)
 
 
-def _normalize(raw: np.ndarray, bin_size: int, contrast_threshold: float, root: bool,
-               contrast: str) -> tuple[np.ndarray, np.ndarray]:
+def _normalize(
+    raw: np.ndarray, bin_size: int, contrast_threshold: float, root: bool, contrast: str
+) -> tuple[np.ndarray, np.ndarray]:
     """(descriptors, contrast norms) of raw (..., 128) histograms (step 5; the contrast measure)."""
     if contrast == "mass":  # VLFeat vl_dsift frame norm; zeroing is the same rule on another measure
         desc, _ = normalize_sift(raw, 0.0, root)
@@ -265,8 +280,16 @@ def _normalize(raw: np.ndarray, bin_size: int, contrast_threshold: float, root: 
     raise InLocError(f"dense_sift: contrast must be 'l2' or 'mass', got {contrast!r}")
 
 
-def _dense_sift_at(planes: np.ndarray, ys: np.ndarray, xs: np.ndarray, bin_size: int, w: np.ndarray,
-                   contrast_threshold: float, root: bool, contrast: str) -> tuple[np.ndarray, np.ndarray]:
+def _dense_sift_at(
+    planes: np.ndarray,
+    ys: np.ndarray,
+    xs: np.ndarray,
+    bin_size: int,
+    w: np.ndarray,
+    contrast_threshold: float,
+    root: bool,
+    contrast: str,
+) -> tuple[np.ndarray, np.ndarray]:
     """Descriptors whose first bin sits at pixel (ys[i], xs[i]) of the filtered ``planes``: the grid path's
     values (the same products, gathered instead of sliced)."""
     if kernels.enabled():
@@ -310,6 +333,7 @@ class SiftMemo:
         threads (dense SIFT releases the GIL in numpy / OpenCV), so that later ``rootsift`` calls find them."""
         todo = {self._key(*r): r for r in requests}
         todo = [r for k, r in todo.items() if k not in self._done]
-        for r, d in zip(todo, thread_map(lambda r: dense_sift(r[0], r[1], r[2], smooth_sigma=r[3], root=True),
-                                         todo, threads)):
+        for r, d in zip(
+            todo, thread_map(lambda r: dense_sift(r[0], r[1], r[2], smooth_sigma=r[3], root=True), todo, threads)
+        ):
             self._done[self._key(*r)] = d

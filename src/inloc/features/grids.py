@@ -12,6 +12,7 @@ Two sources (``DenseFeatureConfig.kind``):
 Cell centres are stored in ORIGINAL image pixels (pixel-centre convention of ``inloc.geometry``), so
 matches feed PnP / XYZ lookup directly. With ``cfg.binarize`` both levels hold packed sign bits.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -31,10 +32,10 @@ from .dense_sift import SiftMemo, SiftRequest, to_gray
 class DenseGrids:
     """Two regular grids of descriptors (row-major cells) of one image."""
 
-    coarse: np.ndarray          # (Nc, D) float32 L2-normalised, or (Nc, D/8) packed uint8
-    coarse_xy: np.ndarray       # (Nc, 2) float32 cell centres, original pixels
+    coarse: np.ndarray  # (Nc, D) float32 L2-normalised, or (Nc, D/8) packed uint8
+    coarse_xy: np.ndarray  # (Nc, 2) float32 cell centres, original pixels
     coarse_shape: tuple[int, int]
-    coarse_valid: np.ndarray    # (Nc,) bool: False = low contrast, never matched
+    coarse_valid: np.ndarray  # (Nc,) bool: False = low contrast, never matched
     fine: np.ndarray
     fine_xy: np.ndarray
     fine_shape: tuple[int, int]
@@ -49,8 +50,10 @@ class DenseGrids:
             f, xy, v = getattr(self, lvl), getattr(self, f"{lvl}_xy"), getattr(self, f"{lvl}_valid")
             n = int(np.prod(getattr(self, f"{lvl}_shape")))
             if f.ndim != 2 or len(f) != n or xy.shape != (n, 2) or v.shape != (n,):
-                raise InLocError(f"DenseGrids: inconsistent {lvl} arrays {f.shape} {xy.shape} {v.shape} "
-                                 f"for grid {getattr(self, f'{lvl}_shape')}")
+                raise InLocError(
+                    f"DenseGrids: inconsistent {lvl} arrays {f.shape} {xy.shape} {v.shape} "
+                    f"for grid {getattr(self, f'{lvl}_shape')}"
+                )
 
     @property
     def binary(self) -> bool:
@@ -58,8 +61,9 @@ class DenseGrids:
 
     def nbytes(self) -> int:
         """Memory of the stored arrays (what a database image costs)."""
-        return sum(a.nbytes for a in (self.coarse, self.coarse_xy, self.coarse_valid,
-                                      self.fine, self.fine_xy, self.fine_valid))
+        return sum(
+            a.nbytes for a in (self.coarse, self.coarse_xy, self.coarse_valid, self.fine, self.fine_xy, self.fine_valid)
+        )
 
     def axes(self, level: str) -> tuple[np.ndarray, np.ndarray, float, float]:
         """(xs, ys, stride_x, stride_y) of a regular grid level, in original pixels."""
@@ -91,8 +95,9 @@ def _to_original(xy_work: np.ndarray, work_size: tuple[int, int], size: tuple[in
     return ((xy_work + 0.5) * s - 0.5).astype(np.float32)
 
 
-def _sift_level(gray: np.ndarray, bin_size: int, stride: int, cfg: DenseFeatureConfig,
-                size: tuple[int, int], memo: SiftMemo):
+def _sift_level(
+    gray: np.ndarray, bin_size: int, stride: int, cfg: DenseFeatureConfig, size: tuple[int, int], memo: SiftMemo
+):
     d = memo.rootsift(gray, bin_size, stride, bin_size * cfg.smooth_ratio)
     gh, gw = d.grid_shape
     if gh == 0 or gw == 0:
@@ -117,8 +122,10 @@ def sift_requests(rgb: np.ndarray, cfg: DenseFeatureConfig) -> list[SiftRequest]
     if cfg.kind != "rootsift":
         return []
     gray = to_gray(_resize(np.asarray(rgb), cfg))
-    return [(gray, b, s, b * cfg.smooth_ratio) for b, s in ((cfg.coarse_bin, cfg.coarse_stride),
-                                                            (cfg.fine_bin, cfg.fine_stride))]
+    return [
+        (gray, b, s, b * cfg.smooth_ratio)
+        for b, s in ((cfg.coarse_bin, cfg.coarse_stride), (cfg.fine_bin, cfg.fine_stride))
+    ]
 
 
 def extract_grids(rgb: np.ndarray, cfg: DenseFeatureConfig, cnn=None, memo: SiftMemo | None = None) -> DenseGrids:
@@ -161,8 +168,7 @@ def _map_level(fmap, size: tuple[int, int]):
     return np.ascontiguousarray(desc, np.float32), xy, (h, w), valid
 
 
-def grids_from_cnn_maps(conv3, conv5, image_size: tuple[int, int],
-                        cfg: DenseFeatureConfig | None = None) -> DenseGrids:
+def grids_from_cnn_maps(conv3, conv5, image_size: tuple[int, int], cfg: DenseFeatureConfig | None = None) -> DenseGrids:
     """Grids from precomputed VGG16 maps (C,H,W): conv5 coarse, conv3 fine; ``image_size`` = (w, h)."""
     size = (int(image_size[0]), int(image_size[1]))
     g = DenseGrids(*_map_level(conv5, size), *_map_level(conv3, size), image_size=size)
@@ -216,28 +222,47 @@ def read_grids(group, coarse_only: bool = False, fine_float16: bool = False) -> 
     gid = group.id
     try:
         ds = {n: h5py.h5d.open(gid, n.encode()) for n in _ARRAYS}
-        shapes = {k: tuple(int(v) for v in _read_whole(h5py.h5a.open(gid, k.encode())))
-                  for k in ("coarse_shape", "fine_shape", "image_size")}
+        shapes = {
+            k: tuple(int(v) for v in _read_whole(h5py.h5a.open(gid, k.encode())))
+            for k in ("coarse_shape", "fine_shape", "image_size")
+        }
     except KeyError:
         missing = [n for n in _ARRAYS if n not in group]
-        raise InLocError(f"dense grids incomplete (missing {missing or ['attributes']})",
-                         f"{group.file.filename}:{group.name}") from None
+        raise InLocError(
+            f"dense grids incomplete (missing {missing or ['attributes']})", f"{group.file.filename}:{group.name}"
+        ) from None
     names = _ARRAYS[:3] if coarse_only else _ARRAYS
-    return grids_from_arrays({n: _read_whole(ds[n]) for n in names}, shapes, ds["fine"].shape[1],
-                             ds["fine"].dtype, coarse_only, fine_float16)
+    return grids_from_arrays(
+        {n: _read_whole(ds[n]) for n in names}, shapes, ds["fine"].shape[1], ds["fine"].dtype, coarse_only, fine_float16
+    )
 
 
-def grids_from_arrays(a: dict[str, np.ndarray], shapes: dict[str, tuple[int, ...]], fine_dim: int, fine_dtype,
-                      coarse_only: bool = False, fine_float16: bool = False) -> DenseGrids:
+def grids_from_arrays(
+    a: dict[str, np.ndarray],
+    shapes: dict[str, tuple[int, ...]],
+    fine_dim: int,
+    fine_dtype,
+    coarse_only: bool = False,
+    fine_float16: bool = False,
+) -> DenseGrids:
     """:func:`read_grids`' result from the stored arrays (``_ARRAYS``; without the fine ones when
     ``coarse_only``) and shape attributes, however they were read (``Store`` maps contiguous datasets)."""
     a = dict(a)
     for n in ("coarse",) if fine_float16 else ("coarse", "fine"):  # float16 storage (``for_storage``):
-        if n in a and a[n].dtype == np.float16:                     # matching works in float32
+        if n in a and a[n].dtype == np.float16:  # matching works in float32
             a[n] = a[n].astype(np.float32)  # exact
     if coarse_only:
-        a.update(fine=np.zeros((0, fine_dim), fine_dtype), fine_xy=np.zeros((0, 2), np.float32),
-                 fine_valid=np.zeros(0, bool))
-    return DenseGrids(a["coarse"], a["coarse_xy"], shapes["coarse_shape"], a["coarse_valid"],
-                      a["fine"], a["fine_xy"], (0, 0) if coarse_only else shapes["fine_shape"],
-                      a["fine_valid"], shapes["image_size"])
+        a.update(
+            fine=np.zeros((0, fine_dim), fine_dtype), fine_xy=np.zeros((0, 2), np.float32), fine_valid=np.zeros(0, bool)
+        )
+    return DenseGrids(
+        a["coarse"],
+        a["coarse_xy"],
+        shapes["coarse_shape"],
+        a["coarse_valid"],
+        a["fine"],
+        a["fine_xy"],
+        (0, 0) if coarse_only else shapes["fine_shape"],
+        a["fine_valid"],
+        shapes["image_size"],
+    )

@@ -16,6 +16,7 @@ Weight formats:
     VLAD flattened K-major; input RGB/255 with ImageNet mean/std.
 Channel widths and K are read from the file, so reduced random models (tests) load through the same code.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -33,14 +34,19 @@ from ..threads import pin_this_thread
 pin_this_thread()  # imported into a pinned process: torch's threads pinned too (see inloc.threads)
 
 VGG16_WIDTHS = (64, 128, 256, 512, 512)
-VGG16_BLOCKS = (2, 2, 3, 3, 3)         # convs per block
-CONV3_INDEX = 17                        # features[:17] ends with pool3 (after relu3_3)
-CONV5_INDEX = 29                        # features[:29] ends with conv5_3 (before its ReLU)
+VGG16_BLOCKS = (2, 2, 3, 3, 3)  # convs per block
+CONV3_INDEX = 17  # features[:17] ends with pool3 (after relu3_3)
+CONV5_INDEX = 29  # features[:29] ends with conv5_3 (before its ReLU)
 IMAGENET_MEAN = (0.485, 0.456, 0.406)  # pytorch-NetVlad preprocessing (torchvision VGG16)
 IMAGENET_STD = (0.229, 0.224, 0.225)
 # File names looked for in the torch hub cache when no path is given, in this order.
-KNOWN_FILES = ("Pitts30K_struct.mat", "vd16_pitts30k_conv5_3_vlad_preL2_intra_white.mat",
-               "netvlad_pitts30k.pth.tar", "pytorch-netvlad_vgg16_pitts30k.pth.tar", "checkpoint.pth.tar")
+KNOWN_FILES = (
+    "Pitts30K_struct.mat",
+    "vd16_pitts30k_conv5_3_vlad_preL2_intra_white.mat",
+    "netvlad_pitts30k.pth.tar",
+    "pytorch-netvlad_vgg16_pitts30k.pth.tar",
+    "checkpoint.pth.tar",
+)
 
 Format = Literal["auto", "matlab", "pytorch"]
 
@@ -67,8 +73,9 @@ def l2n(x: torch.Tensor, dim: int) -> torch.Tensor:
 class NetVLAD(nn.Module):
     """NetVLAD pooling: soft assignment (1x1 conv), residual aggregation, intra-norm, flatten, L2."""
 
-    def __init__(self, clusters: int, dim: int, flatten: Literal["D-major", "K-major"],
-                 assign_bias: bool = False) -> None:
+    def __init__(
+        self, clusters: int, dim: int, flatten: Literal["D-major", "K-major"], assign_bias: bool = False
+    ) -> None:
         super().__init__()
         self.assign = nn.Linear(dim, clusters, bias=assign_bias)
         self.centroids = nn.Parameter(torch.zeros(clusters, dim))  # true centroids (not negated)
@@ -77,11 +84,11 @@ class NetVLAD(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         """(B, D, H, W) L2-normalised local descriptors -> (B, K*D) unit vectors."""
         B, D = x.shape[:2]
-        xf = x.reshape(B, D, -1)                                       # (B, D, N)
-        a = torch.softmax(self.assign(xf.transpose(1, 2)), dim=2)      # (B, N, K)
-        vlad = a.transpose(1, 2) @ xf.transpose(1, 2)                  # (B, K, D): sum_n a_kn x_n
-        vlad = vlad - a.sum(1)[:, :, None] * self.centroids[None]      # - (sum_n a_kn) c_k
-        vlad = l2n(vlad, dim=2)                                        # intra-normalisation
+        xf = x.reshape(B, D, -1)  # (B, D, N)
+        a = torch.softmax(self.assign(xf.transpose(1, 2)), dim=2)  # (B, N, K)
+        vlad = a.transpose(1, 2) @ xf.transpose(1, 2)  # (B, K, D): sum_n a_kn x_n
+        vlad = vlad - a.sum(1)[:, :, None] * self.centroids[None]  # - (sum_n a_kn) c_k
+        vlad = l2n(vlad, dim=2)  # intra-normalisation
         if self.flatten == "D-major":
             vlad = vlad.transpose(1, 2)
         return l2n(vlad.reshape(B, -1), dim=1)
@@ -90,9 +97,14 @@ class NetVLAD(nn.Module):
 class VGG16NetVLAD(nn.Module):
     """VGG16 (to conv5_3) + NetVLAD + optional PCA-whitening. ``forward`` returns conv3, conv5, global."""
 
-    def __init__(self, widths: tuple[int, ...] = VGG16_WIDTHS, clusters: int = 64,
-                 flatten: Literal["D-major", "K-major"] = "D-major", whiten_dim: int | None = 4096,
-                 assign_bias: bool = False) -> None:
+    def __init__(
+        self,
+        widths: tuple[int, ...] = VGG16_WIDTHS,
+        clusters: int = 64,
+        flatten: Literal["D-major", "K-major"] = "D-major",
+        whiten_dim: int | None = 4096,
+        assign_bias: bool = False,
+    ) -> None:
         super().__init__()
         self.features = nn.Sequential(*_vgg_layers(tuple(widths)))
         d = widths[-1]
@@ -114,9 +126,9 @@ class NetVLADModel:
 
     net: VGG16NetVLAD
     fmt: str
-    mean: np.ndarray          # (3,) subtracted from the input (on the format's scale)
-    std: np.ndarray           # (3,)
-    scale: float              # input = rgb_uint8 * scale
+    mean: np.ndarray  # (3,) subtracted from the input (on the format's scale)
+    std: np.ndarray  # (3,)
+    scale: float  # input = rgb_uint8 * scale
     channels_last: bool = False  # channels_last memory format (CPU speed only)
     source: str = ""
 
@@ -127,8 +139,7 @@ class NetVLADModel:
 
     @property
     def dim(self) -> int:
-        return self.net.whiten.out_features if self.net.whiten is not None else \
-            self.net.pool.centroids.numel()
+        return self.net.whiten.out_features if self.net.whiten is not None else self.net.pool.centroids.numel()
 
     def preprocess(self, rgb: np.ndarray) -> torch.Tensor:
         a = np.asarray(rgb)
@@ -158,9 +169,12 @@ def _find_weights() -> Path:
     for name in KNOWN_FILES:
         if (d / name).is_file():
             return d / name
-    raise InLocError("no NetVLAD weights found. Put the MATLAB struct model (Pitts30K_struct.mat) or a "
-                     "pytorch-NetVlad checkpoint (.pth.tar) there, named one of "
-                     f"{list(KNOWN_FILES)}, or pass its path (config retrieval.netvlad_weights)", d)
+    raise InLocError(
+        "no NetVLAD weights found. Put the MATLAB struct model (Pitts30K_struct.mat) or a "
+        "pytorch-NetVlad checkpoint (.pth.tar) there, named one of "
+        f"{list(KNOWN_FILES)}, or pass its path (config retrieval.netvlad_weights)",
+        d,
+    )
 
 
 def _guess_format(path: Path) -> str:
@@ -179,8 +193,15 @@ def load_netvlad(path: str | Path | None = None, fmt: Format = "auto", channels_
         return NetVLADModel(net, "matlab", mean, np.ones(3, np.float32), 1.0, channels_last, str(p))
     if fmt == "pytorch":
         net = _load_pytorch(p)
-        return NetVLADModel(net, "pytorch", np.array(IMAGENET_MEAN, np.float32),
-                            np.array(IMAGENET_STD, np.float32), 1 / 255, channels_last, str(p))
+        return NetVLADModel(
+            net,
+            "pytorch",
+            np.array(IMAGENET_MEAN, np.float32),
+            np.array(IMAGENET_STD, np.float32),
+            1 / 255,
+            channels_last,
+            str(p),
+        )
     raise InLocError(f"unknown NetVLAD weight format {fmt!r} (auto | matlab | pytorch)", p)
 
 
@@ -219,7 +240,7 @@ def _load_matlab(path: Path) -> tuple[VGG16NetVLAD, np.ndarray]:
     wpca_i = names.index("WPCA") if "WPCA" in names else 33
     if vlad_i >= len(layers) or len(_layer_weights(layers[vlad_i])) < 2:
         raise InLocError("no 'vlad:core' layer with (assignment, centroid) weights", path)
-    assign, neg_centroids = _layer_weights(layers[vlad_i])[:2]       # D x K each
+    assign, neg_centroids = _layer_weights(layers[vlad_i])[:2]  # D x K each
     wp = _layer_weights(layers[wpca_i]) if wpca_i < len(layers) else []
     widths = tuple(int(_layer_weights(convs[i])[0].shape[3]) for i in np.cumsum(VGG16_BLOCKS) - 1)
     D, K = assign.shape
@@ -229,13 +250,14 @@ def _load_matlab(path: Path) -> tuple[VGG16NetVLAD, np.ndarray]:
     conv_modules = [i for i, m in enumerate(model.features) if isinstance(m, nn.Conv2d)]
     for i, layer in zip(conv_modules, convs):
         w, b = _layer_weights(layer)
-        sd[f"features.{i}.weight"] = torch.from_numpy(np.ascontiguousarray(
-            np.asarray(w, np.float32).transpose(3, 2, 0, 1)))            # (kh,kw,in,out) -> (out,in,kh,kw)
+        sd[f"features.{i}.weight"] = torch.from_numpy(
+            np.ascontiguousarray(np.asarray(w, np.float32).transpose(3, 2, 0, 1))
+        )  # (kh,kw,in,out) -> (out,in,kh,kw)
         sd[f"features.{i}.bias"] = torch.from_numpy(np.asarray(b, np.float32).reshape(-1))
     sd["pool.assign.weight"] = torch.from_numpy(np.ascontiguousarray(np.asarray(assign, np.float32).T))
     sd["pool.centroids"] = torch.from_numpy(np.ascontiguousarray(-np.asarray(neg_centroids, np.float32).T))
     if wp:
-        W = np.asarray(wp[0], np.float32).squeeze()                    # IN x OUT
+        W = np.asarray(wp[0], np.float32).squeeze()  # IN x OUT
         sd["whiten.weight"] = torch.from_numpy(np.ascontiguousarray(W.T))
         sd["whiten.bias"] = torch.from_numpy(np.asarray(wp[1], np.float32).reshape(-1))
     _load_state(model, sd, path)
@@ -288,9 +310,15 @@ def _load_state(model: nn.Module, sd: dict[str, torch.Tensor], path: Path) -> No
 
 
 # ------------------------------------------------------------------------------------------ tests
-def random_weights(fmt: Literal["matlab", "pytorch"], path: str | Path, seed: int = 0,
-                   width_div: int = 1, clusters: int = 64, whiten_dim: int | None = 4096,
-                   identity_whitening: bool = False) -> Path:
+def random_weights(
+    fmt: Literal["matlab", "pytorch"],
+    path: str | Path,
+    seed: int = 0,
+    width_div: int = 1,
+    clusters: int = 64,
+    whiten_dim: int | None = 4096,
+    identity_whitening: bool = False,
+) -> Path:
     """Write random VGG16-NetVLAD weights in a published file layout (test helper).
 
     ``width_div`` divides the VGG channel widths (small test models); ``whiten_dim`` None = no WPCA
@@ -304,8 +332,12 @@ def random_weights(fmt: Literal["matlab", "pytorch"], path: str | Path, seed: in
     cin = 3
     for w, n in zip(widths, VGG16_BLOCKS):
         for _ in range(n):
-            convs.append((rng.normal(0, np.sqrt(2 / (9 * cin)), (w, cin, 3, 3)).astype(np.float32),
-                          rng.normal(0, 0.01, w).astype(np.float32)))
+            convs.append(
+                (
+                    rng.normal(0, np.sqrt(2 / (9 * cin)), (w, cin, 3, 3)).astype(np.float32),
+                    rng.normal(0, 0.01, w).astype(np.float32),
+                )
+            )
             cin = w
     centroids = rng.normal(0, 1, (clusters, D)).astype(np.float32)
     centroids /= np.linalg.norm(centroids, axis=1, keepdims=True)
@@ -329,8 +361,11 @@ def random_weights(fmt: Literal["matlab", "pytorch"], path: str | Path, seed: in
                 name, (w, b) = next(it)
                 layers.append(_mat_layer(name, "conv", [w.transpose(2, 3, 1, 0), b]))  # -> (kh,kw,in,out)
             else:
-                layers.append(_mat_layer("relu" if isinstance(m, nn.ReLU) else "pool",
-                                         "relu" if isinstance(m, nn.ReLU) else "pool", []))
+                layers.append(
+                    _mat_layer(
+                        "relu" if isinstance(m, nn.ReLU) else "pool", "relu" if isinstance(m, nn.ReLU) else "pool", []
+                    )
+                )
         layers.append(_mat_layer("preL2", "normalize", []))
         layers.append(_mat_layer("vlad:core", "custom", [assign.T.copy(), -centroids.T.copy()]))  # D x K
         layers.append(_mat_layer("vlad:intranorm", "custom", []))

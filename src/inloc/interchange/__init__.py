@@ -7,6 +7,7 @@ of the top-left pixel at (0.5, 0.5), we put it at (0, 0), so principal points sh
 boundary. Only undistorted pinhole models (PINHOLE, SIMPLE_PINHOLE) are read; a floor (its own coordinate
 frame) is one model / one kapture folder (``OUT/<floor>/``).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -24,9 +25,9 @@ PIXEL_SHIFT = 0.5  # their principal point = ours + 0.5 (pixel-centre convention
 class CameraRecord:
     """One posed image to export (or read back)."""
 
-    name: str                       # image name, relative to the images folder
+    name: str  # image name, relative to the images folder
     camera: Camera
-    pose: Pose | None               # world -> camera; None: not localized
+    pose: Pose | None  # world -> camera; None: not localized
     floor: str = "scene"
     image_path: Path | None = None  # source file (linked / copied into a kapture's records_data)
     depth: Callable[[], np.ndarray] | None = None  # HxW z-depth in metres (NaN / <= 0: none), for kapture
@@ -48,14 +49,20 @@ def database_records(dataset, names: list[str] | None = None, with_depth: bool =
             X = d.load_xyz().reshape(-1, 3).astype(np.float64)
             z = (X @ d.pose.R.T + d.pose.t)[:, 2]
             return z.reshape(d.camera.height, d.camera.width)
+
         return load
 
-    return [CameraRecord(d.name, d.camera, d.pose, d.floor, d.image_path, depth_of(d) if with_depth else None)
-            for d in db]
+    return [
+        CameraRecord(d.name, d.camera, d.pose, d.floor, d.image_path, depth_of(d) if with_depth else None) for d in db
+    ]
 
 
-def result_records(results, floor_of: dict[str, str] | None = None, image_of: dict[str, Path] | None = None,
-                   localized_only: bool = True) -> list[CameraRecord]:
+def result_records(
+    results,
+    floor_of: dict[str, str] | None = None,
+    image_of: dict[str, Path] | None = None,
+    localized_only: bool = True,
+) -> list[CameraRecord]:
     """Records of localization results (``LocalizationResult``s with their query camera); the floor is the
     best database image's (``floor_of``: database name -> floor)."""
     out = []

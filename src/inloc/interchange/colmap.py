@@ -1,5 +1,6 @@
 """COLMAP text models (cameras.txt / images.txt / points3D.txt, + rigs.txt / frames.txt of COLMAP >= 3.12)
 through pycolmap: one model per floor, no 3D points (InLoc's 3D lives in depth / scans, not tracks)."""
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -34,9 +35,15 @@ def write_colmap(out_dir: str | Path, records: list[CameraRecord]) -> list[Path]
             key = (c.width, c.height, c.fx, c.fy, c.cx, c.cy)
             if key not in cam_ids:
                 cam_ids[key] = len(cam_ids) + 1
-                rec.add_camera_with_trivial_rig(pc.Camera(
-                    model="PINHOLE", width=c.width, height=c.height, camera_id=cam_ids[key],
-                    params=[c.fx, c.fy, c.cx + PIXEL_SHIFT, c.cy + PIXEL_SHIFT]))
+                rec.add_camera_with_trivial_rig(
+                    pc.Camera(
+                        model="PINHOLE",
+                        width=c.width,
+                        height=c.height,
+                        camera_id=cam_ids[key],
+                        params=[c.fx, c.fy, c.cx + PIXEL_SHIFT, c.cy + PIXEL_SHIFT],
+                    )
+                )
             q = r.pose.quaternion  # w x y z -> Eigen's x y z w
             pose = pc.Rigid3d(pc.Rotation3d(np.array([q[1], q[2], q[3], q[0]])), np.asarray(r.pose.t, float))
             rec.add_image_with_trivial_frame(pc.Image(name=r.name, camera_id=cam_ids[key], image_id=i), pose)
@@ -65,11 +72,20 @@ def read_colmap(model_dir: str | Path, floor: str | None = None) -> list[CameraR
             fx, cx, cy = p
             fy = fx
         else:
-            raise InLocError(f"camera {im.camera_id} is {model}: only undistorted PINHOLE / SIMPLE_PINHOLE "
-                             "are supported (undistort the images first)", d)
+            raise InLocError(
+                f"camera {im.camera_id} is {model}: only undistorted PINHOLE / SIMPLE_PINHOLE "
+                "are supported (undistort the images first)",
+                d,
+            )
         T = im.cam_from_world()
         xyzw = np.asarray(T.rotation.quat, float)
         pose = Pose.from_qt(np.r_[xyzw[3], xyzw[:3]], np.asarray(T.translation, float))
-        out.append(CameraRecord(im.name, Camera(fx, fy, cx - PIXEL_SHIFT, cy - PIXEL_SHIFT, int(cam.width),
-                                                int(cam.height)), pose, floor or d.name))
+        out.append(
+            CameraRecord(
+                im.name,
+                Camera(fx, fy, cx - PIXEL_SHIFT, cy - PIXEL_SHIFT, int(cam.width), int(cam.height)),
+                pose,
+                floor or d.name,
+            )
+        )
     return out

@@ -11,6 +11,7 @@ back-projected with the depth sensor's intrinsics and pose (rigs are flattened f
 the colour camera when the two sensors differ. Each database image is its own scan for DensePV (as RGB-D
 frames are). ROOT is one kapture (floor = the spec's floor) or a folder of kaptures (floor = subfolder).
 """
+
 from __future__ import annotations
 
 import os
@@ -76,8 +77,9 @@ def write_kapture(out_dir: str | Path, records: list[CameraRecord], images: str 
                 params = [c.width, c.height, c.fx, c.fy, c.cx + PIXEL_SHIFT, c.cy + PIXEL_SHIFT]
                 sensors[cam_ids[key]] = kapture.Camera(kapture.CameraType.PINHOLE, params, name=floor)
                 if r.depth is not None:
-                    sensors[cam_ids[key] + "_depth"] = kapture.Camera(kapture.CameraType.PINHOLE, params, name=floor,
-                                                                      sensor_type="depth")
+                    sensors[cam_ids[key] + "_depth"] = kapture.Camera(
+                        kapture.CameraType.PINHOLE, params, name=floor, sensor_type="depth"
+                    )
             sid = cam_ids[key]
             pose = kapture.PoseTransform(r=list(r.pose.quaternion), t=list(r.pose.t))
             traj[ts, sid] = pose
@@ -101,8 +103,12 @@ def write_kapture(out_dir: str | Path, records: list[CameraRecord], images: str 
                 krec.depth_map_to_file(str(data / dname), z)
                 traj[ts, sid + "_depth"] = pose
                 rec_depth[ts, sid + "_depth"] = dname
-        kd = kapture.Kapture(sensors=sensors, trajectories=traj, records_camera=rec_cam,
-                             records_depth=rec_depth if len(rec_depth) else None)
+        kd = kapture.Kapture(
+            sensors=sensors,
+            trajectories=traj,
+            records_camera=rec_cam,
+            records_depth=rec_depth if len(rec_depth) else None,
+        )
         kcsv.kapture_to_dir(str(root), kd)
         dirs.append(root)
     return dirs
@@ -118,8 +124,11 @@ def _camera(sensor, where: Path) -> Camera:
         w, h, fx, cx, cy = p
         fy = fx
     else:
-        raise InLocError(f"sensor model {model}: only undistorted PINHOLE / SIMPLE_PINHOLE are supported "
-                         "(undistort the images first)", where)
+        raise InLocError(
+            f"sensor model {model}: only undistorted PINHOLE / SIMPLE_PINHOLE are supported "
+            "(undistort the images first)",
+            where,
+        )
     return Camera(fx, fy, cx - PIXEL_SHIFT, cy - PIXEL_SHIFT, int(w), int(h))
 
 
@@ -135,9 +144,9 @@ class KaptureDepthXYZ:
 
     depth_path: Path
     depth_camera: Camera
-    depth_pose: Pose              # world -> depth sensor
+    depth_pose: Pose  # world -> depth sensor
     color_camera: Camera
-    color_pose: Pose              # world -> colour camera
+    color_pose: Pose  # world -> colour camera
 
     def load(self) -> np.ndarray:
         from ..datasets.rgbd_frames import register_depth
@@ -192,8 +201,11 @@ def _read_one(root: Path, floor: str, as_queries: bool) -> tuple[list, list, dic
             continue  # an unposed image cannot be a database image
         depths = depth_at.get(ts, [])
         if len(depths) != 1:
-            raise InLocError(f"camera record {path} (timestamp {ts}) needs exactly one depth record at its "
-                             f"timestamp, found {len(depths)}", root)
+            raise InLocError(
+                f"camera record {path} (timestamp {ts}) needs exactly one depth record at its "
+                f"timestamp, found {len(depths)}",
+                root,
+            )
         did, dpath = depths[0]
         dpose = _pose(traj[ts, did], root) if (ts, did) in traj else pose  # no pose: registered to the camera
         src = KaptureDepthXYZ(data / dpath, _camera(kd.sensors[did], root), dpose, cam, pose)

@@ -1,4 +1,5 @@
 """DensePE matching: coarse-to-fine dense matches, homography verification and re-ranking."""
+
 from .coarse_to_fine import Matches, match_coarse_to_fine
 from .homography import HomographyResult, rerank, verify
 

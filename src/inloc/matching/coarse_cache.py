@@ -4,6 +4,7 @@ A batch of queries re-reads the same shortlisted images (~0.6 MB of coarse cells
 the decoded cells saves the read and the float conversion. One object is shared by the Localizers of one
 process (``Localizer.with_threads``), so they also share its byte count.
 """
+
 from __future__ import annotations
 
 import threading

@@ -12,6 +12,7 @@
 Float descriptors: similarity = dot product of L2-normalised vectors (same order as L2 distance).
 Binary (packed) descriptors: similarity = 1 - Hamming / bits.
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -24,20 +25,18 @@ from ..config import MatchingConfig
 from ..errors import InLocError
 from ..features.binarize import hamming_distances
 from ..features.grids import DenseGrids
-from ..threads import pin_this_thread
 from .mutual import _NEG, masked_mutual_best, mutual_best  # noqa: F401 (mutual_best: re-exported)
-
 
 
 @dataclass
 class Matches:
     """Tentative correspondences between a query and a database image (original pixels)."""
 
-    q_xy: np.ndarray          # (M, 2) float32
-    db_xy: np.ndarray         # (M, 2) float32
-    sim: np.ndarray           # (M,) float32 similarity (higher = better)
+    q_xy: np.ndarray  # (M, 2) float32
+    db_xy: np.ndarray  # (M, 2) float32
+    sim: np.ndarray  # (M,) float32 similarity (higher = better)
     coarse_pairs: np.ndarray  # (Mc, 2) int64 (query coarse cell, database coarse cell)
-    q_idx: np.ndarray | None = None   # (M,) fine cell indices
+    q_idx: np.ndarray | None = None  # (M,) fine cell indices
     db_idx: np.ndarray | None = None
 
     def __len__(self) -> int:
@@ -45,8 +44,9 @@ class Matches:
 
     def subset(self, mask: np.ndarray) -> "Matches":
         sel = lambda a: None if a is None else a[mask]  # noqa: E731
-        return Matches(self.q_xy[mask], self.db_xy[mask], self.sim[mask], self.coarse_pairs,
-                       sel(self.q_idx), sel(self.db_idx))
+        return Matches(
+            self.q_xy[mask], self.db_xy[mask], self.sim[mask], self.coarse_pairs, sel(self.q_idx), sel(self.db_idx)
+        )
 
 
 def _empty(coarse_pairs: np.ndarray | None = None) -> Matches:
@@ -61,9 +61,9 @@ def _empty(coarse_pairs: np.ndarray | None = None) -> Matches:
 class CoarseCells:
     """The valid coarse cells of one image, ready for batched matching (what a Localizer caches)."""
 
-    idx: np.ndarray         # (n,) indices of the valid cells in the coarse grid
-    desc: np.ndarray        # (n, D) float32, L2-normalised; binary grids unpacked to +-1 (<a, b> = D - 2 Hamming)
-    all_xy: np.ndarray      # (n_cells, 2) float32 centres of every coarse cell (original pixels)
+    idx: np.ndarray  # (n,) indices of the valid cells in the coarse grid
+    desc: np.ndarray  # (n, D) float32, L2-normalised; binary grids unpacked to +-1 (<a, b> = D - 2 Hamming)
+    all_xy: np.ndarray  # (n_cells, 2) float32 centres of every coarse cell (original pixels)
     image_size: tuple[int, int]  # (w, h) of the image
 
     @property
@@ -92,7 +92,7 @@ def coarse_mutual_nn_many(q: CoarseCells, dbs: Sequence[CoarseCells]) -> list[tu
         if len(q.idx) == 0 or n == 0:
             out.append(empty)
             continue
-        S = np.matmul(q.desc, c.desc[None].transpose(0, 2, 1))    # (1, Na, n)
+        S = np.matmul(q.desc, c.desc[None].transpose(0, 2, 1))  # (1, Na, n)
         _, i, j, sim = masked_mutual_best(S, np.ones(S.shape[:2], bool), np.ones((1, n), bool))
         out.append((np.stack([q.idx[i], c.idx[j]], 1).astype(np.int64), sim.astype(np.float32)))
     return out
@@ -110,8 +110,9 @@ def coarse_matches(q: DenseGrids, db: DenseGrids) -> Matches:
     return coarse_cell_matches(q, coarse_mutual_nn(q, db), db.coarse_xy)
 
 
-def coarse_cell_matches(q: DenseGrids, pairs: np.ndarray, db_coarse_xy: np.ndarray,
-                        sim: np.ndarray | None = None) -> Matches:
+def coarse_cell_matches(
+    q: DenseGrids, pairs: np.ndarray, db_coarse_xy: np.ndarray, sim: np.ndarray | None = None
+) -> Matches:
     """Matches at the coarse cell centres of ``pairs`` (query cell, database cell)."""
     if len(pairs) == 0:
         return _empty(pairs)
@@ -137,8 +138,8 @@ def fine_windows(g: DenseGrids, coarse_idx: np.ndarray, n: int) -> np.ndarray:
     fxs, fys, fsx, fsy = g.axes("fine")
     gw_c = g.coarse_shape[1]
     gw_f = g.fine_shape[1]
-    ix = _axis_windows(cxs, fxs, csx, fsx, n)[coarse_idx % gw_c]     # (M, Kx)
-    iy = _axis_windows(cys, fys, csy, fsy, n)[coarse_idx // gw_c]    # (M, Ky)
+    ix = _axis_windows(cxs, fxs, csx, fsx, n)[coarse_idx % gw_c]  # (M, Kx)
+    iy = _axis_windows(cys, fys, csy, fsy, n)[coarse_idx // gw_c]  # (M, Ky)
     W = iy[:, :, None] * gw_f + ix[:, None, :]
     W[(iy[:, :, None] < 0) | (ix[:, None, :] < 0)] = -1
     W = W.reshape(len(coarse_idx), -1)
@@ -162,10 +163,10 @@ def _rows_f32(g: DenseGrids, W: np.ndarray) -> tuple[np.ndarray, np.ndarray | No
     if not g.binary and g.fine.dtype != np.float16:
         return _fine_f32(g), None
     mask = np.zeros(len(g.fine) + 1, bool)
-    mask[W] = True                                        # (W = -1 marks the extra last entry)
+    mask[W] = True  # (W = -1 marks the extra last entry)
     mask[-1] = False
     used = np.flatnonzero(mask)
-    lut = np.full(len(g.fine) + 1, -1, np.int64)         # lut[-1] (a -1 entry of W) stays -1
+    lut = np.full(len(g.fine) + 1, -1, np.int64)  # lut[-1] (a -1 entry of W) stays -1
     lut[used] = np.arange(len(used))
     rows = np.take(g.fine, used, axis=0)
     if g.binary:
@@ -184,8 +185,14 @@ def _gather(f: np.ndarray, W: np.ndarray) -> np.ndarray:
     return np.take(f, np.maximum(W, 0).ravel(), axis=0).reshape(*W.shape, f.shape[1])
 
 
-def _window_sims(q: DenseGrids, db: DenseGrids, Wq: np.ndarray, Wd: np.ndarray,
-                 fq: np.ndarray | None = None, fd: np.ndarray | None = None) -> np.ndarray:
+def _window_sims(
+    q: DenseGrids,
+    db: DenseGrids,
+    Wq: np.ndarray,
+    Wd: np.ndarray,
+    fq: np.ndarray | None = None,
+    fd: np.ndarray | None = None,
+) -> np.ndarray:
     """(M, Kq, Kd) similarities between the fine cells of paired windows (-1 cells read as row 0: the
     caller masks them, ``masked_mutual_best``). ``fq`` / ``fd``: the grids' ``_fine_f32`` rows when
     already computed. One batched ``np.matmul`` (numpy's BLAS)."""
@@ -236,8 +243,9 @@ def _neighbours(g: DenseGrids, idx: np.ndarray) -> np.ndarray:
     return np.where(g.fine_valid[np.maximum(nb, 0)] & (nb >= 0), nb, -1)
 
 
-def _parabola_offsets(g_other: DenseGrids, ref_feat: np.ndarray, idx: np.ndarray, s0: np.ndarray,
-                      binary: bool) -> np.ndarray:
+def _parabola_offsets(
+    g_other: DenseGrids, ref_feat: np.ndarray, idx: np.ndarray, s0: np.ndarray, binary: bool
+) -> np.ndarray:
     """(M, 2) sub-cell peak offsets (in cells, |o| <= 0.5) around cells ``idx`` of ``g_other``."""
     s = _sims_to(g_other.fine, ref_feat, _neighbours(g_other, idx), binary)
     lo, hi = s[:, [0, 2]], s[:, [1, 3]]
@@ -248,8 +256,9 @@ def _parabola_offsets(g_other: DenseGrids, ref_feat: np.ndarray, idx: np.ndarray
     return np.clip(o, -0.5, 0.5)
 
 
-def refine_subcell(q: DenseGrids, db: DenseGrids, qi: np.ndarray, di: np.ndarray, s0: np.ndarray,
-                   mode: str) -> tuple[np.ndarray, np.ndarray]:
+def refine_subcell(
+    q: DenseGrids, db: DenseGrids, qi: np.ndarray, di: np.ndarray, s0: np.ndarray, mode: str
+) -> tuple[np.ndarray, np.ndarray]:
     """Refined (q_xy, db_xy) of fine matches ``qi <-> di``: ``mode`` (``matching.refine``) "none" or
     "parabola" (see the module docstring)."""
     q_xy = q.fine_xy[qi].astype(np.float64)
@@ -262,8 +271,9 @@ def refine_subcell(q: DenseGrids, db: DenseGrids, qi: np.ndarray, di: np.ndarray
 
 
 # ------------------------------------------------------------------------------ fine level
-def _windowed_matches(q: DenseGrids, db: DenseGrids, Wq_all: np.ndarray, Wd_all: np.ndarray,
-                      cfg: MatchingConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+def _windowed_matches(
+    q: DenseGrids, db: DenseGrids, Wq_all: np.ndarray, Wd_all: np.ndarray, cfg: MatchingConfig
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Mutual NN inside each pair of windows, batched; unique (query cell, db cell) pairs, by cell index.
 
     The windows are compacted to their valid cells (:func:`compact_windows`) and batched
@@ -271,13 +281,13 @@ def _windowed_matches(q: DenseGrids, db: DenseGrids, Wq_all: np.ndarray, Wd_all:
     pairs and similarities of uncompacted windows (each is the same float32 dot product whichever batch
     computes it), with far fewer products where cells are invalid."""
     (fq, lq), (fd, ld) = _rows_f32(q, Wq_all), _rows_f32(db, Wd_all)
-    if len(fq) == 0 or len(fd) == 0:                        # no valid cell in any window
+    if len(fq) == 0 or len(fd) == 0:  # no valid cell in any window
         return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0, np.float32)
     (Wq_all, nq), (Wd_all, nd) = compact_windows(Wq_all), compact_windows(Wd_all)
-    keep = np.flatnonzero((nq > 0) & (nd > 0))              # a window pair without valid cells gives nothing
+    keep = np.flatnonzero((nq > 0) & (nd > 0))  # a window pair without valid cells gives nothing
     order = keep[np.argsort(nq[keep] * nd[keep], kind="stable")]
     step = cfg.compact_batch
-    batches = [order[s:s + step] for s in range(0, len(order), step)]
+    batches = [order[s : s + step] for s in range(0, len(order), step)]
     cut = [(int(nq[b].max()), int(nd[b].max())) for b in batches]
     batches = [(Wq_all[b, :kq], Wd_all[b, :kd]) for b, (kq, kd) in zip(batches, cut)]
     out_q, out_d, out_s = [np.zeros(0, np.int64)], [np.zeros(0, np.int64)], [np.zeros(0, np.float32)]
@@ -293,8 +303,9 @@ def _windowed_matches(q: DenseGrids, db: DenseGrids, Wq_all: np.ndarray, Wd_all:
 
 
 # ------------------------------------------------------------------------------ entry point
-def match_coarse_to_fine(q: DenseGrids, db: DenseGrids, cfg: MatchingConfig,
-                         coarse_pairs: np.ndarray | None = None) -> Matches:
+def match_coarse_to_fine(
+    q: DenseGrids, db: DenseGrids, cfg: MatchingConfig, coarse_pairs: np.ndarray | None = None
+) -> Matches:
     """Dense coarse-to-fine matches between query grids ``q`` and database grids ``db``.
 
     A float16 fine level (a database grid read with ``fine_float16``) gives the same matches as its
@@ -302,9 +313,11 @@ def match_coarse_to_fine(q: DenseGrids, db: DenseGrids, cfg: MatchingConfig,
     localizer's coarse re-ranking finds them for the whole shortlist).
     """
     if q.binary != db.binary or q.coarse.shape[1] != db.coarse.shape[1] or q.fine.shape[1] != db.fine.shape[1]:
-        raise InLocError(f"incompatible grids: query {q.coarse.dtype}{q.coarse.shape[1:]} / "
-                         f"{q.fine.shape[1:]}, database {db.coarse.dtype}{db.coarse.shape[1:]} / "
-                         f"{db.fine.shape[1:]}")
+        raise InLocError(
+            f"incompatible grids: query {q.coarse.dtype}{q.coarse.shape[1:]} / "
+            f"{q.fine.shape[1:]}, database {db.coarse.dtype}{db.coarse.shape[1:]} / "
+            f"{db.fine.shape[1:]}"
+        )
     cp = coarse_mutual_nn(q, db) if coarse_pairs is None else coarse_pairs
     if len(cp) == 0:
         return _empty(cp)

@@ -7,6 +7,7 @@ inliers, else the pair scores 0; remove its inliers and fit a second one under t
 ``min_tentatives`` matches: no homography. The pair's score is the number of accepted inliers; the
 shortlist is re-ranked by ``retrieval_weight * retrieval score + inliers``.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -23,17 +24,23 @@ _METHODS = {"ransac": cv2.RANSAC, "usac": cv2.USAC_DEFAULT, "magsac": cv2.USAC_M
 
 @dataclass
 class HomographyResult:
-    n_inliers: int                      # inliers of the accepted homographies (0 if the first fails)
-    inlier_mask: np.ndarray             # (M,) bool, union of the accepted homographies' inliers
+    n_inliers: int  # inliers of the accepted homographies (0 if the first fails)
+    inlier_mask: np.ndarray  # (M,) bool, union of the accepted homographies' inliers
     homographies: list[np.ndarray] = field(default_factory=list)  # accepted 3x3, query -> database
-    raw_inliers: list[int] = field(default_factory=list)          # inliers of each fit, before the rule
-    reason: str | None = None           # why nothing was accepted, if so
+    raw_inliers: list[int] = field(default_factory=list)  # inliers of each fit, before the rule
+    reason: str | None = None  # why nothing was accepted, if so
 
 
 def _fit(src: np.ndarray, dst: np.ndarray, thr: float, cfg: HomographyConfig):
     try:
-        H, mask = cv2.findHomography(src.astype(np.float64), dst.astype(np.float64), _METHODS[cfg.method],
-                                     thr, maxIters=int(cfg.ransac_iters), confidence=float(cfg.confidence))
+        H, mask = cv2.findHomography(
+            src.astype(np.float64),
+            dst.astype(np.float64),
+            _METHODS[cfg.method],
+            thr,
+            maxIters=int(cfg.ransac_iters),
+            confidence=float(cfg.confidence),
+        )
     except cv2.error:
         return None, None
     if H is None or mask is None or not np.all(np.isfinite(H)):
@@ -57,8 +64,9 @@ def _fit_capped(src: np.ndarray, dst: np.ndarray, thr: float, cfg: HomographyCon
     return H, np.isfinite(err) & (err <= thr)
 
 
-def verify(matches: Matches, q_size: tuple[int, int], db_size: tuple[int, int], fine_cells: int,
-           cfg: HomographyConfig) -> HomographyResult:
+def verify(
+    matches: Matches, q_size: tuple[int, int], db_size: tuple[int, int], fine_cells: int, cfg: HomographyConfig
+) -> HomographyResult:
     """Homography verification of ``matches`` (sizes are (w, h); ``fine_cells`` sets the accept count)."""
     M = len(matches)
     res = HomographyResult(0, np.zeros(M, bool))
@@ -72,8 +80,9 @@ def verify(matches: Matches, q_size: tuple[int, int], db_size: tuple[int, int], 
         if len(remaining) < max(4, cfg.min_tentatives):
             res.reason = res.reason or "too few tentative matches"
             break
-        H, mask = _fit_capped(matches.q_xy[remaining].astype(np.float64),
-                              matches.db_xy[remaining].astype(np.float64), thr, cfg)
+        H, mask = _fit_capped(
+            matches.q_xy[remaining].astype(np.float64), matches.db_xy[remaining].astype(np.float64), thr, cfg
+        )
         if H is None:
             res.reason = res.reason or "ransac failed"
             break
@@ -91,8 +100,9 @@ def verify(matches: Matches, q_size: tuple[int, int], db_size: tuple[int, int], 
     return res
 
 
-def inlier_matches(matches: Matches, q_size: tuple[int, int], db_size: tuple[int, int], fine_cells: int,
-                   cfg: HomographyConfig) -> Matches:
+def inlier_matches(
+    matches: Matches, q_size: tuple[int, int], db_size: tuple[int, int], fine_cells: int, cfg: HomographyConfig
+) -> Matches:
     """The matches a fresh :func:`verify` keeps (union of its accepted homographies' inliers): the
     authors' P3P input (``pnp.input = "homography_inliers"``). Empty when no homography is accepted, as
     in the authors' code (the candidate then gets no pose); all of them when verification is disabled.

@@ -1,5 +1,6 @@
 """Mutual nearest neighbours in stacks of similarity matrices: the numpy path and its compiled twin
 (``inloc.kernels``), used by the coarse level and the fine windows of ``inloc.matching.coarse_to_fine``."""
+
 from __future__ import annotations
 
 import numpy as np
@@ -16,7 +17,7 @@ def mutual_best(S: np.ndarray, mutual: bool = True) -> tuple[np.ndarray, np.ndar
 
     numpy, not torch: torch's CPU argmax measured ~5x slower than numpy's along the last axis, and an
     argmax along the strided middle axis is replaced by a max + comparison (same pairs)."""
-    ab = S.argmax(axis=2)                                       # (B, Na) best column per row
+    ab = S.argmax(axis=2)  # (B, Na) best column per row
     best = np.take_along_axis(S, ab[..., None], 2)[..., 0]
     ok = best > _NEG / 2
     if mutual:
@@ -72,12 +73,13 @@ def _mutual_kernel(S, vq, vd, want_mutual, neg_half):
     return ob[:n], oi[:n], oj[:n], osim[:n]
 
 
-def masked_mutual_best(S: np.ndarray, valid_rows: np.ndarray, valid_cols: np.ndarray, mutual: bool = True
-                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def masked_mutual_best(
+    S: np.ndarray, valid_rows: np.ndarray, valid_cols: np.ndarray, mutual: bool = True
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """``mutual_best`` of ``S`` (B, Na, Nb) with its invalid rows / columns (``valid_*`` False) set to _NEG
     (in place), or the same result from the compiled kernel without writing them."""
     if kernels.enabled():
         return _mutual_kernel(S, valid_rows, valid_cols, mutual, np.float32(_NEG / 2))
-    S[~valid_rows] = _NEG                                        # invalid query cells (rows)...
+    S[~valid_rows] = _NEG  # invalid query cells (rows)...
     np.copyto(S, np.float32(_NEG), where=~valid_cols[:, None, :])  # ...and database cells (columns)
     return mutual_best(S, mutual)

@@ -3,6 +3,7 @@
 ``make_global_describer(cfg)`` hides which retriever is used: the returned object is a ``GlobalDescriber``
 (the protocol below), which is all the build and the Localizer know of it.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -15,8 +16,15 @@ from ..errors import InLocError
 from .densevlad import DenseVLAD
 from .index import GlobalIndex, pack_signs
 
-__all__ = ["DenseVLAD", "GlobalDescriber", "GlobalIndex", "pack_signs", "make_global_describer",
-           "load_global_describer", "open_global_describer"]
+__all__ = [
+    "DenseVLAD",
+    "GlobalDescriber",
+    "GlobalIndex",
+    "pack_signs",
+    "make_global_describer",
+    "load_global_describer",
+    "open_global_describer",
+]
 
 
 @runtime_checkable
@@ -58,8 +66,9 @@ def make_global_describer(cfg: Config, model=None):
     if r.method == "netvlad":
         from .netvlad import NetVLADDescriber  # optional: torch
 
-        return NetVLADDescriber(r.netvlad_weights, r.netvlad_format, cfg.image.max_side,
-                                r.netvlad_channels_last, model=model)
+        return NetVLADDescriber(
+            r.netvlad_weights, r.netvlad_format, cfg.image.max_side, r.netvlad_channels_last, model=model
+        )
     raise InLocError(f"unknown retrieval method {r.method!r} (densevlad | netvlad)")
 
 

@@ -8,6 +8,7 @@ describe: raw -> PCA-whitening learned on the database VLADs -> L2.
 Whitening keeps at most ``n_database - 1`` dimensions: the centred database VLADs span no more, and the
 remaining directions would be divided by ~zero eigenvalues (pure noise).
 """
+
 from __future__ import annotations
 
 import dataclasses
@@ -51,9 +52,9 @@ class DenseVLAD:
 
     def __init__(self, cfg: DenseVLADConfig | None = None) -> None:
         self.cfg = cfg or DenseVLADConfig()
-        self.centers: np.ndarray | None = None        # (K, 128) float32
-        self.pca_mean: np.ndarray | None = None       # (K*128,)
-        self.pca_proj: np.ndarray | None = None       # (K*128, d): eigenvectors / sqrt(eigenvalues)
+        self.centers: np.ndarray | None = None  # (K, 128) float32
+        self.pca_mean: np.ndarray | None = None  # (K*128,)
+        self.pca_proj: np.ndarray | None = None  # (K*128, d): eigenvectors / sqrt(eigenvalues)
         self._index: faiss.IndexFlatL2 | None = None
 
     # ------------------------------------------------------------------ local features
@@ -81,7 +82,7 @@ class DenseVLAD:
 
         def copy(s: int) -> None:  # each scale's kept rows into its own slice: no concatenation copy
             items = np.ascontiguousarray(scales[s].desc, np.float32).reshape(-1, 128).view(ROW)[:, 0]
-            np.compress(keeps[s], items, out=rows[ends[s] - counts[s]:ends[s]])
+            np.compress(keeps[s], items, out=rows[ends[s] - counts[s] : ends[s]])
 
         thread_map(copy, list(range(len(scales))), threads)  # (the first touch of ``out``'s pages too)
         return out
@@ -122,14 +123,16 @@ class DenseVLAD:
             # row blocks cut at multiples of faiss' own query block (its BLAS products are then the same)
             bs = faiss.cvar.distance_compute_blas_query_bs
             per = -(-len(desc) // (bs * max(1, threads))) * bs
-            a = np.concatenate(thread_map(lambda s: words.search(desc[s:s + per], 1)[1][:, 0],
-                                          list(range(0, len(desc), per)), threads))
-            onehot = scipy.sparse.csr_matrix((np.ones(len(a), np.float32), (a, np.arange(len(a)))),
-                                             shape=(K, len(a)))
+            a = np.concatenate(
+                thread_map(
+                    lambda s: words.search(desc[s : s + per], 1)[1][:, 0], list(range(0, len(desc), per)), threads
+                )
+            )
+            onehot = scipy.sparse.csr_matrix((np.ones(len(a), np.float32), (a, np.arange(len(a)))), shape=(K, len(a)))
             counts = np.bincount(a, minlength=K).astype(np.float32)
             v = np.asarray(onehot @ desc, np.float32) - counts[:, None] * self.centers  # residual sums
-        v = l2_rows(v)                                            # intra-normalisation
-        v = np.sign(v) * np.abs(v) ** self.cfg.power_norm         # signed power normalisation
+        v = l2_rows(v)  # intra-normalisation
+        v = np.sign(v) * np.abs(v) ** self.cfg.power_norm  # signed power normalisation
         v = v.ravel()
         return (v / max(float(np.linalg.norm(v)), 1e-12)).astype(np.float32)
 
@@ -220,8 +223,13 @@ class DenseVLAD:
             X = X[rng.choice(len(X), self.cfg.train_descriptors, replace=False)]
         if len(X) < self.cfg.vocab_size:
             raise InLocError(f"DenseVLAD.fit: {len(X)} descriptors cannot train {self.cfg.vocab_size} words")
-        km = faiss.Kmeans(128, self.cfg.vocab_size, niter=self.cfg.kmeans_iters, seed=self.cfg.seed,
-                          max_points_per_centroid=max(256, len(X) // self.cfg.vocab_size + 1))
+        km = faiss.Kmeans(
+            128,
+            self.cfg.vocab_size,
+            niter=self.cfg.kmeans_iters,
+            seed=self.cfg.seed,
+            max_points_per_centroid=max(256, len(X) // self.cfg.vocab_size + 1),
+        )
         km.train(np.ascontiguousarray(X, np.float32))
         self.centers = km.centroids.astype(np.float32)
         self._index = None
@@ -236,13 +244,13 @@ class DenseVLAD:
             raise InLocError("DenseVLAD whitening needs at least 2 database images")
         mean = raws.mean(0)
         Xc = raws - mean
-        if n <= Xc.shape[1]:   # Gram trick: eigen-decompose N x N, not D x D
+        if n <= Xc.shape[1]:  # Gram trick: eigen-decompose N x N, not D x D
             evals, U = np.linalg.eigh(Xc @ Xc.T)
             order = np.argsort(evals)[::-1]
             evals, U = evals[order], U[:, order]
             keep = evals > evals[0] * 1e-9
             evals, U = evals[keep], U[:, keep]
-            V = Xc.T @ U / np.sqrt(evals)          # unit eigenvectors of Xc^T Xc
+            V = Xc.T @ U / np.sqrt(evals)  # unit eigenvectors of Xc^T Xc
         else:
             evals, V = np.linalg.eigh(Xc.T @ Xc)
             order = np.argsort(evals)[::-1]

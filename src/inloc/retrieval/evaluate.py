@@ -12,6 +12,7 @@ the surface from q while q and d look at it from nearly the same place). A datab
 valid 3D point falls back to pose proximity (centres within ``fallback_distance_m`` and optical axes
 within ``fallback_angle_deg``).
 """
+
 from __future__ import annotations
 
 import json
@@ -48,7 +49,7 @@ class CovisibilityGT:
         self.owner = np.repeat(np.arange(len(self.db)), self.counts)
         self.points = np.concatenate(pts).astype(np.float64) if pts else np.zeros((0, 3))
         self.centers = np.array([d.pose.center for d in self.db]).reshape(-1, 3)
-        self.axes = np.array([d.pose.R[2] for d in self.db]).reshape(-1, 3)   # optical axis in world
+        self.axes = np.array([d.pose.R[2] for d in self.db]).reshape(-1, 3)  # optical axis in world
         self.floors = np.array([d.floor for d in self.db])
 
     def overlaps(self, q: Query) -> np.ndarray:
@@ -83,9 +84,13 @@ class CovisibilityGT:
         return self.overlaps(q) >= self.cfg.min_overlap
 
 
-def retrieval_recall(shortlists: Mapping[str, Sequence[str]], dataset: Dataset,
-                     Ns: Sequence[int] = DEFAULT_NS, cfg: RetrievalGTConfig | None = None,
-                     gt: CovisibilityGT | None = None) -> dict:
+def retrieval_recall(
+    shortlists: Mapping[str, Sequence[str]],
+    dataset: Dataset,
+    Ns: Sequence[int] = DEFAULT_NS,
+    cfg: RetrievalGTConfig | None = None,
+    gt: CovisibilityGT | None = None,
+) -> dict:
     """recall@N over queries that have a reference pose and at least one positive in the database.
 
     Returns ``{"recall": {N: fraction}, "recall_all": {N: fraction over all posed queries},
@@ -113,12 +118,17 @@ def retrieval_recall(shortlists: Mapping[str, Sequence[str]], dataset: Dataset,
         chance.append([random_recall(int(pos.sum()), len(pos), int(N)) for N in Ns])
     n_eval = len(ranks)
     n_all = n_eval + n_no_pos
-    rec = {int(N): (sum(r is not None and r <= N for r in ranks.values()) / n_eval if n_eval else 0.0)
-           for N in Ns}
+    rec = {int(N): (sum(r is not None and r <= N for r in ranks.values()) / n_eval if n_eval else 0.0) for N in Ns}
     rec_all = {N: (r * n_eval / n_all if n_all else 0.0) for N, r in rec.items()}
     chance_mean = np.mean(chance, axis=0) if chance else np.zeros(len(Ns))
-    return {"recall": rec, "recall_all": rec_all, "random": dict(zip(rec, map(float, chance_mean))),
-            "n_queries": n_eval, "n_no_positive": n_no_pos, "first_positive_rank": ranks}
+    return {
+        "recall": rec,
+        "recall_all": rec_all,
+        "random": dict(zip(rec, map(float, chance_mean))),
+        "n_queries": n_eval,
+        "n_no_positive": n_no_pos,
+        "first_positive_rank": ranks,
+    }
 
 
 def random_recall(n_positive: int, n_db: int, N: int) -> float:
@@ -141,10 +151,15 @@ def describe_database(dataset: Dataset, describer, progress: Callable | None = N
     return np.stack([describer.describe(im) for im in wrap(images, desc="database")])
 
 
-def shortlist_dataset(dataset: Dataset, cfg: Config, top_k: int | None = None,
-                      restrict_to_query_floor: bool = False, describer=None,
-                      database_descriptors: np.ndarray | None = None,
-                      progress: Callable | None = None) -> dict[str, list[str]]:
+def shortlist_dataset(
+    dataset: Dataset,
+    cfg: Config,
+    top_k: int | None = None,
+    restrict_to_query_floor: bool = False,
+    describer=None,
+    database_descriptors: np.ndarray | None = None,
+    progress: Callable | None = None,
+) -> dict[str, list[str]]:
     """Describe (and fit) the database with the configured retriever, index it, shortlist every query."""
     desc = describer or make_global_describer(cfg)
     D = database_descriptors if database_descriptors is not None else describe_database(dataset, desc, progress)
@@ -177,8 +192,9 @@ class _LazyImages:
         return (d.load_image() for d in self.db)
 
 
-def evaluate_retrieval_cli(root: str, cfg: Config, top_k: int | None = None, restrict_floor: bool = False,
-                           json_out: str | None = None) -> str:
+def evaluate_retrieval_cli(
+    root: str, cfg: Config, top_k: int | None = None, restrict_floor: bool = False, json_out: str | None = None
+) -> str:
     """`inloc evaluate-retrieval`: read an InLoc layout, shortlist, score; returns the printed table."""
     ds = read_inloc_layout(root)
     if not any(q.pose is not None for q in ds.queries):
@@ -187,11 +203,13 @@ def evaluate_retrieval_cli(root: str, cfg: Config, top_k: int | None = None, res
     short = shortlist_dataset(ds, cfg, top_k, restrict_floor)
     secs = time.perf_counter() - t0
     r = retrieval_recall(short, ds, cfg=cfg.retrieval.gt)
-    lines = [f"{cfg.retrieval.method}: {len(ds.database)} database images, {r['n_queries']} queries with a "
-             f"positive ({r['n_no_positive']} without), {secs:.1f} s",
-             "N       " + " ".join(f"{N:>6d}" for N in r["recall"]),
-             "recall  " + " ".join(f"{v:6.3f}" for v in r["recall"].values()),
-             "random  " + " ".join(f"{v:6.3f}" for v in r["random"].values())]
+    lines = [
+        f"{cfg.retrieval.method}: {len(ds.database)} database images, {r['n_queries']} queries with a "
+        f"positive ({r['n_no_positive']} without), {secs:.1f} s",
+        "N       " + " ".join(f"{N:>6d}" for N in r["recall"]),
+        "recall  " + " ".join(f"{v:6.3f}" for v in r["recall"].values()),
+        "random  " + " ".join(f"{v:6.3f}" for v in r["random"].values()),
+    ]
     if json_out:
         write_text(json_out, json.dumps({**r, "shortlists": short}, indent=1) + "\n")
     return "\n".join(lines)

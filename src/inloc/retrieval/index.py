@@ -4,6 +4,7 @@ Scores are "higher is better" in both cases: cosine similarity for floats; for b
 ``1 - 2 * hamming / n_bits`` (the cosine of the +-1 sign vectors). Saved as the descriptors themselves
 (h5py) and rebuilt on load, so a round trip gives bit-identical search results.
 """
+
 from __future__ import annotations
 
 from pathlib import Path
@@ -41,8 +42,7 @@ class GlobalIndex:
         x = np.atleast_2d(np.asarray(x))
         if self.binary:
             if x.dtype != np.uint8 or x.shape[1] != self.dim // 8:
-                raise InLocError(f"{what}: expected (N, {self.dim // 8}) uint8 packed bits, "
-                                 f"got {x.dtype} {x.shape}")
+                raise InLocError(f"{what}: expected (N, {self.dim // 8}) uint8 packed bits, got {x.dtype} {x.shape}")
             return np.ascontiguousarray(x)
         if x.shape[1] != self.dim:
             raise InLocError(f"{what}: expected (N, {self.dim}) descriptors, got {x.shape}")
@@ -59,14 +59,12 @@ class GlobalIndex:
 
     def descriptors(self) -> np.ndarray:
         if not self._data:
-            return np.zeros((0, self.dim // 8 if self.binary else self.dim),
-                            np.uint8 if self.binary else np.float32)
+            return np.zeros((0, self.dim // 8 if self.binary else self.dim), np.uint8 if self.binary else np.float32)
         if len(self._data) > 1:
             self._data = [np.concatenate(self._data)]
         return self._data[0]
 
-    def search(self, q: np.ndarray, k: int, allowed: np.ndarray | None = None
-               ) -> tuple[np.ndarray, np.ndarray]:
+    def search(self, q: np.ndarray, k: int, allowed: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """Top-k (indices, scores), best first; (D,) -> (k',) arrays, (N, D) -> (N, k').
 
         ``allowed`` (bool, one per indexed item) restricts the search (e.g. to one floor);
@@ -91,8 +89,7 @@ class GlobalIndex:
         elif allowed is not None and not self.binary:
             # faiss' flat IP search with an ID selector skips BLAS (3x slower than no restriction in
             # benchmarks/RESULTS.md): brute-force over the allowed rows instead
-            D, I = faiss.knn(x, np.ascontiguousarray(self.descriptors()[ids]), kk,
-                             metric=faiss.METRIC_INNER_PRODUCT)
+            D, I = faiss.knn(x, np.ascontiguousarray(self.descriptors()[ids]), kk, metric=faiss.METRIC_INNER_PRODUCT)
             I = ids[I]
             S = D.astype(np.float32)
         else:
@@ -123,6 +120,6 @@ class GlobalIndex:
         except (OSError, KeyError) as e:
             raise InLocError(f"cannot read index file ({e})", p) from None
         if len(data):
-            obj._index.add(np.ascontiguousarray(data))   # stored already normalised / packed
+            obj._index.add(np.ascontiguousarray(data))  # stored already normalised / packed
             obj._data = [data]
         return obj

@@ -3,6 +3,7 @@
 Images larger than ``max_side`` are downscaled (antialiased) first, as the authors' code does with
 1600 px; the network itself is ``inloc.features.vgg16``.
 """
+
 from __future__ import annotations
 
 import json
@@ -21,8 +22,14 @@ class NetVLADDescriber:
 
     fitted = True
 
-    def __init__(self, weights: str | Path | None = None, fmt: str = "auto", max_side: int = 1600,
-                 channels_last: bool = False, model: NetVLADModel | None = None) -> None:
+    def __init__(
+        self,
+        weights: str | Path | None = None,
+        fmt: str = "auto",
+        max_side: int = 1600,
+        channels_last: bool = False,
+        model: NetVLADModel | None = None,
+    ) -> None:
         self.model = model or load_netvlad(weights, fmt, channels_last=channels_last)  # type: ignore[arg-type]
         self.max_side = int(max_side)
 
@@ -55,9 +62,19 @@ class NetVLADDescriber:
     def save(self, path: str | Path) -> None:
         """Record which weights were used (the weights themselves are not copied)."""
         m = self.model
-        write_text(path, json.dumps({"format": "inloc.netvlad/1", "weights": m.source, "fmt": m.fmt,
-                                     "max_side": self.max_side,
-                                     "channels_last": m.channels_last}) + "\n")
+        write_text(
+            path,
+            json.dumps(
+                {
+                    "format": "inloc.netvlad/1",
+                    "weights": m.source,
+                    "fmt": m.fmt,
+                    "max_side": self.max_side,
+                    "channels_last": m.channels_last,
+                }
+            )
+            + "\n",
+        )
 
     @classmethod
     def load(cls, path: str | Path) -> "NetVLADDescriber":

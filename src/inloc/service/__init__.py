@@ -9,6 +9,7 @@ longest-waiting connection without a request in progress is closed, else 503); r
 results as previews within ``keep_results`` / ``keep_results_mb``; the store read with checked reads and
 watched for changes (503 with the reason). Details: ``inloc.service.app`` and ``inloc.service.guard``.
 """
+
 from __future__ import annotations
 
 import contextlib

@@ -21,6 +21,7 @@ A store file changed under the running server (``storewatch``) makes requests an
 the store is read with checked reads (``serve.checked_store_reads``), so a truncated shard is an error, not
 SIGBUS. ``/health`` runs on the event loop and never waits for the worker.
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -134,9 +135,13 @@ def result_payload(res, rid: str, floor_of: dict[str, str], camera_source: str, 
         "query": res.query,
         "status": res.status,
         "reason": reason,
-        "pose": None if pose is None else {
-            "q_wxyz": [float(v) for v in pose.quaternion], "t": [float(v) for v in pose.t],
-            "convention": "world->camera: X_cam = R(q) X_world + t; camera x right, y down, z forward"},
+        "pose": None
+        if pose is None
+        else {
+            "q_wxyz": [float(v) for v in pose.quaternion],
+            "t": [float(v) for v in pose.t],
+            "convention": "world->camera: X_cam = R(q) X_world + t; camera x right, y down, z forward",
+        },
         "camera_center": None if pose is None else [float(v) for v in pose.center],
         "database_image": res.db_name,
         "floor": floor_of.get(res.db_name) if res.db_name else None,
@@ -144,11 +149,21 @@ def result_payload(res, rid: str, floor_of: dict[str, str], camera_source: str, 
         "inlier_ratio": float(best.inlier_ratio) if best else 0.0,
         "pv_score": float(best.pv_score) if best else 0.0,
         "timings": {k: float(v) for k, v in res.timings.items()},
-        "camera": None if res.camera is None else {
-            "fx": res.camera.fx, "fy": res.camera.fy, "cx": res.camera.cx, "cy": res.camera.cy,
-            "width": res.camera.width, "height": res.camera.height, "source": camera_source},
-        "images": {k: f"/results/{rid}/{k}.{ext}" for k, ext in
-                   (("query", "jpg"), ("database", "jpg"), ("rendering", "jpg"), ("map", "png"))},
+        "camera": None
+        if res.camera is None
+        else {
+            "fx": res.camera.fx,
+            "fy": res.camera.fy,
+            "cx": res.camera.cx,
+            "cy": res.camera.cy,
+            "width": res.camera.width,
+            "height": res.camera.height,
+            "source": camera_source,
+        },
+        "images": {
+            k: f"/results/{rid}/{k}.{ext}"
+            for k, ext in (("query", "jpg"), ("database", "jpg"), ("rendering", "jpg"), ("map", "png"))
+        },
     }
 
 
@@ -182,17 +197,37 @@ def use_checked_reads(loc) -> None:
             cache._cache.clear()
 
 
-LOCALIZE_BODY = {"requestBody": {"required": True, "content": {"multipart/form-data": {"schema": {
-    "type": "object", "required": ["image"], "properties": {
-        "image": {"type": "string", "format": "binary", "description": "the query photo (JPEG / PNG)"},
-        "intrinsics": {"type": "string", "description": "fx,fy,cx,cy (or the 9 numbers of K) in pixels of this "
-                                                        "image; numbers only"},
-        "floor": {"type": "string", "description": "restrict retrieval to this floor"},
-        "name": {"type": "string", "description": "query name (default: the file name)"}}}}}}}
+LOCALIZE_BODY = {
+    "requestBody": {
+        "required": True,
+        "content": {
+            "multipart/form-data": {
+                "schema": {
+                    "type": "object",
+                    "required": ["image"],
+                    "properties": {
+                        "image": {"type": "string", "format": "binary", "description": "the query photo (JPEG / PNG)"},
+                        "intrinsics": {
+                            "type": "string",
+                            "description": "fx,fy,cx,cy (or the 9 numbers of K) in pixels of this image; numbers only",
+                        },
+                        "floor": {"type": "string", "description": "restrict retrieval to this floor"},
+                        "name": {"type": "string", "description": "query name (default: the file name)"},
+                    },
+                }
+            }
+        },
+    }
+}
 
 
-def create_app(localizer, config: Config | str | None = None, serve: ServeConfig | None = None,
-               example: str | Path | None = None, host: str | None = None):
+def create_app(
+    localizer,
+    config: Config | str | None = None,
+    serve: ServeConfig | None = None,
+    example: str | Path | None = None,
+    host: str | None = None,
+):
     """The ASGI app. ``localizer``: a ``Localizer`` (or anything with its interface, e.g. a test wrapper) or
     a database folder (then a Localizer is made with ``config``). ``serve`` defaults to the localizer's
     ``config.serve``; ``example``: an image file the page offers as an example query (read once, now);
@@ -224,14 +259,19 @@ def create_app(localizer, config: Config | str | None = None, serve: ServeConfig
         runner.shutdown(wait=False)
         prepare_pool.shutdown(wait=False, cancel_futures=True)
 
-    app = FastAPI(title="inloc", description="Indoor visual localization (InLoc) service", version="1",
-                  lifespan=lifespan)
+    app = FastAPI(
+        title="inloc", description="Indoor visual localization (InLoc) service", version="1", lifespan=lifespan
+    )
     from starlette.middleware.trustedhost import TrustedHostMiddleware
 
-    app.add_middleware(BodyLimit, max_bytes=max_bytes + 64 * 1024,  # + room for the form fields
-                       timeout_s=scfg.body_timeout_s)
-    app.add_middleware(TrustedHostMiddleware, allowed_hosts=allowed_hosts(scfg.allowed_hosts, host or scfg.host),
-                       www_redirect=False)  # outermost: a foreign Host header is refused before anything else
+    app.add_middleware(
+        BodyLimit,
+        max_bytes=max_bytes + 64 * 1024,  # + room for the form fields
+        timeout_s=scfg.body_timeout_s,
+    )
+    app.add_middleware(
+        TrustedHostMiddleware, allowed_hosts=allowed_hosts(scfg.allowed_hosts, host or scfg.host), www_redirect=False
+    )  # outermost: a foreign Host header is refused before anything else
     app.state.localizer, app.state.runner, app.state.results, app.state.watch = loc, runner, results, watch
 
     def busy(e: Exception) -> HTTPException:
@@ -283,11 +323,13 @@ def create_app(localizer, config: Config | str | None = None, serve: ServeConfig
 
     @app.get("/health")
     async def health() -> dict:  # on the event loop: never behind the worker or a thread pool
-        return {"status": "ok" if watch.problem is None else "degraded",
-                "uptime_s": round(time.time() - started, 3),
-                "queue": {"pending": runner.pending, "capacity": runner.capacity, "max_waiting": scfg.max_waiting},
-                "database": {"ok": watch.problem is None, "problem": watch.problem},
-                "results_kept": {"n": len(results), "mb": round(results.nbytes / 2**20, 3)}}
+        return {
+            "status": "ok" if watch.problem is None else "degraded",
+            "uptime_s": round(time.time() - started, 3),
+            "queue": {"pending": runner.pending, "capacity": runner.capacity, "max_waiting": scfg.max_waiting},
+            "database": {"ok": watch.problem is None, "problem": watch.problem},
+            "results_kept": {"n": len(results), "mb": round(results.nbytes / 2**20, 3)},
+        }
 
     @app.get("/map")
     def map_info() -> dict:
@@ -297,14 +339,26 @@ def create_app(localizer, config: Config | str | None = None, serve: ServeConfig
             build["completed"] = loc.store.complete_path.read_text().strip()
         except (InLocError, OSError):
             pass
-        return {"database": loc.store.root.name, "n_images": len(loc.db),
-                "floors": [{"name": f, "n_images": sum(d.floor == f for d in loc.db)} for f in floors],
-                "preset": loc.config.name, "retrieval": loc.config.retrieval.method, "dense": loc.config.dense.kind,
-                "densepv": bool(loc.config.pv.enabled), "acceptance": bool(loc.config.acceptance.enabled),
-                "build": build, "example": example_bytes is not None,
-                "limits": {"max_upload_mb": scfg.max_upload_mb, "max_pixels": scfg.max_pixels,
-                           "max_waiting": scfg.max_waiting, "max_connections": scfg.max_connections,
-                           "header_timeout_s": scfg.header_timeout_s, "body_timeout_s": scfg.body_timeout_s}}
+        return {
+            "database": loc.store.root.name,
+            "n_images": len(loc.db),
+            "floors": [{"name": f, "n_images": sum(d.floor == f for d in loc.db)} for f in floors],
+            "preset": loc.config.name,
+            "retrieval": loc.config.retrieval.method,
+            "dense": loc.config.dense.kind,
+            "densepv": bool(loc.config.pv.enabled),
+            "acceptance": bool(loc.config.acceptance.enabled),
+            "build": build,
+            "example": example_bytes is not None,
+            "limits": {
+                "max_upload_mb": scfg.max_upload_mb,
+                "max_pixels": scfg.max_pixels,
+                "max_waiting": scfg.max_waiting,
+                "max_connections": scfg.max_connections,
+                "header_timeout_s": scfg.header_timeout_s,
+                "body_timeout_s": scfg.body_timeout_s,
+            },
+        }
 
     @app.get("/example.jpg")
     def example_image() -> Response:
@@ -346,8 +400,9 @@ def create_app(localizer, config: Config | str | None = None, serve: ServeConfig
             rgb = decode_rgb(up.data, up.name)
             cam, src = up.camera, up.camera_source
             if (rgb.shape[1], rgb.shape[0]) != (up.width, up.height):  # orientation handled differently: the pixels
-                cam, src = query_camera(rgb.shape[1], rgb.shape[0], up.intrinsics, up.focal_35mm, qcfg,
-                                        allow_files=False)
+                cam, src = query_camera(
+                    rgb.shape[1], rgb.shape[0], up.intrinsics, up.focal_35mm, qcfg, allow_files=False
+                )
             t_dec = time.perf_counter() - t_start
             res = loc.localize(ArrayQuery(up.name, Path(up.name), cam, rgb=rgb), up.floor)
             watch.check()  # changed while localizing: no answer from a damaged store
@@ -378,17 +433,24 @@ def create_app(localizer, config: Config | str | None = None, serve: ServeConfig
             raise HTTPException(404, "no such result (ids are kept for the last results only)")
         r = e.result
         makers = {
-            "database.jpg": lambda: visuals.encode_jpeg(visuals.preview(visuals.database_image(loc, r),
-                                                                        scfg.preview_side)),
-            "rendering.jpg": lambda: visuals.encode_jpeg(visuals.preview(visuals.rendering(loc, r),
-                                                                         scfg.preview_side)),
-            "map.png": lambda: visuals.floor_map(loc, e.payload["floor"] or "", r.pose, f"{r.query} ({r.status})",
-                                                 scfg.map_points, scfg.map_height_band_m),
+            "database.jpg": lambda: visuals.encode_jpeg(
+                visuals.preview(visuals.database_image(loc, r), scfg.preview_side)
+            ),
+            "rendering.jpg": lambda: visuals.encode_jpeg(visuals.preview(visuals.rendering(loc, r), scfg.preview_side)),
+            "map.png": lambda: visuals.floor_map(
+                loc,
+                e.payload["floor"] or "",
+                r.pose,
+                f"{r.query} ({r.status})",
+                scfg.map_points,
+                scfg.map_height_band_m,
+            ),
         }
         if kind not in makers and kind != "query.jpg":
             raise HTTPException(404, f"unknown image {kind[:40]!r}; one of {sorted([*makers, 'query.jpg'])}")
         data = e.images.get(kind)
         if data is None:
+
             def make():
                 watch.check()
                 return makers[kind]()
@@ -398,8 +460,11 @@ def create_app(localizer, config: Config | str | None = None, serve: ServeConfig
             except KeyError as err:
                 raise HTTPException(404, str(err.args[0]) if err.args else "not available")
             results.add_image(rid, kind, data)
-        return Response(data, media_type="image/png" if kind.endswith(".png") else "image/jpeg",
-                        headers={"Cache-Control": "no-store"})
+        return Response(
+            data,
+            media_type="image/png" if kind.endswith(".png") else "image/jpeg",
+            headers={"Cache-Control": "no-store"},
+        )
 
     @app.exception_handler(StoreChanged)
     async def store_changed(_request, exc: StoreChanged):

@@ -6,6 +6,7 @@ form parser spools a file part over 1 MB to the temporary directory. Limits: at 
 a text field at most ``max_field_bytes``; a field given twice, a part without a name or a body that is not
 ``multipart/form-data`` is an error (``FormError``: the service answers 400 / 422). Nothing here opens a file.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -34,15 +35,19 @@ def _decode(b: bytes) -> str:
         return b.decode("latin-1")
 
 
-def parse_form(body: bytes, content_type: str | None, max_parts: int = 16,
-               max_field_bytes: int = 64 * 1024) -> tuple[dict[str, str], dict[str, tuple[str, bytes]]]:
+def parse_form(
+    body: bytes, content_type: str | None, max_parts: int = 16, max_field_bytes: int = 64 * 1024
+) -> tuple[dict[str, str], dict[str, tuple[str, bytes]]]:
     """(text fields by name, files by name as (file name, bytes)) of a ``multipart/form-data`` body."""
     from python_multipart.multipart import MultipartParser, parse_options_header
 
     ctype, params = parse_options_header(content_type or "")
     if ctype.lower() != b"multipart/form-data":
-        raise FormError("expected a multipart/form-data body (an 'image' file field and optional text fields "
-                        "'intrinsics', 'floor', 'name')", 422)
+        raise FormError(
+            "expected a multipart/form-data body (an 'image' file field and optional text fields "
+            "'intrinsics', 'floor', 'name')",
+            422,
+        )
     boundary = params.get(b"boundary")
     if not boundary:
         raise FormError("multipart body without a boundary")
@@ -84,9 +89,14 @@ def parse_form(body: bytes, content_type: str | None, max_parts: int = 16,
         if p.filename is None and p.size > max_field_bytes:
             raise FormError(f"form field {p.name[:40]!r} is longer than {max_field_bytes} bytes")
 
-    callbacks = {"on_part_begin": on_part_begin, "on_part_data": on_part_data, "on_header_field": on_header_field,
-                 "on_header_value": on_header_value, "on_header_end": on_header_end,
-                 "on_headers_finished": on_headers_finished}
+    callbacks = {
+        "on_part_begin": on_part_begin,
+        "on_part_data": on_part_data,
+        "on_header_field": on_header_field,
+        "on_header_value": on_header_value,
+        "on_header_end": on_header_end,
+        "on_headers_finished": on_headers_finished,
+    }
     try:
         parser = MultipartParser(boundary, callbacks)
         parser.write(body)

@@ -20,6 +20,7 @@ body size and time limits. All of it is the stack's own machinery, configured or
   arrived ``serve.body_timeout_s`` after the headers answers 408; both close the connection.
 * idle keep-alive connections are closed after ``serve.keep_alive_s`` (uvicorn's ``timeout_keep_alive``).
 """
+
 from __future__ import annotations
 
 import asyncio
@@ -62,8 +63,10 @@ def _with_brackets(hosts: list[str]) -> list[str]:
 
 def _raw_response(status: int, reason: str, text: str) -> bytes:
     body = json.dumps({"detail": text}).encode()
-    return (f"HTTP/1.1 {status} {reason}\r\ncontent-type: application/json\r\ncontent-length: {len(body)}\r\n"
-            "connection: close\r\n\r\n").encode() + body
+    return (
+        f"HTTP/1.1 {status} {reason}\r\ncontent-type: application/json\r\ncontent-length: {len(body)}\r\n"
+        "connection: close\r\n\r\n"
+    ).encode() + body
 
 
 def guarded_protocol(header_timeout_s: float, max_connections: int) -> type:
@@ -84,11 +87,16 @@ def guarded_protocol(header_timeout_s: float, max_connections: int) -> type:
             live = [c for c in self.connections if not getattr(c, "_gone", False)]
             over = len(live) - self.cap
             if over > 0:  # make room: the longest-waiting connections that have no request in progress
-                idle = sorted((c for c in live if c is not self and getattr(c, "_idle_since", None) is not None),
-                              key=lambda c: c._idle_since)
+                idle = sorted(
+                    (c for c in live if c is not self and getattr(c, "_idle_since", None) is not None),
+                    key=lambda c: c._idle_since,
+                )
                 for c in idle[:over]:
-                    c._drop(503, "Service Unavailable", "connection closed to make room for others (the "
-                                                        "server's connection limit was reached)")
+                    c._drop(
+                        503,
+                        "Service Unavailable",
+                        "connection closed to make room for others (the server's connection limit was reached)",
+                    )
                 if over > len(idle):
                     self._drop(503, "Service Unavailable", f"too many connections (limit {self.cap}); retry later")
 
@@ -112,8 +120,7 @@ def guarded_protocol(header_timeout_s: float, max_connections: int) -> type:
         def _header_timeout(self) -> None:
             self._timer = None
             if self._idle_since is not None:
-                self._drop(408, "Request Timeout",
-                           f"request headers not received within {self.header_timeout:g} s")
+                self._drop(408, "Request Timeout", f"request headers not received within {self.header_timeout:g} s")
 
         def handle_events(self) -> None:
             super().handle_events()
@@ -210,9 +217,18 @@ class BodyLimit:
 async def _plain(send, status: int, text: str, headers: list[tuple[bytes, bytes]] | None = None) -> None:
     """A JSON ``{"detail": text}`` answer that closes the connection (the rest of the body is not read)."""
     body = json.dumps({"detail": text}).encode()
-    await send({"type": "http.response.start", "status": status,
-                "headers": [(b"content-type", b"application/json"), (b"content-length", str(len(body)).encode()),
-                            (b"connection", b"close"), *(headers or [])]})
+    await send(
+        {
+            "type": "http.response.start",
+            "status": status,
+            "headers": [
+                (b"content-type", b"application/json"),
+                (b"content-length", str(len(body)).encode()),
+                (b"connection", b"close"),
+                *(headers or []),
+            ],
+        }
+    )
     await send({"type": "http.response.body", "body": body})
 
 
@@ -220,7 +236,13 @@ def uvicorn_config(app, scfg, **kw: Any):
     """``uvicorn.Config`` for ``app`` with the service's limits (``serve.*``; see the module docstring)."""
     import uvicorn
 
-    return uvicorn.Config(app, http=guarded_protocol(scfg.header_timeout_s, scfg.max_connections),
-                          limit_concurrency=None, timeout_keep_alive=scfg.keep_alive_s,
-                          h11_max_incomplete_event_size=16 * 1024, log_level=kw.pop("log_level", "info"),
-                          timeout_graceful_shutdown=5, **kw)
+    return uvicorn.Config(
+        app,
+        http=guarded_protocol(scfg.header_timeout_s, scfg.max_connections),
+        limit_concurrency=None,
+        timeout_keep_alive=scfg.keep_alive_s,
+        h11_max_incomplete_event_size=16 * 1024,
+        log_level=kw.pop("log_level", "info"),
+        timeout_graceful_shutdown=5,
+        **kw,
+    )

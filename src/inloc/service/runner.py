@@ -6,6 +6,7 @@ exceed ``1 + max_waiting`` jobs in the system is refused at once (``QueueFull`` 
 of clients never piles up requests, memory or latency behind the worker. ``reserve()`` takes the place
 first and ``Slot.submit`` uses it later: the service admits a request BEFORE it reads or decodes anything.
 """
+
 from __future__ import annotations
 
 import os
@@ -35,8 +36,9 @@ class BoundedRunner:
         self.capacity = 1 + int(max_waiting)
         self._pending = 0
         self._lock = threading.Lock()
-        self._pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix=name, initializer=_lower_priority,
-                                        initargs=(nice,))
+        self._pool = ThreadPoolExecutor(
+            max_workers=1, thread_name_prefix=name, initializer=_lower_priority, initargs=(nice,)
+        )
 
     @property
     def pending(self) -> int:

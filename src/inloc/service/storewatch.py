@@ -7,6 +7,7 @@ and after each job (on the worker thread; ~1 us a file). The first difference is
 service answers 503 with it ("restart inloc serve"), ``/health`` reports it, and the process stays up.
 Reads themselves are checked too (``Store(mapped=False)``), for a change between two comparisons.
 """
+
 from __future__ import annotations
 
 import os
@@ -31,8 +32,9 @@ def _stat(p: Path) -> tuple[int, int, int] | None:
 class StoreWatch:
     def __init__(self, root: str | Path) -> None:
         self.root = Path(root)
-        self.files = {p: _stat(p) for p in sorted(self.root.rglob("*"))
-                      if p.is_file() and not p.name.startswith(".")}  # dot files: a build's temporaries
+        self.files = {
+            p: _stat(p) for p in sorted(self.root.rglob("*")) if p.is_file() and not p.name.startswith(".")
+        }  # dot files: a build's temporaries
         self.problem: str | None = None
         self._lock = threading.Lock()
 
@@ -57,9 +59,11 @@ class StoreWatch:
             if self.problem is None:
                 change = self._first_change()
                 if change is not None:
-                    self.problem = (f"the database changed on disk while the server runs ({change}); answers "
-                                    "would come from a damaged or different store: restart `inloc serve` "
-                                    "(after any `inloc build` has finished)")
+                    self.problem = (
+                        f"the database changed on disk while the server runs ({change}); answers "
+                        "would come from a damaged or different store: restart `inloc serve` "
+                        "(after any `inloc build` has finished)"
+                    )
             problem = self.problem
         if problem is not None:
             raise StoreChanged(problem)

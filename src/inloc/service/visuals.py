@@ -1,6 +1,7 @@
 """Images the service's web page shows for a result: previews, the DensePV rendering at the estimated pose
 and the camera on a top-down map of its floor. Pure functions of the Localizer's data and a result; the
 service runs them on its worker thread (the Localizer is not thread-safe)."""
+
 from __future__ import annotations
 
 import io
@@ -18,8 +19,9 @@ if TYPE_CHECKING:
 
 
 def encode_jpeg(rgb: np.ndarray, quality: int = 90) -> bytes:
-    ok, buf = cv2.imencode(".jpg", cv2.cvtColor(np.asarray(rgb, np.uint8), cv2.COLOR_RGB2BGR),
-                           [cv2.IMWRITE_JPEG_QUALITY, int(quality)])
+    ok, buf = cv2.imencode(
+        ".jpg", cv2.cvtColor(np.asarray(rgb, np.uint8), cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, int(quality)]
+    )
     if not ok:
         raise InLocError("cannot encode JPEG")
     return buf.tobytes()
@@ -63,8 +65,9 @@ def plan_axes(poses: list[Pose]) -> np.ndarray:
     return np.stack([e1, np.cross(up, e1)])
 
 
-def floor_map(loc: "Localizer", floor: str, pose: Pose | None, label: str, n_points: int,
-              height_band_m: float = 1.0) -> bytes:
+def floor_map(
+    loc: "Localizer", floor: str, pose: Pose | None, label: str, n_points: int, height_band_m: float = 1.0
+) -> bytes:
     """PNG: the floor's scan points within ``height_band_m`` of the database cameras' height seen from
     above, the database camera centres, and ``pose``'s camera with its viewing direction."""
     import matplotlib
@@ -109,8 +112,13 @@ def floor_map(loc: "Localizer", floor: str, pose: Pose | None, label: str, n_poi
         extent = float(np.ptp(C, axis=0).max()) if len(C) > 1 else 1.0
         view = view / max(np.linalg.norm(view), 1e-9) * 0.08 * max(extent, 1.0)
         ax.scatter([c[0]], [c[1]], s=90, c="red", marker="*", zorder=5, label="query camera")
-        ax.annotate("", xy=(c[0] + view[0], c[1] + view[1]), xytext=(c[0], c[1]),
-                    arrowprops=dict(arrowstyle="->", color="red", lw=2), zorder=6)
+        ax.annotate(
+            "",
+            xy=(c[0] + view[0], c[1] + view[1]),
+            xytext=(c[0], c[1]),
+            arrowprops=dict(arrowstyle="->", color="red", lw=2),
+            zorder=6,
+        )
     ax.set_aspect("equal")
     ax.set_title(f"floor {floor}: {label}", fontsize=10)
     ax.legend(loc="upper right", fontsize=8)

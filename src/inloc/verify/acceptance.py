@@ -17,6 +17,7 @@ self-similar buildings are as high as those of right ones), so the rule combines
 Every input is in the query's log (``CandidateResult.evidence``), so ``decide`` can be replayed offline
 (benchmarks/unmapped.py). Defaults and their measured trade-off: see ``AcceptanceConfig``.
 """
+
 from __future__ import annotations
 
 from collections.abc import Sequence
@@ -36,11 +37,11 @@ class CandidateEvidence:
     pv_score: float = 0.0
     retrieval_score: float = 0.0
     db_name: str = ""
-    floor: str | None = None     # poses of different floors live in different frames: they never agree
+    floor: str | None = None  # poses of different floors live in different frames: they never agree
     db_pose: Pose | None = None  # the database image's camera: near-identical views are one vote
-    scan: str | None = None      # the database image's scan (``distinct_views = "scan"``)
-    coverage: float = 0.0        # fraction of query grid cells holding a PnP inlier (``inlier_spread``)
-    hull: float = 0.0            # PnP inliers' convex hull area / query image area
+    scan: str | None = None  # the database image's scan (``distinct_views = "scan"``)
+    coverage: float = 0.0  # fraction of query grid cells holding a PnP inlier (``inlier_spread``)
+    hull: float = 0.0  # PnP inliers' convex hull area / query image area
     pv_mask_fraction: float = 0.0
 
 
@@ -68,8 +69,8 @@ def inlier_spread(q_xy: np.ndarray, width: int, height: int, grid: tuple[int, in
 @dataclass(frozen=True)
 class Decision:
     accepted: bool
-    best_index: int | None       # the answer's candidate index (also when rejected: the evidence says why)
-    reason: str | None           # None when accepted
+    best_index: int | None  # the answer's candidate index (also when rejected: the evidence says why)
+    reason: str | None  # None when accepted
     evidence: dict = field(default_factory=dict)
 
 
@@ -148,10 +149,16 @@ def decide(candidates: Sequence[CandidateEvidence], cfg: AcceptanceConfig, use_p
     others = [c.pv_score for i, c in enumerate(candidates) if c.pose is not None and i not in support]
     runner_up = max(others) if others else 0.0
     ev = {
-        "best_index": best, "db_name": b.db_name, "n_inliers": int(b.n_inliers),
-        "inlier_ratio": float(b.inlier_ratio), "pv_score": float(b.pv_score),
-        "retrieval_score": float(b.retrieval_score), "n_agreeing": len(support),
-        "n_agreeing_views": n_support, "coverage": float(b.coverage), "hull": float(b.hull),
+        "best_index": best,
+        "db_name": b.db_name,
+        "n_inliers": int(b.n_inliers),
+        "inlier_ratio": float(b.inlier_ratio),
+        "pv_score": float(b.pv_score),
+        "retrieval_score": float(b.retrieval_score),
+        "n_agreeing": len(support),
+        "n_agreeing_views": n_support,
+        "coverage": float(b.coverage),
+        "hull": float(b.hull),
         "pv_mask_fraction": float(b.pv_mask_fraction),
         "agreeing": [candidates[i].db_name for i in support],
         "runner_up_pv_score": float(runner_up),  # best score among poses that disagree with the answer
@@ -169,15 +176,20 @@ def decide(candidates: Sequence[CandidateEvidence], cfg: AcceptanceConfig, use_p
     elif b.inlier_ratio < cfg.min_inlier_ratio:
         reason = f"inlier ratio {b.inlier_ratio:.3f} < acceptance.min_inlier_ratio={cfg.min_inlier_ratio}"
     elif b.coverage < cfg.min_coverage:
-        reason = (f"PnP inliers cover {b.coverage:.3f} of the query's grid cells < "
-                  f"acceptance.min_coverage={cfg.min_coverage}")
+        reason = (
+            f"PnP inliers cover {b.coverage:.3f} of the query's grid cells < acceptance.min_coverage={cfg.min_coverage}"
+        )
     elif use_pv and b.pv_score < cfg.min_pv_score:
         reason = f"DensePV score {b.pv_score:.3f} < acceptance.min_pv_score={cfg.min_pv_score}"
     elif pv_gate and b.pv_score < cfg.min_pv_margin * runner_up:
-        reason = (f"DensePV score {b.pv_score:.3f} not above {cfg.min_pv_margin} x the best disagreeing "
-                  f"pose's {runner_up:.3f}")
+        reason = (
+            f"DensePV score {b.pv_score:.3f} not above {cfg.min_pv_margin} x the best disagreeing "
+            f"pose's {runner_up:.3f}"
+        )
     elif n_support < cfg.min_agreeing and not strong:
-        reason = (f"lone pose: {len(support)} of {ev['n_with_pose']} candidate poses agree, from {n_support} "
-                  f"distinct view(s) (< acceptance.min_agreeing={cfg.min_agreeing}), and none of its DensePV "
-                  f"score {b.pv_score:.3f}, inlier ratio {b.inlier_ratio:.3f}, coverage {b.coverage:.3f} is strong")
+        reason = (
+            f"lone pose: {len(support)} of {ev['n_with_pose']} candidate poses agree, from {n_support} "
+            f"distinct view(s) (< acceptance.min_agreeing={cfg.min_agreeing}), and none of its DensePV "
+            f"score {b.pv_score:.3f}, inlier ratio {b.inlier_ratio:.3f}, coverage {b.coverage:.3f} is strong"
+        )
     return Decision(reason is None, best, reason, ev)

@@ -18,6 +18,7 @@ projects outside the image or behind the camera, where the renderer drops it any
 bit for bit. A query camera sees a small part of a panorama (7 % of its points in the demo building), so this
 removes most of DensePV's per-point work.
 """
+
 from __future__ import annotations
 
 import threading
@@ -30,17 +31,17 @@ import numpy as np
 
 from .. import kernels
 from ..config import PVConfig
-from ..datasets.model import Dataset, DatabaseImage, Scan
+from ..datasets.model import DatabaseImage, Dataset, Scan
 from ..errors import InLocError
 from ..geometry import Camera, Pose
 
 Points = tuple[np.ndarray, np.ndarray]  # (N,3) float32 world xyz, (N,3) uint8 rgb
 EMPTY: Points = (np.zeros((0, 3), np.float32), np.zeros((0, 3), np.uint8))
 CULL_MARGIN_PX = 2.0  # the culling frustum is this much wider than the image (float32 projection vs float64 test)
-NEAR_M = 1e-3         # the renderer drops points nearer than this (``render.NEAR``)
+NEAR_M = 1e-3  # the renderer drops points nearer than this (``render.NEAR``)
 CULL_MAX_FRACTION = 0.5  # above this visible fraction a part is rendered whole (gather ~ render cost a point)
 SORT_BELOW_FRACTION = 40  # culled points are sorted back into stored order when fewer than 1/40 of the scan's,
-                          # else marked in a mask of the scan (measured crossover: ~1/50 at 2M points)
+# else marked in a mask of the scan (measured crossover: ~1/50 at 2M points)
 
 
 def check_scans(dataset: Dataset, cfg: PVConfig) -> list[str]:
@@ -60,13 +61,20 @@ def check_scans(dataset: Dataset, cfg: PVConfig) -> list[str]:
     if not absent:
         return absent
     where = dataset.missing_scans.get(absent[0])
-    msg = (f"{len(absent)} of {len(needed)} scans have no point cloud for DensePV (first: {absent[0]!r}"
-           + (f", expected at {where}" if where else "") + ")")
+    msg = (
+        f"{len(absent)} of {len(needed)} scans have no point cloud for DensePV (first: {absent[0]!r}"
+        + (f", expected at {where}" if where else "")
+        + ")"
+    )
     if cfg.missing_scans == "error":
-        raise InLocError(msg + "; set pv.missing_scans=skip to build without them (their candidates then "
-                         "score 0 in DensePV) or pv.enabled=false")
-    warnings.warn(f"{msg}: building WITHOUT their DensePV points; their candidates will score 0 "
-                  "(pv.missing_scans = 'skip')", stacklevel=2)
+        raise InLocError(
+            msg + "; set pv.missing_scans=skip to build without them (their candidates then "
+            "score 0 in DensePV) or pv.enabled=false"
+        )
+    warnings.warn(
+        f"{msg}: building WITHOUT their DensePV points; their candidates will score 0 (pv.missing_scans = 'skip')",
+        stacklevel=2,
+    )
     return absent
 
 
@@ -81,14 +89,18 @@ def scan_centres(db: Sequence[DatabaseImage]) -> dict[str, tuple[str, np.ndarray
     return {s: (floor[s], np.mean(c, axis=0)) for s, c in acc.items()}
 
 
-def select_scans(db_image: DatabaseImage, pose: Pose | None, centres: Mapping[str, tuple[str, np.ndarray]],
-                 cfg: PVConfig) -> list[str]:
+def select_scans(
+    db_image: DatabaseImage, pose: Pose | None, centres: Mapping[str, tuple[str, np.ndarray]], cfg: PVConfig
+) -> list[str]:
     """The scans whose points are rendered for a candidate (its own first)."""
     scans = [db_image.scan] if db_image.scan else []
     if cfg.point_source == "nearby" and pose is not None:
         c = pose.center
-        near = sorted((float(np.linalg.norm(cen - c)), s) for s, (fl, cen) in centres.items()
-                      if fl == db_image.floor and s != db_image.scan)
+        near = sorted(
+            (float(np.linalg.norm(cen - c)), s)
+            for s, (fl, cen) in centres.items()
+            if fl == db_image.floor and s != db_image.scan
+        )
         scans += [s for dist, s in near if dist <= cfg.nearby_radius_m][: max(0, cfg.max_scans - len(scans))]
     return scans
 
@@ -121,21 +133,27 @@ class Cells:
     """A scan's points grouped by the cell of a grid over their bounding box, for frustum culling (see the
     module docstring). Non-finite points sit in the extra cell ``n_cells``, which is never visible."""
 
-    order: np.ndarray     # (N,) int32 stored positions of the points, grouped by cell (ascending within one)
-    start: np.ndarray     # (n_cells + 2,) where each cell's group starts in ``order`` (N at the end)
-    lo: np.ndarray        # (3,) float64 grid origin (the points' minimum)
-    size: np.ndarray      # (3,) float64 cell size per axis
+    order: np.ndarray  # (N,) int32 stored positions of the points, grouped by cell (ascending within one)
+    start: np.ndarray  # (n_cells + 2,) where each cell's group starts in ``order`` (N at the end)
+    lo: np.ndarray  # (3,) float64 grid origin (the points' minimum)
+    size: np.ndarray  # (3,) float64 cell size per axis
     occupied: np.ndarray  # (M,) the non-empty cells
     grid: int
 
     @property
     def n_cells(self) -> int:
-        return self.grid ** 3
+        return self.grid**3
 
     def arrays(self) -> dict[str, np.ndarray]:
         """For storage (``Store.write_cells``); ``Cells.from_arrays`` inverts it."""
-        return {"order": self.order, "start": self.start, "lo": self.lo, "size": self.size,
-                "occupied": self.occupied, "grid": np.array(self.grid)}
+        return {
+            "order": self.order,
+            "start": self.start,
+            "lo": self.lo,
+            "size": self.size,
+            "occupied": self.occupied,
+            "grid": np.array(self.grid),
+        }
 
     @classmethod
     def from_arrays(cls, a: Mapping[str, np.ndarray]) -> "Cells":
@@ -162,10 +180,16 @@ def bin_points(xyz: np.ndarray, grid: int) -> Cells:
         np.clip(i, 0, grid - 1, out=i)
         cell *= grid
         cell += np.nan_to_num(i, nan=0.0).astype(np.uint16)
-    cell[~ok] = grid ** 3
-    counts = np.bincount(cell, minlength=grid ** 3 + 1)
-    return Cells(np.argsort(cell, kind="stable").astype(np.int32), np.concatenate([[0], np.cumsum(counts)]),
-                 lo, size, np.flatnonzero(counts[:-1]), grid)
+    cell[~ok] = grid**3
+    counts = np.bincount(cell, minlength=grid**3 + 1)
+    return Cells(
+        np.argsort(cell, kind="stable").astype(np.int32),
+        np.concatenate([[0], np.cumsum(counts)]),
+        lo,
+        size,
+        np.flatnonzero(counts[:-1]),
+        grid,
+    )
 
 
 @kernels.jit
@@ -194,8 +218,9 @@ def _cells_kernel(order, first, last, k, xyz, rgb, hit):
 _local = threading.local()
 
 
-def _cells_in_order(order: np.ndarray, first: np.ndarray, last: np.ndarray, k: int, xyz: np.ndarray,
-                    rgb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _cells_in_order(
+    order: np.ndarray, first: np.ndarray, last: np.ndarray, k: int, xyz: np.ndarray, rgb: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
     """(xyz, rgb) of the points at positions ``order[first[c]:last[c]]`` (every c) that are below ``k``, in
     ascending position, by the compiled kernel: ``xyz`` (N, 3) float32 and ``rgb`` (N, 3) uint8, C-contiguous."""
     hit = getattr(_local, "hit", None)
@@ -218,8 +243,14 @@ def culled(points: Points, cells: Cells, visible: np.ndarray, k: int) -> Points:
     if lens.sum() > CULL_MAX_FRACTION * len(cells.order):
         return points[0][:k], points[1][:k]
     xyz, rgb = points
-    if (kernels.enabled() and len(xyz) == len(cells.order) and xyz.dtype == np.float32 and rgb.dtype == np.uint8
-            and xyz.flags.c_contiguous and rgb.flags.c_contiguous):  # the same points, one compiled pass
+    if (
+        kernels.enabled()
+        and len(xyz) == len(cells.order)
+        and xyz.dtype == np.float32
+        and rgb.dtype == np.uint8
+        and xyz.flags.c_contiguous
+        and rgb.flags.c_contiguous
+    ):  # the same points, one compiled pass
         return _cells_in_order(cells.order, a, b, k, xyz, rgb)
     # positions a_i .. b_i - 1 of every visible cell's group, concatenated
     pos = np.arange(int(lens.sum())) + np.repeat(a - np.concatenate([[0], np.cumsum(lens)[:-1]]), lens)
@@ -249,7 +280,7 @@ def visible_cells(cells: Cells, pose: Pose, camera: Camera, margin_px: float = C
     n_cam = np.array([[fx, 0, cx - u0], [-fx, 0, u1 - cx], [0, fy, cy - v0], [0, -fy, v1 - cy], [0, 0, 1.0]])
     d_cam = np.array([0, 0, 0, 0, -NEAR_M])
     R, t = np.asarray(pose.R, np.float64), np.asarray(pose.t, np.float64)
-    n_w = n_cam @ R                       # (R^T n)^T: the planes' world normals, rows
+    n_w = n_cam @ R  # (R^T n)^T: the planes' world normals, rows
     d_w = n_cam @ t + d_cam
     g = cells.grid
     occ = cells.occupied
@@ -257,20 +288,27 @@ def visible_cells(cells: Cells, pose: Pose, camera: Camera, margin_px: float = C
     # a little wider than the cell: the points were binned in float32
     half = cells.size * (0.5 + 1e-3) + 1e-6 * (1 + np.abs(cells.lo) + cells.size * g)
     centre = cells.lo + (ijk + 0.5) * cells.size
-    reach = centre @ n_w.T + np.abs(n_w) @ half + d_w      # (M, 5) largest value over each box
+    reach = centre @ n_w.T + np.abs(n_w) @ half + d_w  # (M, 5) largest value over each box
     return occ[(reach >= 0).all(axis=1)]
 
 
 class ScanCache:
     """Thread-safe LRU of loaded scan point clouds, each shuffled once (see the module docstring)."""
 
-    def __init__(self, scans: Mapping[str, Scan], capacity: int, seed: int = 0,
-                 stored: Callable[[str], Points | None] | None = None, allow_missing: bool = False,
-                 cells_mb: float = 512, stored_cells: Callable[[str], Mapping | None] | None = None) -> None:
+    def __init__(
+        self,
+        scans: Mapping[str, Scan],
+        capacity: int,
+        seed: int = 0,
+        stored: Callable[[str], Points | None] | None = None,
+        allow_missing: bool = False,
+        cells_mb: float = 512,
+        stored_cells: Callable[[str], Mapping | None] | None = None,
+    ) -> None:
         self.scans, self.capacity, self.seed, self.stored = scans, max(1, capacity), seed, stored
-        self.stored_cells = stored_cells          # cells the build stored (else binned here)
+        self.stored_cells = stored_cells  # cells the build stored (else binned here)
         self.cells_bytes = int(cells_mb * 2**20)  # binned scans kept: binning costs ~80 ns a point, so keep
-        self._cells_used = 0                      # them longer than the (memory-mapped, cheap) points
+        self._cells_used = 0  # them longer than the (memory-mapped, cheap) points
         self.allow_missing = allow_missing  # a scan without points yields none (pv.missing_scans = "skip")
         self._cache: OrderedDict[str, Points] = OrderedDict()
         self._cells: OrderedDict[tuple[str, int], Cells] = OrderedDict()  # own LRU, bounded in bytes
@@ -317,13 +355,24 @@ class ScanCache:
 class CandidatePoints:
     """``points(db_image, pose)``: the coloured points DensePV renders for a candidate."""
 
-    def __init__(self, scans: Mapping[str, Scan], db: Sequence[DatabaseImage], cfg: PVConfig,
-                 stored: Callable[[str], Points | None] | None = None,
-                 stored_cells: Callable[[str], Mapping | None] | None = None) -> None:
+    def __init__(
+        self,
+        scans: Mapping[str, Scan],
+        db: Sequence[DatabaseImage],
+        cfg: PVConfig,
+        stored: Callable[[str], Points | None] | None = None,
+        stored_cells: Callable[[str], Mapping | None] | None = None,
+    ) -> None:
         self.cfg = cfg
         self.centres = scan_centres(db)
-        self.cache = ScanCache(scans, cfg.cache_scans, stored=stored, allow_missing=cfg.missing_scans == "skip",
-                               cells_mb=cfg.cull_cache_mb, stored_cells=stored_cells)
+        self.cache = ScanCache(
+            scans,
+            cfg.cache_scans,
+            stored=stored,
+            allow_missing=cfg.missing_scans == "skip",
+            cells_mb=cfg.cull_cache_mb,
+            stored_cells=stored_cells,
+        )
 
     def __call__(self, db_image: DatabaseImage, pose: Pose | None, camera: Camera | None = None) -> Points:
         """With ``camera`` (the render camera) and ``pv.cull_grid`` > 0: only the points that can project

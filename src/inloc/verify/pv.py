@@ -11,6 +11,7 @@ Per candidate (exactly the authors' code, see shared/reference/inloc-parameters.
      0 for a failed pose, an empty mask or no descriptor centre in the mask.
 The candidate with the highest score is the answer (``select_best``).
 """
+
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping, Sequence
@@ -28,15 +29,14 @@ from .points import Points
 from .render import Rendering, fill_holes, render_camera, render_points
 
 
-
 @dataclass(frozen=True)
 class PVResult:
-    score: float                 # 1 / median descriptor distance; 0 when the candidate cannot be scored
-    median_dist: float           # NaN when no descriptor was compared
-    n_desc: int                  # descriptors compared (centre inside the mask)
-    mask_fraction: float         # fraction of rendered pixels
-    error_map: np.ndarray        # (ny, nx) per-descriptor L2 distance, NaN outside the mask
-    reason: str | None = None    # why the score is 0 ("no pose", "empty mask", ...), else None
+    score: float  # 1 / median descriptor distance; 0 when the candidate cannot be scored
+    median_dist: float  # NaN when no descriptor was compared
+    n_desc: int  # descriptors compared (centre inside the mask)
+    mask_fraction: float  # fraction of rendered pixels
+    error_map: np.ndarray  # (ny, nx) per-descriptor L2 distance, NaN outside the mask
+    reason: str | None = None  # why the score is 0 ("no pose", "empty mask", ...), else None
     xs: np.ndarray = field(default_factory=lambda: np.zeros(0))  # descriptor centres (render pixels)
     ys: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
@@ -62,7 +62,7 @@ def normalize_masked(gray: np.ndarray, mask: np.ndarray) -> np.ndarray:
 
 
 SPARSE_BELOW = 0.6  # descriptors wanted below this fraction of the grid: computed where needed (gathering
-                    # them costs more than the strided grid pass above it; measured at 504x378)
+# them costs more than the strided grid pass above it; measured at 504x378)
 
 
 def pv_descriptors(gray_norm: np.ndarray, cfg: PVConfig, mask: np.ndarray | None = None) -> DenseDescriptors:
@@ -73,8 +73,16 @@ def pv_descriptors(gray_norm: np.ndarray, cfg: PVConfig, mask: np.ndarray | None
         xs, ys = descriptor_centres(gray_norm.shape, cfg.sift_bin, cfg.sift_step)
         inside = mask[np.rint(ys).astype(np.int64)[:, None], np.rint(xs).astype(np.int64)[None, :]]
         where = inside if inside.mean() < SPARSE_BELOW else None
-    return dense_sift(gray_norm, cfg.sift_bin, cfg.sift_step, cfg.sift_smooth, cfg.contrast_threshold, root=True,
-                      contrast="mass", where=where)  # VLFeat's dsift norm, as vl_phow in the paper
+    return dense_sift(
+        gray_norm,
+        cfg.sift_bin,
+        cfg.sift_step,
+        cfg.sift_smooth,
+        cfg.contrast_threshold,
+        root=True,
+        contrast="mass",
+        where=where,
+    )  # VLFeat's dsift norm, as vl_phow in the paper
 
 
 def _resize_to(rgb: np.ndarray, width: int, height: int) -> np.ndarray:
@@ -130,9 +138,14 @@ def pv_score(query_rgb: np.ndarray, rendering: Rendering, cfg: PVConfig) -> PVRe
     return _score_gray(to_gray(_resize_to(q, w, h)), rendering, cfg)
 
 
-def verify_candidates(query_rgb: np.ndarray, query_camera: Camera, poses: Sequence[Pose | None],
-                      points: Sequence[Points] | Callable[[int], Points], cfg: PVConfig,
-                      threads: int = 1) -> list[PVResult]:
+def verify_candidates(
+    query_rgb: np.ndarray,
+    query_camera: Camera,
+    poses: Sequence[Pose | None],
+    points: Sequence[Points] | Callable[[int], Points],
+    cfg: PVConfig,
+    threads: int = 1,
+) -> list[PVResult]:
     """DensePV scores of candidate poses (one result per pose, ``None`` pose -> score 0, reason "no pose").
 
     ``points[i]`` (or ``points(i)``, called only for candidates with a pose, so scans load lazily) gives
@@ -143,8 +156,10 @@ def verify_candidates(query_rgb: np.ndarray, query_camera: Camera, poses: Sequen
     if q.ndim != 3 or q.shape[2] != 3:
         raise InLocError(f"DensePV: query image must be HxWx3 RGB, got shape {q.shape}")
     if (q.shape[1], q.shape[0]) != (query_camera.width, query_camera.height):
-        raise InLocError(f"DensePV: query image is {q.shape[1]}x{q.shape[0]} but its camera is "
-                         f"{query_camera.width}x{query_camera.height}")
+        raise InLocError(
+            f"DensePV: query image is {q.shape[1]}x{q.shape[0]} but its camera is "
+            f"{query_camera.width}x{query_camera.height}"
+        )
     if not callable(points) and len(points) != len(poses):
         raise InLocError(f"DensePV: {len(poses)} poses but {len(points)} point sets")
     cam = render_camera(query_camera, cfg)
@@ -159,8 +174,13 @@ def verify_candidates(query_rgb: np.ndarray, query_camera: Camera, poses: Sequen
     return [scored[i] if i in scored else failed("no pose") for i in range(len(poses))]
 
 
-def dedup_poses(todo: Sequence[int], scored: Sequence[int], poses: Mapping[int, Pose | None],
-                floors: Mapping[int, str | None], cfg: PVConfig) -> tuple[list[int], dict[int, int]]:
+def dedup_poses(
+    todo: Sequence[int],
+    scored: Sequence[int],
+    poses: Mapping[int, Pose | None],
+    floors: Mapping[int, str | None],
+    cfg: PVConfig,
+) -> tuple[list[int], dict[int, int]]:
     """Which candidates of ``todo`` DensePV must render, and which share another's rendering and score.
 
     With ``cfg.dedup_position_m`` > 0, a candidate whose pose agrees with that of an earlier one (within

@@ -4,6 +4,7 @@ The render camera is the query camera scaled by ``render_scale`` (paper: 1/8 of 
 Vectorised: one ``np.minimum.at`` into the depth buffer over linear pixel indices, then the points whose
 depth equals the buffer value write their colour (ties are broken arbitrarily, they have equal depth).
 """
+
 from __future__ import annotations
 
 import threading
@@ -22,9 +23,9 @@ NEAR = 1e-3  # m: points closer than this to the camera centre are dropped (no d
 
 @dataclass(frozen=True)
 class Rendering:
-    rgb: np.ndarray    # HxWx3 uint8 (0 where no point)
+    rgb: np.ndarray  # HxWx3 uint8 (0 where no point)
     depth: np.ndarray  # HxW float32 z-depth, inf where no point
-    mask: np.ndarray   # HxW bool, pixels that received a point
+    mask: np.ndarray  # HxW bool, pixels that received a point
 
     @property
     def mask_fraction(self) -> float:
@@ -135,8 +136,9 @@ def render_points(xyz: np.ndarray, rgb: np.ndarray, pose: Pose, camera: Camera, 
     if kernels.enabled():  # the same rendering in one compiled pass over the points
         depth = np.full(h * w, np.inf, np.float32)
         img = np.zeros((h * w, 3), np.uint8)
-        _zbuffer_kernel(p, np.ascontiguousarray(rgb, np.uint8), w, h, splat, np.float32(NEAR), depth, img,
-                        _scratch(len(p)))
+        _zbuffer_kernel(
+            p, np.ascontiguousarray(rgb, np.uint8), w, h, splat, np.float32(NEAR), depth, img, _scratch(len(p))
+        )
         return Rendering(img.reshape(h, w, 3), depth.reshape(h, w), np.isfinite(depth).reshape(h, w))
     p = p.T.copy()
     x, y, z = p  # contiguous rows: the element-wise passes below are memory-bound

@@ -9,6 +9,7 @@ temperature, sensor noise and JPEG are applied; their reference poses are exact.
 Besides the InLoc layout the output holds ``synthetic/building.json`` (preset + seed: the scene can
 be rebuilt with ``load_building``) and ``synthetic/queries.json`` (what changed in each query).
 """
+
 from __future__ import annotations
 
 import json
@@ -26,7 +27,7 @@ from ..inloc_layout import InLocWriter
 from ..panorama import cutout_camera, cutout_rotation, panorama_to_cutouts
 from .config import SynthConfig, get_preset
 from .geometry import FloorPlan, Item, make_floor, make_layout, make_materials, person_box, query_time_furniture
-from .render import OCCLUDER, Scene, pano_dirs, cast, render_pano, render_view_full
+from .render import OCCLUDER, Scene, cast, pano_dirs, render_pano, render_view_full
 from .textures import PHOTOS, Material, linear_to_srgb8
 
 
@@ -70,13 +71,14 @@ def build_building(preset: str | SynthConfig, seed: int) -> Building:
     floor_idx = [idx] * (cfg.n_query_floors + cfg.n_confuser_floors)  # each floor's library (name -> index)
     if cfg.decor == "per_query_floor":  # query floor k > 0: its own textures and photographs (disjoint subsets)
         for k in range(1, cfg.n_query_floors):
-            own, own_idx = make_materials(_rng(seed, 6, k), PHOTOS[k::cfg.n_query_floors])
+            own, own_idx = make_materials(_rng(seed, 6, k), PHOTOS[k :: cfg.n_query_floors])
             floor_idx[k] = {n: i + len(mats) for n, i in own_idx.items()}
             mats = mats + own
         if cfg.n_query_floors > 1:  # floor 0 (and its confusers) keep the first library, less the others' photos
-            floor_idx[0] = {n: i for n, i in idx.items()
-                            if not n.startswith("photo_") or n[6:] in PHOTOS[0::cfg.n_query_floors]}
-            floor_idx[cfg.n_query_floors:] = [floor_idx[0]] * cfg.n_confuser_floors
+            floor_idx[0] = {
+                n: i for n, i in idx.items() if not n.startswith("photo_") or n[6:] in PHOTOS[0 :: cfg.n_query_floors]
+            }
+            floor_idx[cfg.n_query_floors :] = [floor_idx[0]] * cfg.n_confuser_floors
     elif cfg.decor != "shared":
         raise InLocError(f"synthetic decor must be 'shared' or 'per_query_floor', got {cfg.decor!r}")
     aspects = {m.name: m.tex.shape[0] / m.tex.shape[1] for m in mats}
@@ -90,8 +92,11 @@ def build_building(preset: str | SynthConfig, seed: int) -> Building:
         base_layout = base_layout or lay
         off = np.r_[_rng(seed, 2, k).uniform(-cfg.floor_offset_m, cfg.floor_offset_m, 2), 0.0]
         floors.append(make_floor(name, lay, cfg, floor_idx[k], _rng(seed, 3, k), is_q, off, aspects))
-    qf = {f.name: query_time_furniture(f, cfg.changes, floor_idx[k], _rng(seed, 4, k))
-          for k, f in enumerate(floors) if f.has_queries}
+    qf = {
+        f.name: query_time_furniture(f, cfg.changes, floor_idx[k], _rng(seed, 4, k))
+        for k, f in enumerate(floors)
+        if f.has_queries
+    }
     return Building(cfg, int(seed), mats, idx, floors, qf)
 
 
@@ -102,7 +107,7 @@ class QuerySpec:
     floor: str
     scan_id: str
     camera: Camera
-    pose: Pose                     # floor -> camera, exact
+    pose: Pose  # floor -> camera, exact
     people: list[Item]
     gain: float
     color: tuple[float, float, float]
@@ -126,8 +131,9 @@ def _rz_cam(roll: float) -> np.ndarray:
 TEXTURED = ("carpet", "books", "photo_", "print", "wood", "door")
 
 
-def _view_ok(b: Building, f: FloorPlan, scene_q: Scene, scene_s: Scene, cam: Camera, pose: Pose,
-             scan_pos: np.ndarray) -> bool:
+def _view_ok(
+    b: Building, f: FloorPlan, scene_q: Scene, scene_s: Scene, cam: Camera, pose: Pose, scan_pos: np.ndarray
+) -> bool:
     """Cheap check on a 32x24 ray grid: far enough from what it looks at, enough texture to match on,
     and mostly seen by the scan."""
     cfg = b.config
@@ -189,26 +195,44 @@ def make_query_specs(b: Building) -> list[QuerySpec]:
                         people.append(person_box(xy, rng, b.mat_index))
                         break
         t = rng.uniform(-ch.color_temp, ch.color_temp)
-        lights = f.lights + np.c_[rng.uniform(-ch.light_jitter_m, ch.light_jitter_m, (len(f.lights), 2)),
-                                  np.zeros(len(f.lights))]
+        lights = (
+            f.lights
+            + np.c_[rng.uniform(-ch.light_jitter_m, ch.light_jitter_m, (len(f.lights), 2)), np.zeros(len(f.lights))]
+        )
         power = f.light_power * (1 + rng.uniform(-ch.light_power_jitter, ch.light_power_jitter, len(f.lights)))
         q = int(rng.integers(ch.jpeg_quality[0], ch.jpeg_quality[1] + 1))
-        specs.append(QuerySpec(f"query_{i:04d}.jpg", f.name, scan.scan_id, cam, pose, people,
-                               float(rng.uniform(*ch.gain)), (1 + t, 1.0, 1 - t), lights, power, ch.noise_sigma, q,
-                               int(rng.integers(2 ** 31)), float(np.linalg.norm(pose.center[:2] - scan.position[:2]))))
+        specs.append(
+            QuerySpec(
+                f"query_{i:04d}.jpg",
+                f.name,
+                scan.scan_id,
+                cam,
+                pose,
+                people,
+                float(rng.uniform(*ch.gain)),
+                (1 + t, 1.0, 1 - t),
+                lights,
+                power,
+                ch.noise_sigma,
+                q,
+                int(rng.integers(2**31)),
+                float(np.linalg.norm(pose.center[:2] - scan.position[:2])),
+            )
+        )
     return specs
 
 
 @dataclass
 class RenderedQuery:
-    rgb: np.ndarray           # HxWx3 uint8, after gain / colour / noise (before JPEG)
-    depth: np.ndarray         # HxW z-depth in the changed scene (NaN = none)
+    rgb: np.ndarray  # HxWx3 uint8, after gain / colour / noise (before JPEG)
+    depth: np.ndarray  # HxW z-depth in the changed scene (NaN = none)
     occluder_mask: np.ndarray  # HxW bool: pixels showing a person
 
 
 def render_query(b: Building, s: QuerySpec) -> RenderedQuery:
-    scene = b.query_scene(s.floor, s.people, lights=s.lights, light_power=s.light_power,
-                          light_color=np.asarray(s.color, np.float32))
+    scene = b.query_scene(
+        s.floor, s.people, lights=s.lights, light_power=s.light_power, light_color=np.asarray(s.color, np.float32)
+    )
     r, depth = render_view_full(scene, s.camera, s.pose)
     rgb = linear_to_srgb8(r.linear * s.gain).astype(np.float32)
     if s.noise_sigma > 0:
@@ -244,8 +268,14 @@ def scan_cloud(rgb: np.ndarray, xyz: np.ndarray, stride: int):
     return xyz[ok], col[ok]
 
 
-def generate(preset: str | SynthConfig, seed: int, out: str | Path, overwrite: bool = False,
-             progress: bool = True, workers: int = 2) -> Path:
+def generate(
+    preset: str | SynthConfig,
+    seed: int,
+    out: str | Path,
+    overwrite: bool = False,
+    progress: bool = True,
+    workers: int = 2,
+) -> Path:
     """Generate the building and write it as an InLoc layout at ``out`` (complete or absent).
     ``workers`` threads write the cutouts; the output does not depend on it."""
     from tqdm import tqdm
@@ -257,8 +287,11 @@ def generate(preset: str | SynthConfig, seed: int, out: str | Path, overwrite: b
     cam = cutout_camera(cfg.cutout_size[0], cfg.cutout_size[1], cfg.cutout_fov_deg)
     scans = [(f, s) for f in b.floors for s in f.scans]
     specs = make_query_specs(b)  # before any rendering: an unplaceable query fails fast
-    with InLocWriter(out, overwrite=overwrite) as w, ThreadPoolExecutor(max(1, workers)) as pool, \
-            ThreadPoolExecutor(1) as ahead:
+    with (
+        InLocWriter(out, overwrite=overwrite) as w,
+        ThreadPoolExecutor(max(1, workers)) as pool,
+        ThreadPoolExecutor(1) as ahead,
+    ):
         # the .mat writes are zlib-bound and zlib releases the GIL: cutouts are written on threads
         # while the next panorama renders; the database sidecars are put back into a fixed order below
         pending, order = [], []
@@ -269,12 +302,25 @@ def generate(preset: str | SynthConfig, seed: int, out: str | Path, overwrite: b
                 nxt = ahead.submit(scan_pano, b, scans[k + 1][0].name, scans[k + 1][1].scan_id)
             P, xyz = s.P_after, pano_xyz(rng)
             w.add_scan(f.name, f.name, s.scan_id, P)  # the alignment first: cutouts need it
-            pending.append(pool.submit(w.add_scan, f.name, f.name, s.scan_id, P,
-                                       *scan_cloud(rgb, xyz, cfg.cloud_stride)))
+            pending.append(
+                pool.submit(w.add_scan, f.name, f.name, s.scan_id, P, *scan_cloud(rgb, xyz, cfg.cloud_stride))
+            )
             floor_to_scan = Pose(P[:3, :3], P[:3, 3]).inverse()
             for c in panorama_to_cutouts(rgb, xyz, cam):
-                pending.append(pool.submit(w.add_cutout, f.name, f.name, s.scan_id, c.yaw, c.pitch, c.rgb, c.xyz,
-                                           cam, c.pose_in_scan @ floor_to_scan))
+                pending.append(
+                    pool.submit(
+                        w.add_cutout,
+                        f.name,
+                        f.name,
+                        s.scan_id,
+                        c.yaw,
+                        c.pitch,
+                        c.rgb,
+                        c.xyz,
+                        cam,
+                        c.pose_in_scan @ floor_to_scan,
+                    )
+                )
             while len(pending) > 74:  # bound memory: at most ~two scans in flight
                 order.append(pending.pop(0).result())
         order += [p.result() for p in pending]
@@ -283,25 +329,48 @@ def generate(preset: str | SynthConfig, seed: int, out: str | Path, overwrite: b
         w.db_poses = {n: w.db_poses[n] for n in order}
         meta = []
         with tempfile.TemporaryDirectory(dir=w.stage) as tmp:
+
             def one(s: QuerySpec):
                 rq = render_query(b, s)
                 p = Path(tmp) / s.name
                 p.write_bytes(encode_jpeg(rq.rgb, s.jpeg_quality))
                 return p, float(rq.occluder_mask.mean())
 
-            for s, (p, occ) in tqdm(zip(specs, pool.map(one, specs)), total=len(specs), unit="query",
-                                    desc=f"synth {cfg.name}: queries", disable=not progress):
+            for s, (p, occ) in tqdm(
+                zip(specs, pool.map(one, specs)),
+                total=len(specs),
+                unit="query",
+                desc=f"synth {cfg.name}: queries",
+                disable=not progress,
+            ):
                 w.add_query(s.name, None, s.camera, s.pose, s.floor, src_path=p)
-                meta.append({"name": s.name, "floor": s.floor, "scan": s.scan_id, "distance_m": round(s.distance_m, 4),
-                             "people": len(s.people), "occluded_fraction": round(occ, 4),
-                             "gain": round(s.gain, 4), "color": [round(v, 4) for v in s.color],
-                             "jpeg_quality": s.jpeg_quality, "noise_sigma": s.noise_sigma})
+                meta.append(
+                    {
+                        "name": s.name,
+                        "floor": s.floor,
+                        "scan": s.scan_id,
+                        "distance_m": round(s.distance_m, 4),
+                        "people": len(s.people),
+                        "occluded_fraction": round(occ, 4),
+                        "gain": round(s.gain, 4),
+                        "color": [round(v, 4) for v in s.color],
+                        "jpeg_quality": s.jpeg_quality,
+                        "noise_sigma": s.noise_sigma,
+                    }
+                )
         side = w.stage / "synthetic"
         side.mkdir()
-        (side / "building.json").write_text(json.dumps({"seed": int(seed), "config": cfg.to_dict(),
-                                                        "query_floors": [f.name for f in b.floors if f.has_queries],
-                                                        "confuser_floors": [f.name for f in b.floors
-                                                                            if not f.has_queries]}, indent=1))
+        (side / "building.json").write_text(
+            json.dumps(
+                {
+                    "seed": int(seed),
+                    "config": cfg.to_dict(),
+                    "query_floors": [f.name for f in b.floors if f.has_queries],
+                    "confuser_floors": [f.name for f in b.floors if not f.has_queries],
+                },
+                indent=1,
+            )
+        )
         (side / "queries.json").write_text(json.dumps(meta, indent=1))
     return Path(out)
 

@@ -5,6 +5,7 @@ A floor (local frame, then shifted by the floor's own offset) is a corridor alon
 solid is an axis-aligned box, grouped into ``Item`` s so query-time changes move or remove whole
 pieces of furniture. Long boxes are split into <= 2.5 m pieces so the renderer's cone culling is tight.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
@@ -13,8 +14,7 @@ import numpy as np
 
 from .config import QueryChanges, SynthConfig
 from .render import DECOR, FURNITURE, OCCLUDER, STRUCTURE, Scene
-from .textures import (PHOTOS, Material, books, carpet, door, load_photo, person, plain, procedural_poster,
-                       tiles, wood)
+from .textures import PHOTOS, Material, books, carpet, door, load_photo, person, plain, procedural_poster, tiles, wood
 
 WALL_T = 0.15
 DOOR_W, DOOR_H = 1.0, 2.1
@@ -29,7 +29,7 @@ class Item:
     kind: int
     lo: np.ndarray
     hi: np.ndarray
-    mat: np.ndarray            # kx6 face materials
+    mat: np.ndarray  # kx6 face materials
     label: str = ""
     room: int = -1
     movable: bool = False
@@ -43,8 +43,8 @@ class Item:
 class ScanSpot:
     scan_id: str
     room: int
-    position: np.ndarray       # floor frame
-    yaw: float                 # scan frame rotation about z (radians)
+    position: np.ndarray  # floor frame
+    yaw: float  # scan frame rotation about z (radians)
 
     @property
     def P_after(self) -> np.ndarray:
@@ -60,10 +60,10 @@ class ScanSpot:
 class FloorPlan:
     name: str
     height: float
-    rooms: np.ndarray          # Rx4 x0 y0 x1 y1 (wall centre lines, floor frame)
+    rooms: np.ndarray  # Rx4 x0 y0 x1 y1 (wall centre lines, floor frame)
     room_is_corridor: list[bool]
     structure: list[Item]
-    furniture: list[Item]      # movable items (changed at query time)
+    furniture: list[Item]  # movable items (changed at query time)
     lights: np.ndarray
     light_power: np.ndarray
     light_room: np.ndarray
@@ -75,16 +75,28 @@ class FloorPlan:
         m = WALL_T / 2 + margin
         return np.array([x0 + m, y0 + m, x1 - m, y1 - m])
 
-    def scene(self, materials: list[Material], furniture: list[Item] | None = None,
-              extra: list[Item] = (), lights: np.ndarray | None = None, light_power: np.ndarray | None = None,
-              light_color: np.ndarray | None = None) -> Scene:
+    def scene(
+        self,
+        materials: list[Material],
+        furniture: list[Item] | None = None,
+        extra: list[Item] = (),
+        lights: np.ndarray | None = None,
+        light_power: np.ndarray | None = None,
+        light_color: np.ndarray | None = None,
+    ) -> Scene:
         items = self.structure + list(self.furniture if furniture is None else furniture) + list(extra)
-        return Scene(np.concatenate([i.lo for i in items]), np.concatenate([i.hi for i in items]),
-                     np.concatenate([i.mat for i in items]).astype(np.int32),
-                     np.concatenate([np.full(len(i.lo), i.kind, np.int8) for i in items]),
-                     materials, self.rooms, self.lights if lights is None else lights,
-                     self.light_power if light_power is None else light_power, self.light_room,
-                     np.ones(3, np.float32) if light_color is None else light_color)
+        return Scene(
+            np.concatenate([i.lo for i in items]),
+            np.concatenate([i.hi for i in items]),
+            np.concatenate([i.mat for i in items]).astype(np.int32),
+            np.concatenate([np.full(len(i.lo), i.kind, np.int8) for i in items]),
+            materials,
+            self.rooms,
+            self.lights if lights is None else lights,
+            self.light_power if light_power is None else light_power,
+            self.light_room,
+            np.ones(3, np.float32) if light_color is None else light_color,
+        )
 
 
 # --------------------------------------------------------------------------------------- materials
@@ -99,15 +111,17 @@ def make_materials(rng: np.random.Generator, photos: tuple[str, ...] = PHOTOS) -
         idx[name] = len(mats)
         mats.append(Material(name, tex.astype(np.float32), size))
 
-    palette = [(0.92, 0.91, 0.88), (0.85, 0.86, 0.86), (0.9, 0.85, 0.75), (0.78, 0.84, 0.88),
-               (0.88, 0.9, 0.82)]
+    palette = [(0.92, 0.91, 0.88), (0.85, 0.86, 0.86), (0.9, 0.85, 0.75), (0.78, 0.84, 0.88), (0.88, 0.9, 0.82)]
     for k, ci in enumerate(rng.permutation(len(palette))[:4]):
         add(f"paint{k}", plain(rng, palette[ci], amp=0.025), (2.0, 2.0))
     add("white", plain(rng, (0.95, 0.95, 0.95), amp=0.01), (1.0, 1.0))
     add("tiles", tiles(rng, (0.72, 0.7, 0.66), (0.45, 0.43, 0.4)), (0.6, 0.6))
     add("ceiling", tiles(rng, (0.93, 0.93, 0.92), (0.75, 0.75, 0.75), grout_frac=0.02, amp=0.02), (0.6, 0.6))
-    cpairs = [((0.55, 0.2, 0.2), (0.3, 0.3, 0.35)), ((0.2, 0.3, 0.5), (0.5, 0.5, 0.45)),
-              ((0.35, 0.45, 0.25), (0.6, 0.55, 0.4))]
+    cpairs = [
+        ((0.55, 0.2, 0.2), (0.3, 0.3, 0.35)),
+        ((0.2, 0.3, 0.5), (0.5, 0.5, 0.45)),
+        ((0.35, 0.45, 0.25), (0.6, 0.55, 0.4)),
+    ]
     for k, (c1, c2) in enumerate(cpairs):
         add(f"carpet{k}", carpet(rng, c1, c2), (1.5, 1.5))
     add("wood_light", wood(rng, (0.75, 0.58, 0.4)), (1.2, 1.2))
@@ -135,8 +149,10 @@ def _split(lo: np.ndarray, hi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     X0, Y0 = np.meshgrid(xs[:-1], ys[:-1], indexing="ij")
     X1, Y1 = np.meshgrid(xs[1:], ys[1:], indexing="ij")
     n = X0.size
-    return (np.stack([X0.ravel(), Y0.ravel(), np.full(n, lo[2])], 1),
-            np.stack([X1.ravel(), Y1.ravel(), np.full(n, hi[2])], 1))
+    return (
+        np.stack([X0.ravel(), Y0.ravel(), np.full(n, lo[2])], 1),
+        np.stack([X1.ravel(), Y1.ravel(), np.full(n, hi[2])], 1),
+    )
 
 
 def _item(kind, boxes, mats, label="", room=-1, movable=False, split=False) -> Item:
@@ -167,7 +183,7 @@ class Layout:
     depth_n: float
     corridor: float
     height: float
-    doors_s: tuple[float, ...]   # doorway centre as a fraction of each room's width
+    doors_s: tuple[float, ...]  # doorway centre as a fraction of each room's width
     doors_n: tuple[float, ...]
 
 
@@ -177,20 +193,34 @@ def make_layout(cfg: SynthConfig, rng: np.random.Generator) -> Layout:
     wn = rng.dirichlet(np.full(n, 8.0)) * ws.sum() if n > 1 else ws.copy()
     wn = np.clip(wn, cfg.room_width_m[0] * 0.8, None)
     wn *= ws.sum() / wn.sum()
-    return Layout(tuple(ws), tuple(wn), float(rng.uniform(*cfg.room_depth_m)), float(rng.uniform(*cfg.room_depth_m)),
-                  float(rng.uniform(*cfg.corridor_width_m)), float(rng.uniform(*cfg.floor_height_m)),
-                  tuple(rng.uniform(0.25, 0.75, n)), tuple(rng.uniform(0.25, 0.75, n)))
+    return Layout(
+        tuple(ws),
+        tuple(wn),
+        float(rng.uniform(*cfg.room_depth_m)),
+        float(rng.uniform(*cfg.room_depth_m)),
+        float(rng.uniform(*cfg.corridor_width_m)),
+        float(rng.uniform(*cfg.floor_height_m)),
+        tuple(rng.uniform(0.25, 0.75, n)),
+        tuple(rng.uniform(0.25, 0.75, n)),
+    )
 
 
 class _FloorBuilder:
-    def __init__(self, name: str, lay: Layout, cfg: SynthConfig, mats: dict[str, int], rng: np.random.Generator,
-                 has_queries: bool):
+    def __init__(
+        self,
+        name: str,
+        lay: Layout,
+        cfg: SynthConfig,
+        mats: dict[str, int],
+        rng: np.random.Generator,
+        has_queries: bool,
+    ):
         self.name, self.lay, self.cfg, self.M, self.rng = name, lay, cfg, mats, rng
         self.has_queries = has_queries
         self.H = lay.height
         self.rooms: list[tuple[float, float, float, float]] = []
         self.corridor: list[bool] = []
-        self.doors: dict[int, tuple[str, float, float]] = {}   # room -> (side, a, b) doorway interval
+        self.doors: dict[int, tuple[str, float, float]] = {}  # room -> (side, a, b) doorway interval
         self.structure: list[Item] = []
         self.furniture: list[Item] = []
 
@@ -240,10 +270,26 @@ class _FloorBuilder:
         floor_mats = ["tiles", "carpet0", "carpet1", "carpet2", "wood_light"]
         for r, (x0, y0, x1, y1) in enumerate(self.rooms):
             fm = self.M["tiles"] if self.corridor[r] else self.M[floor_mats[self.rng.integers(len(floor_mats))]]
-            self.structure.append(_item(STRUCTURE, [([x0, y0, -0.1], [x1, y1, 0.0])],
-                                        [_m6(self.M["concrete"], fm, 5)], "floor", r, split=True))
-            self.structure.append(_item(STRUCTURE, [([x0, y0, self.H], [x1, y1, self.H + 0.1])],
-                                        [_m6(self.M["concrete"], self.M["ceiling"], 4)], "ceiling", r, split=True))
+            self.structure.append(
+                _item(
+                    STRUCTURE,
+                    [([x0, y0, -0.1], [x1, y1, 0.0])],
+                    [_m6(self.M["concrete"], fm, 5)],
+                    "floor",
+                    r,
+                    split=True,
+                )
+            )
+            self.structure.append(
+                _item(
+                    STRUCTURE,
+                    [([x0, y0, self.H], [x1, y1, self.H + 0.1])],
+                    [_m6(self.M["concrete"], self.M["ceiling"], 4)],
+                    "ceiling",
+                    r,
+                    split=True,
+                )
+            )
 
     def paint_walls(self) -> None:
         """Each wall face takes the paint of the room it faces."""
@@ -257,14 +303,31 @@ class _FloorBuilder:
                 p = c.copy()
                 ax, sgn = f // 2, (1 if f % 2 else -1)
                 p[:, ax] = (it.hi if sgn > 0 else it.lo)[:, ax] + 0.1 * sgn
-                inside = ((p[:, None, 0] >= rooms[:, 0]) & (p[:, None, 0] <= rooms[:, 2]) &
-                          (p[:, None, 1] >= rooms[:, 1]) & (p[:, None, 1] <= rooms[:, 3]))
+                inside = (
+                    (p[:, None, 0] >= rooms[:, 0])
+                    & (p[:, None, 0] <= rooms[:, 2])
+                    & (p[:, None, 1] >= rooms[:, 1])
+                    & (p[:, None, 1] <= rooms[:, 3])
+                )
                 r = np.where(inside.any(1), inside.argmax(1), 0)
                 it.mat[:, f] = np.array(paint)[r]
 
     # furniture ---------------------------------------------------------------------------------
-    def wall_item(self, r: int, side: str, a: float, b: float, depth: float, z0: float, z1: float, kind: int,
-                  front: int, other: int, label: str, used: dict) -> Item:
+    def wall_item(
+        self,
+        r: int,
+        side: str,
+        a: float,
+        b: float,
+        depth: float,
+        z0: float,
+        z1: float,
+        kind: int,
+        front: int,
+        other: int,
+        label: str,
+        used: dict,
+    ) -> Item:
         x0, y0, x1, y1 = self.interior_rect(r)
         if side == "S":
             lo, hi = [a, y0, z0], [b, y0 + depth, z1]
@@ -309,19 +372,27 @@ class _FloorBuilder:
     def table(self, x, y, w, d, r) -> Item:
         h, M = self.rng.uniform(0.72, 0.76), self.M
         top = ([x, y, h - 0.04], [x + w, y + d, h])
-        legs = [([lx, ly, 0.0], [lx + 0.05, ly + 0.05, h - 0.04]) for lx in (x + 0.03, x + w - 0.08)
-                for ly in (y + 0.03, y + d - 0.08)]
+        legs = [
+            ([lx, ly, 0.0], [lx + 0.05, ly + 0.05, h - 0.04])
+            for lx in (x + 0.03, x + w - 0.08)
+            for ly in (y + 0.03, y + d - 0.08)
+        ]
         tm = M["wood_light"] if self.rng.random() < 0.5 else M["wood_dark"]
         return _item(FURNITURE, [top] + legs, [[tm] * 6] + [[M["metal"]] * 6] * 4, "table", r, True)
 
     def chair(self, x, y, facing, r) -> Item:
         M, s = self.M, 0.45
         seat = ([x, y, 0.43], [x + s, y + s, 0.48])
-        bx = {"S": ([x, y + s - 0.05, 0.48], [x + s, y + s, 0.92]), "N": ([x, y, 0.48], [x + s, y + 0.05, 0.92]),
-              "W": ([x + s - 0.05, y, 0.48], [x + s, y + s, 0.92]), "E": ([x, y, 0.48], [x + 0.05, y + s, 0.92])}
+        bx = {
+            "S": ([x, y + s - 0.05, 0.48], [x + s, y + s, 0.92]),
+            "N": ([x, y, 0.48], [x + s, y + 0.05, 0.92]),
+            "W": ([x + s - 0.05, y, 0.48], [x + s, y + s, 0.92]),
+            "E": ([x, y, 0.48], [x + 0.05, y + s, 0.92]),
+        }
         legs = [([lx, ly, 0.0], [lx + 0.04, ly + 0.04, 0.43]) for lx in (x, x + s - 0.04) for ly in (y, y + s - 0.04)]
-        return _item(FURNITURE, [seat, bx[facing]] + legs, [[M["chair"]] * 6] * 2 + [[M["metal"]] * 6] * 4,
-                     "chair", r, True)
+        return _item(
+            FURNITURE, [seat, bx[facing]] + legs, [[M["chair"]] * 6] * 2 + [[M["metal"]] * 6] * 4, "chair", r, True
+        )
 
     def cabinet(self, x, y, w, d, r) -> Item:
         h = self.rng.uniform(0.6, 1.2)
@@ -344,8 +415,9 @@ class _FloorBuilder:
             w, h = rng.uniform(0.8, 1.6), rng.uniform(1.6, 2.0)
             iv = self.free_interval(r, side, w, 0.0, h, used)
             if iv:
-                it = self.wall_item(r, side, *iv, 0.35, 0.0, h, STRUCTURE, M[f"books{rng.integers(4)}"],
-                                    M["wood_dark"], "shelf", used)
+                it = self.wall_item(
+                    r, side, *iv, 0.35, 0.0, h, STRUCTURE, M[f"books{rng.integers(4)}"], M["wood_dark"], "shelf", used
+                )
                 self.structure.append(it)
                 occupied.append((it.lo[0, 0] - 0.1, it.lo[0, 1] - 0.1, it.hi[0, 0] + 0.1, it.hi[0, 1] + 0.1))
         # posters / photographs and closed doors on walls
@@ -357,21 +429,32 @@ class _FloorBuilder:
             zc = rng.uniform(1.3, 1.7)
             iv = self.free_interval(r, side, w, zc - hgt / 2, zc + hgt / 2, used)
             if iv:
-                self.structure.append(self.wall_item(r, side, *iv, 0.02, zc - hgt / 2, zc + hgt / 2, DECOR,
-                                                     M[name], M["white"], "poster", used))
+                self.structure.append(
+                    self.wall_item(
+                        r, side, *iv, 0.02, zc - hgt / 2, zc + hgt / 2, DECOR, M[name], M["white"], "poster", used
+                    )
+                )
         if rng.random() < 0.7:
             side = sides[rng.integers(4)]
             iv = self.free_interval(r, side, 0.95, 0.0, DOOR_H, used)
             if iv:
-                self.structure.append(self.wall_item(r, side, *iv, 0.04, 0.0, DOOR_H, DECOR, M["door"],
-                                                     M["white"], "door", used))
+                self.structure.append(
+                    self.wall_item(r, side, *iv, 0.04, 0.0, DOOR_H, DECOR, M["door"], M["white"], "door", used)
+                )
         # a pillar in big rooms
         x0, y0, x1, y1 = self.interior_rect(r)
         if (x1 - x0) * (y1 - y0) > 24 and rng.random() < 0.6:
             sp = self.free_spot(r, 0.4, 0.4, occupied, margin=0.8)
             if sp:
-                self.structure.append(_item(STRUCTURE, [([sp[0], sp[1], 0.0], [sp[0] + 0.4, sp[1] + 0.4, self.H])],
-                                            [[M["concrete"]] * 6], "pillar", r))
+                self.structure.append(
+                    _item(
+                        STRUCTURE,
+                        [([sp[0], sp[1], 0.0], [sp[0] + 0.4, sp[1] + 0.4, self.H])],
+                        [[M["concrete"]] * 6],
+                        "pillar",
+                        r,
+                    )
+                )
         # tables with identical chairs, cabinets (movable)
         for _ in range(rng.integers(1, 3)):
             w, d = rng.uniform(1.0, 1.8), rng.uniform(0.6, 0.9)
@@ -384,8 +467,12 @@ class _FloorBuilder:
             self.furniture.append(self.table(x, y, w, d, r))
             for k in range(rng.integers(1, 4)):
                 side = "SNWE"[rng.integers(4)]
-                cx = {"S": (x + rng.uniform(0, w - 0.45), y - 0.5), "N": (x + rng.uniform(0, w - 0.45), y + d + 0.05),
-                      "W": (x - 0.5, y + rng.uniform(0, d - 0.45)), "E": (x + w + 0.05, y + rng.uniform(0, d - 0.45))}
+                cx = {
+                    "S": (x + rng.uniform(0, w - 0.45), y - 0.5),
+                    "N": (x + rng.uniform(0, w - 0.45), y + d + 0.05),
+                    "W": (x - 0.5, y + rng.uniform(0, d - 0.45)),
+                    "E": (x + w + 0.05, y + rng.uniform(0, d - 0.45)),
+                }
                 facing = {"S": "N", "N": "S", "W": "E", "E": "W"}[side]
                 if (side in "SN" and w >= 0.45) or (side in "WE" and d >= 0.45):
                     self.furniture.append(self.chair(*cx[side], facing, r))
@@ -406,14 +493,22 @@ class _FloorBuilder:
         return np.array(pos), np.array(power), np.array(room)
 
 
-def make_floor(name: str, lay: Layout, cfg: SynthConfig, materials: dict[str, int], rng: np.random.Generator,
-               has_queries: bool, offset: np.ndarray, aspects: dict[str, float] | None = None) -> FloorPlan:
+def make_floor(
+    name: str,
+    lay: Layout,
+    cfg: SynthConfig,
+    materials: dict[str, int],
+    rng: np.random.Generator,
+    has_queries: bool,
+    offset: np.ndarray,
+    aspects: dict[str, float] | None = None,
+) -> FloorPlan:
     """One floor: structure, scans (about one per room), furniture, lights; shifted by ``offset``."""
     b = _FloorBuilder(name, lay, cfg, materials, rng, has_queries)
     b.build_structure()
     b.paint_walls()
     photos = [k for k in materials if k.startswith("photo_") or k.startswith("print")]
-    photos = [photos[i] for i in rng.permutation(len(photos))[:max(3, len(photos) // 2)]]
+    photos = [photos[i] for i in rng.permutation(len(photos))[: max(3, len(photos) // 2)]]
     scans: list[ScanSpot] = []
     for r in range(len(b.rooms)):
         if b.corridor[r]:
@@ -425,8 +520,10 @@ def make_floor(name: str, lay: Layout, cfg: SynthConfig, materials: dict[str, in
         for i in range(k):
             fx = (i + 0.5) / k if along_x else 0.5
             fy = (i + 0.5) / k if not along_x else 0.5
-            jx, jy = rng.uniform(-0.12, 0.12, 2) * [(x1 - x0) / (k if along_x else 1),
-                                                    (y1 - y0) / (1 if along_x else k)]
+            jx, jy = rng.uniform(-0.12, 0.12, 2) * [
+                (x1 - x0) / (k if along_x else 1),
+                (y1 - y0) / (1 if along_x else k),
+            ]
             p = np.array([x0 + fx * (x1 - x0) + jx, y0 + fy * (y1 - y0) + jy, rng.uniform(*cfg.scan_height_m)])
             spots.append(p)
             scans.append(ScanSpot(f"{len(scans):03d}", r, p, float(rng.uniform(0, 2 * np.pi))))
@@ -437,12 +534,24 @@ def make_floor(name: str, lay: Layout, cfg: SynthConfig, materials: dict[str, in
     rooms = np.array(b.rooms) + np.array([d[0], d[1], d[0], d[1]])
     for s in scans:
         s.position = s.position + d
-    return FloorPlan(name, lay.height, rooms, b.corridor, [shift(i) for i in b.structure],
-                     [shift(i) for i in b.furniture], lp + d, lpow, lroom, scans, has_queries)
+    return FloorPlan(
+        name,
+        lay.height,
+        rooms,
+        b.corridor,
+        [shift(i) for i in b.structure],
+        [shift(i) for i in b.furniture],
+        lp + d,
+        lpow,
+        lroom,
+        scans,
+        has_queries,
+    )
 
 
-def query_time_furniture(plan: FloorPlan, ch: QueryChanges, materials: dict[str, int],
-                         rng: np.random.Generator) -> list[Item]:
+def query_time_furniture(
+    plan: FloorPlan, ch: QueryChanges, materials: dict[str, int], rng: np.random.Generator
+) -> list[Item]:
     """The floor's furniture when the queries were taken: some moved, some removed, some added."""
     out = []
     for it in plan.furniture:

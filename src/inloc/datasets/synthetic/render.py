@@ -6,6 +6,7 @@ tests the boxes whose bounding cone meets the tile's cone of rays, so cost grows
 complexity, not with the number of boxes. Depth / range are exact (no rasterisation error), so the
 ground truth of cutouts and queries agrees to float precision.
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass, field
@@ -29,15 +30,15 @@ _FACE_UV = ((1, -1, 2, -1), (1, 1, 2, -1), (0, 1, 2, -1), (0, -1, 2, -1), (0, 1,
 class Scene:
     """One floor (in its floor frame) at one moment: boxes, their face materials, rooms and lights."""
 
-    lo: np.ndarray                 # Mx3 box minima
-    hi: np.ndarray                 # Mx3 box maxima
-    face_mat: np.ndarray           # Mx6 material index per face (-x,+x,-y,+y,-z,+z)
-    kind: np.ndarray               # M box kind (STRUCTURE / FURNITURE / DECOR / OCCLUDER)
+    lo: np.ndarray  # Mx3 box minima
+    hi: np.ndarray  # Mx3 box maxima
+    face_mat: np.ndarray  # Mx6 material index per face (-x,+x,-y,+y,-z,+z)
+    kind: np.ndarray  # M box kind (STRUCTURE / FURNITURE / DECOR / OCCLUDER)
     materials: list[Material]
-    rooms: np.ndarray              # Rx4 room rectangles x0 y0 x1 y1 (lights only light their room)
-    lights: np.ndarray             # Lx3 point light positions
-    light_power: np.ndarray        # L
-    light_room: np.ndarray         # L room index
+    rooms: np.ndarray  # Rx4 room rectangles x0 y0 x1 y1 (lights only light their room)
+    lights: np.ndarray  # Lx3 point light positions
+    light_power: np.ndarray  # L
+    light_room: np.ndarray  # L room index
     light_color: np.ndarray = field(default_factory=lambda: np.ones(3, np.float32))
     ambient: float = 0.22
 
@@ -55,9 +56,9 @@ class Scene:
 
 @dataclass
 class Hits:
-    t: np.ndarray       # distance along the (unit) ray, inf = miss
-    box: np.ndarray     # index of the box hit, -1 = miss
-    face: np.ndarray    # face index 0..5, -1 = miss
+    t: np.ndarray  # distance along the (unit) ray, inf = miss
+    box: np.ndarray  # index of the box hit, -1 = miss
+    face: np.ndarray  # face index 0..5, -1 = miss
 
 
 def _safe_inv(d: np.ndarray) -> np.ndarray:
@@ -95,7 +96,7 @@ def cast(scene: Scene, origins: np.ndarray, dirs: np.ndarray, chunk: int = 2048)
     """Brute-force first hits of N unit rays (origins 3 or Nx3); for few rays (tests, visibility)."""
     dirs = np.asarray(dirs, float).reshape(-1, 3)
     o = np.broadcast_to(np.asarray(origins, float).reshape(-1, 3), dirs.shape)
-    out = [_slab(scene.lo, scene.hi, dirs[i:i + chunk], o[i:i + chunk]) for i in range(0, len(dirs), chunk)]
+    out = [_slab(scene.lo, scene.hi, dirs[i : i + chunk], o[i : i + chunk]) for i in range(0, len(dirs), chunk)]
     if not out:
         e = np.zeros(0)
         return Hits(e, e.astype(int), e.astype(int))
@@ -119,7 +120,7 @@ def cast_image(scene: Scene, origin: np.ndarray, dirs: np.ndarray, tile: int = 3
     face = np.full((H, W), -1, np.int64)
     for y in range(0, H, tile):
         for x in range(0, W, tile):
-            d = dirs[y:y + tile, x:x + tile].reshape(-1, 3)
+            d = dirs[y : y + tile, x : x + tile].reshape(-1, 3)
             ax = d.sum(0)
             ax /= np.linalg.norm(ax) + 1e-12
             t_ang = np.arccos(np.clip((d @ ax).min(), -1, 1))
@@ -127,10 +128,10 @@ def cast_image(scene: Scene, origin: np.ndarray, dirs: np.ndarray, tile: int = 3
             if len(sel) == 0:
                 continue
             tt, bb, ff = _slab(lo_o[sel], hi_o[sel], d)
-            shp = dirs[y:y + tile, x:x + tile].shape[:2]
-            t[y:y + tile, x:x + tile] = tt.reshape(shp)
-            box[y:y + tile, x:x + tile] = np.where(bb >= 0, sel[np.maximum(bb, 0)], -1).reshape(shp)
-            face[y:y + tile, x:x + tile] = ff.reshape(shp)
+            shp = dirs[y : y + tile, x : x + tile].shape[:2]
+            t[y : y + tile, x : x + tile] = tt.reshape(shp)
+            box[y : y + tile, x : x + tile] = np.where(bb >= 0, sel[np.maximum(bb, 0)], -1).reshape(shp)
+            face[y : y + tile, x : x + tile] = ff.reshape(shp)
     return Hits(t, box, face)
 
 
@@ -138,8 +139,12 @@ def room_of(scene: Scene, X: np.ndarray) -> np.ndarray:
     """Room index of each point (by x, y), -1 outside every room."""
     X = np.asarray(X).reshape(-1, 3)
     r = scene.rooms
-    inside = ((X[:, None, 0] >= r[None, :, 0]) & (X[:, None, 0] <= r[None, :, 2]) &
-              (X[:, None, 1] >= r[None, :, 1]) & (X[:, None, 1] <= r[None, :, 3]))
+    inside = (
+        (X[:, None, 0] >= r[None, :, 0])
+        & (X[:, None, 0] <= r[None, :, 2])
+        & (X[:, None, 1] >= r[None, :, 1])
+        & (X[:, None, 1] <= r[None, :, 3])
+    )
     return np.where(inside.any(1), inside.argmax(1), -1)
 
 
@@ -197,11 +202,11 @@ def shade(scene: Scene, X: np.ndarray, box: np.ndarray, face: np.ndarray) -> np.
 
 @dataclass
 class Rendered:
-    rgb: np.ndarray        # HxWx3 uint8 (sRGB)
-    linear: np.ndarray     # HxWx3 float32 linear RGB, before tone mapping
-    t: np.ndarray          # HxW range along the ray (inf = miss)
-    box: np.ndarray        # HxW box index (-1 = miss)
-    kind: np.ndarray       # HxW box kind (-1 = miss)
+    rgb: np.ndarray  # HxWx3 uint8 (sRGB)
+    linear: np.ndarray  # HxWx3 float32 linear RGB, before tone mapping
+    t: np.ndarray  # HxW range along the ray (inf = miss)
+    box: np.ndarray  # HxW box index (-1 = miss)
+    kind: np.ndarray  # HxW box kind (-1 = miss)
 
 
 def render_rays(scene: Scene, origin: np.ndarray, dirs: np.ndarray) -> Rendered:
@@ -218,8 +223,7 @@ def render_rays(scene: Scene, origin: np.ndarray, dirs: np.ndarray) -> Rendered:
 def view_rays(camera: Camera, pose: Pose) -> tuple[np.ndarray, np.ndarray]:
     """(HxWx3 unit world directions, HxW cos between ray and optical axis) of a pinhole view."""
     d_cam = camera.bearings(camera.pixel_grid().reshape(-1, 2))
-    return (d_cam @ pose.R).reshape(camera.height, camera.width, 3), d_cam[:, 2].reshape(camera.height,
-                                                                                         camera.width)
+    return (d_cam @ pose.R).reshape(camera.height, camera.width, 3), d_cam[:, 2].reshape(camera.height, camera.width)
 
 
 def render_view_full(scene: Scene, camera: Camera, pose: Pose) -> tuple[Rendered, np.ndarray]:

@@ -5,6 +5,7 @@ from the generator passed in. A material maps a box face to texture coordinates 
 position (``size_m`` = metres per texture repeat: walls, floors, wood) or by stretching the texture
 over the face (``size_m is None``: doors, posters, shelf fronts, people).
 """
+
 from __future__ import annotations
 
 from dataclasses import dataclass
@@ -12,15 +13,25 @@ from dataclasses import dataclass
 import numpy as np
 
 # skimage.data images that ship with the wheel (no download) and are colour photographs
-PHOTOS = ("astronaut", "coffee", "chelsea", "rocket", "hubble_deep_field", "immunohistochemistry",
-          "stereo_motorcycle", "colorwheel", "retina", "cat")
+PHOTOS = (
+    "astronaut",
+    "coffee",
+    "chelsea",
+    "rocket",
+    "hubble_deep_field",
+    "immunohistochemistry",
+    "stereo_motorcycle",
+    "colorwheel",
+    "retina",
+    "cat",
+)
 
 
 @dataclass(frozen=True)
 class Material:
     name: str
-    tex: np.ndarray                          # HxWx3 float32 linear RGB
-    size_m: tuple[float, float] | None       # metres per repeat (u, v); None = fit to the face
+    tex: np.ndarray  # HxWx3 float32 linear RGB
+    size_m: tuple[float, float] | None  # metres per repeat (u, v); None = fit to the face
 
 
 def srgb_to_linear(x: np.ndarray) -> np.ndarray:
@@ -35,7 +46,7 @@ def fractal_noise(rng: np.random.Generator, h: int, w: int, beta: float = 2.0, c
     """Tileable 1/f^beta noise (FFT-filtered white noise), zero mean, unit std, HxWxC."""
     white = rng.standard_normal((channels, h, w))
     fy, fx = np.fft.fftfreq(h)[:, None], np.fft.fftfreq(w)[None, :]
-    f = np.sqrt(fx ** 2 + fy ** 2)
+    f = np.sqrt(fx**2 + fy**2)
     f[0, 0] = 1.0
     n = np.fft.ifft2(np.fft.fft2(white) / f ** (beta / 2)).real
     n -= n.mean(axis=(1, 2), keepdims=True)
@@ -81,11 +92,11 @@ def door(rng, color, w: int = 96, h: int = 224) -> np.ndarray:
     dark = t * 0.6
     b = w // 10
     for y0, y1 in ((h // 12, h // 2 - b // 2), (h // 2 + b // 2, h - h // 12)):
-        t[y0:y0 + 2, b:w - b] = dark[y0:y0 + 2, b:w - b]
-        t[y1 - 2:y1, b:w - b] = dark[y1 - 2:y1, b:w - b]
-        t[y0:y1, b:b + 2] = dark[y0:y1, b:b + 2]
-        t[y0:y1, w - b - 2:w - b] = dark[y0:y1, w - b - 2:w - b]
-    t[h // 2 - 3:h // 2 + 3, w - 2 * b:w - b] = _rgb((0.8, 0.8, 0.75))
+        t[y0 : y0 + 2, b : w - b] = dark[y0 : y0 + 2, b : w - b]
+        t[y1 - 2 : y1, b : w - b] = dark[y1 - 2 : y1, b : w - b]
+        t[y0:y1, b : b + 2] = dark[y0:y1, b : b + 2]
+        t[y0:y1, w - b - 2 : w - b] = dark[y0:y1, w - b - 2 : w - b]
+    t[h // 2 - 3 : h // 2 + 3, w - 2 * b : w - b] = _rgb((0.8, 0.8, 0.75))
     return t
 
 
@@ -104,7 +115,7 @@ def books(rng, n_shelves: int = 5, w: int = 256, h: int = 320) -> np.ndarray:
         heights = r1 - 5 - rng.integers(0, (r1 - r0) // 3 + 1, size=len(edges))
         yy = np.arange(r0 + 3, r1 - 5)[:, None]
         book = yy >= heights[idx][None, :]
-        sl = t[r0 + 3:r1 - 5]
+        sl = t[r0 + 3 : r1 - 5]
         sl[book] = _rgb(cols[np.broadcast_to(idx, book.shape)[book]])
         sl[:, idx == len(edges) - 1] = board * 0.4
     return np.clip(t * (1 + 0.05 * fractal_noise(rng, h, w, beta=1.0)), 0, 1)
@@ -115,8 +126,8 @@ def person(rng, w: int = 64, h: int = 256) -> np.ndarray:
     t = np.empty((h, w, 3), np.float32)
     skin = _rgb(rng.choice([(0.85, 0.68, 0.55), (0.55, 0.38, 0.28), (0.95, 0.8, 0.7)]))
     t[: h // 8] = skin
-    t[h // 8: h // 2] = _rgb(rng.random(3) * 0.8 + 0.1)
-    t[h // 2:] = _rgb(rng.random(3) * 0.5 + 0.05)
+    t[h // 8 : h // 2] = _rgb(rng.random(3) * 0.8 + 0.1)
+    t[h // 2 :] = _rgb(rng.random(3) * 0.5 + 0.05)
     return np.clip(t * (1 + 0.08 * fractal_noise(rng, h, w, beta=1.5)), 0, 1)
 
 
@@ -155,7 +166,7 @@ def sample_texture(mat: Material, u: np.ndarray, v: np.ndarray) -> np.ndarray:
     if mat.size_m is None:  # fit: clamp at the face border
         xa, xb = np.clip(x0, 0, w - 1), np.clip(x0 + 1, 0, w - 1)
         ya, yb = np.clip(y0, 0, h - 1) * w, np.clip(y0 + 1, 0, h - 1) * w
-    else:                   # tiled: wrap
+    else:  # tiled: wrap
         xa, xb = np.mod(x0, w), np.mod(x0 + 1, w)
         ya, yb = np.mod(y0, h) * w, np.mod(y0 + 1, h) * w
     top = flat[ya + xa] * (1 - fx) + flat[ya + xb] * fx
