@@ -14,7 +14,16 @@ from .errors import InLocError
 
 EXIT_CODES = """exit codes: 0 done (every query localized or rejected); 1 done, but one or more queries failed
 (their reasons are in the log); 2 an error stopped the command (the message names the file and the
-problem); 130 interrupted (everything finished so far is on disk: re-run the same command to resume)"""
+problem); 130 interrupted (Ctrl-C), 143 terminated (SIGTERM): every process the run started is ended, and
+everything finished so far is on disk: re-run the same command to resume"""
+
+
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, raised in the main thread like Ctrl-C, so the same clean-up runs (workers ended, log closed)."""
+
+
+def _on_sigterm(signum, frame):
+    raise Terminated()
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -32,15 +41,34 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    import signal
+    import threading
+
     args = build_parser().parse_args(argv)
+    old = None
+    if threading.current_thread() is threading.main_thread():
+        old = signal.signal(signal.SIGTERM, _on_sigterm)
     try:
         return int(args.func(args) or 0)
     except InLocError as e:
         print(f"inloc: error: {e}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("inloc: interrupted; what finished is on disk: re-run the same command to resume", file=sys.stderr)
-        return 130
+    except KeyboardInterrupt as e:
+        print(
+            "inloc: " + ("terminated" if isinstance(e, Terminated) else "interrupted") + "; what finished is on "
+            "disk: re-run the same command to resume",
+            file=sys.stderr,
+        )
+        code = 143 if isinstance(e, Terminated) else 130
+        if argv is None:  # the `inloc` process itself: end now. A stream thread still inside a query's native
+            # code (the workers are ended, the log is closed) would abort the interpreter's shutdown.
+            sys.stdout.flush()
+            sys.stderr.flush()
+            os._exit(code)
+        return code
+    finally:
+        if old is not None:
+            signal.signal(signal.SIGTERM, old)
 
 
 def _cmd_evaluate(sub) -> None:
@@ -297,7 +325,9 @@ def _cmd_localize(sub) -> None:
         "A query that cannot be read (not an "
         "image, empty, truncated, size contradicting its intrinsics) gets a 'failed' record with "
         "the reason; the others run. Existing files: the log is resumed (queries already in it "
-        "are not run again; delete it to re-run them), the results file and .config.json are "
+        "are not run again; delete it to re-run them; a query whose image changed runs again; a "
+        "log made with other settings or another database is refused: exit 2), the results file "
+        "and .config.json are "
         "overwritten (atomically, at the end) with this run's queries. Two runs cannot write the "
         "same log at once (the second stops with an error).",
         epilog=EXIT_CODES,
@@ -503,7 +533,7 @@ def _cmd_export(sub) -> None:
             log = Path(a.log) if a.log else Path(a.results).with_suffix(".log.jsonl")
             if not log.is_file():
                 raise InLocError("no .log.jsonl beside the results file (cameras come from it); pass --log", log)
-            res = read_log(log)
+            res = read_log(log, superseded=False)
             if a.results:
                 from .datasets.results import read_results
 
@@ -558,7 +588,13 @@ def _cmd_report(sub) -> None:
 
             images = {q.name: q.image_path for q in load_queries(a.queries, recursive=True, camera="7scenes")}
         out = write_report(
-            read_log(a.log), Localizer(a.db), ref, floors, a.out, max_queries=a.max_queries, query_images=images
+            read_log(a.log, superseded=False),
+            Localizer(a.db),
+            ref,
+            floors,
+            a.out,
+            max_queries=a.max_queries,
+            query_images=images,
         )
         print(f"report: {out}")
 

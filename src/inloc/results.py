@@ -76,6 +76,7 @@ class LocalizationResult:
     timings: dict[str, float] = field(default_factory=dict)
     camera: Camera | None = None  # the query camera used
     camera_source: str | None = None  # where it came from: given | exif | layout | dataset | default ...
+    query_sha256: str | None = None  # sha256 of the query's image file (the run log: resume)
 
     def __repr__(self) -> str:  # short: the inlier arrays and candidates are thousands of numbers
         pos = None if self.pose is None else "(" + ", ".join(f"{v:.3f}" for v in self.pose.center) + ")"
@@ -106,6 +107,7 @@ class LocalizationResult:
             "timings": self.timings,
             "camera": None if self.camera is None else asdict(self.camera),
             "camera_source": self.camera_source,
+            "query_sha256": self.query_sha256,
         }
 
     @classmethod
@@ -131,6 +133,7 @@ class LocalizationResult:
             d.get("timings", {}),
             Camera(**d["camera"]) if d.get("camera") else None,
             d.get("camera_source"),
+            d.get("query_sha256"),
         )
 
 
