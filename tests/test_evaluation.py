@@ -166,7 +166,10 @@ def test_cli_evaluate_with_rgbd_frames_reference(tmp_path, capsys):
     d2c = rf.SEVEN_SCENES_KINECT.depth_to_color
     est = {k: d2c @ p for k, p in depth_poses.items() if k != "frame-000003.color.jpg"}
     write_results(tmp_path / "R.txt", est)
-    rc = main(["evaluate", "--results", str(tmp_path / "R.txt"), "--reference", str(tmp_path / "S"), "--frames", "1:4"])
+    args = ["evaluate", "--results", str(tmp_path / "R.txt"), "--reference", str(tmp_path / "S"), "--frames", "1:4"]
+    assert main(args) == 2  # no calibration named: refused, not the 7-Scenes one guessed
+    assert "colour intrinsics" in capsys.readouterr().err
+    rc = main([*args, "--camera", "7scenes"])
     rows = {ln.split()[0]: ln.split() for ln in capsys.readouterr().out.splitlines() if ln.split()}
     # frames 1, 2 exact (colour poses), 3 missing -> failure; frame 0 outside the range is ignored
     assert rc == 0 and rows["all"][1:4] == ["3", "66.7", "66.7"]

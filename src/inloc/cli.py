@@ -79,7 +79,7 @@ def _cmd_evaluate(sub) -> None:
         required=True,
         help="results-format file, InLoc-layout folder (query/reference_poses.txt) or RGB-D frames folder",
     )
-    p.add_argument("--frames", help="START:STOP:STEP frame numbers when --reference is an RGB-D folder")
+    _add_rgbd_args(p, "when --reference is a frames folder: its colour-camera poses")
     p.add_argument("--floors", help="'name floor' per line (per-floor tables)")
     p.add_argument("--plot", help="write recall curves to this PNG")
     p.add_argument("--config", default="default", help="preset name or config .json (evaluation section)")
@@ -91,7 +91,7 @@ def _cmd_evaluate(sub) -> None:
         from .datasets.results import read_results
         from .evaluation import metrics
 
-        reference, floors = metrics.load_reference(a.reference, a.frames)
+        reference, floors = metrics.load_reference(a.reference, a.frames, **_rgbd_calibration(a))
         if a.floors:
             floors = metrics.read_floors(a.floors)
         report = metrics.evaluate(read_results(a.results), reference, floors, get_config(a.config).evaluation)
@@ -134,6 +134,12 @@ def _config_from_args(args: argparse.Namespace):
         k, v = kv.split("=", 1)
         over[k.strip()] = v
     return cfg.replace_text(over) if over else cfg
+
+
+def _rgbd_calibration(a) -> dict:
+    """The RGB-D calibration arguments of a command (``_add_rgbd_args``), as ``make_spec`` keywords."""
+    keys = ("color_intrinsics", "depth_intrinsics", "depth_to_color", "registered", "camera")
+    return {k: getattr(a, k) for k in keys if getattr(a, k, None) not in (None, False)}
 
 
 def _add_rgbd_args(p: argparse.ArgumentParser, what: str) -> None:
@@ -568,7 +574,7 @@ def _cmd_report(sub) -> None:
     p.add_argument("--reference", help="reference poses: results-format file or a dataset folder with poses")
     p.add_argument("--out", required=True, help="report folder")
     p.add_argument("--max-queries", type=int, default=60, help="queries shown in the per-query table")
-    p.add_argument("--frames", help="with an RGB-D frames folder as --reference: START:STOP:STEP")
+    _add_rgbd_args(p, "when --reference is a frames folder: its colour-camera poses")
     p.add_argument(
         "--queries",
         help="the --queries the run localized, when they are not the database's own "
@@ -581,7 +587,7 @@ def _cmd_report(sub) -> None:
         from .localizer import Localizer
         from .runlog import read_log
 
-        ref, floors = load_reference(a.reference, a.frames) if a.reference else ({}, {})
+        ref, floors = load_reference(a.reference, a.frames, **_rgbd_calibration(a)) if a.reference else ({}, {})
         images = None
         if a.queries:
             from .datasets.queries import load_queries
@@ -653,7 +659,7 @@ def _cmd_ablation(sub) -> None:
 
         cfg = _config_from_args(a) if (a.set or a.preset != "default") else None
         queries = _load_queries(a, Store(a.db))
-        ref, floors = load_reference(a.reference or a.queries, a.frames)
+        ref, floors = load_reference(a.reference or a.queries, a.frames, **_rgbd_calibration(a))
         queries = [q for q in queries if q.name in ref][: a.limit]
         ref = {q.name: ref[q.name] for q in queries}  # --limit: evaluate the queries that ran
         res = run_ablation(a.db, queries, ref, a.out, cfg, floors, a.rows)

@@ -166,10 +166,11 @@ def read_floors(path: str | Path) -> dict[str, str]:
     return out
 
 
-def load_reference(ref: str | Path, frames: str | None = None) -> tuple[dict[str, Pose], dict[str, str]]:
+def load_reference(ref: str | Path, frames: str | None = None, **rgbd) -> tuple[dict[str, Pose], dict[str, str]]:
     """Reference poses (+ floors) from a results-format file, an InLoc-layout folder
     (``query/reference_poses.txt`` [+ ``query/floors.txt``]) or an RGB-D frames folder (``frames``
-    = ``START:STOP:STEP``; colour-camera poses with the 7-Scenes Kinect calibration)."""
+    = ``START:STOP:STEP``; colour-camera poses: ``rgbd`` names the calibration as for ``make_spec``, e.g.
+    ``camera="7scenes"`` or ``registered=True``; without one a frames folder is refused, never guessed)."""
 
     ref = Path(ref)
     if ref.is_file():
@@ -183,5 +184,5 @@ def load_reference(ref: str | Path, frames: str | None = None) -> tuple[dict[str
     if (ref / "database" / "cutouts").is_dir():
         raise InLocError("InLoc layout without query/reference_poses.txt: no reference poses", ref)
 
-    ds = load_source(make_spec(ref, kind="rgbd", frames=frames, camera="7scenes"), as_queries=True)
+    ds = load_source(make_spec(ref, kind="rgbd", frames=frames, **rgbd), as_queries=True)
     return ds.reference_poses(), {q.name: q.floor for q in ds.queries if q.floor}
