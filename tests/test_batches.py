@@ -155,9 +155,9 @@ def test_cli_resume_with_another_set_exits_2(tiny_building, tiny_db, tmp_path, c
     log = (tmp_path / "r.log.jsonl").read_text()
     assert main(args + FAST + ["--set", "acceptance.min_inliers=1000"]) == 2
     assert "this log was made with other settings: acceptance.min_inliers" in capsys.readouterr().err
-    assert main(args + FAST + ["--floor", "nowhere"]) == 2   # a floor the database lacks: named as such
+    assert main(args + FAST + ["--floor", "nowhere"]) == 2  # a floor the database lacks: named as such
     assert "unknown floor 'nowhere'" in capsys.readouterr().err
-    assert main(args + FAST + ["--floor", "F2"]) == 2        # a real floor, but not the log's setting
+    assert main(args + FAST + ["--floor", "F2"]) == 2  # a real floor, but not the log's setting
     assert "--floor" in capsys.readouterr().err
     assert (tmp_path / "r.log.jsonl").read_text() == log
 
