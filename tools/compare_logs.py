@@ -18,8 +18,21 @@ import sys
 
 
 def records(path: str) -> dict[str, dict]:
+    """Each query's last record (a log's header line, ``{"inloc_log": ...}``, is not a record); poses in the
+    layout before issue 27 (``{"q", "t"}``) are read as ``{"q_wxyz", "t"}``."""
     with open(path) as f:
-        return {r["query"]: r for r in map(json.loads, filter(str.strip, f))}
+        rows = [_pose_layout(json.loads(line)) for line in f if line.strip()]
+    return {r["query"]: r for r in rows if "query" in r}
+
+
+def _pose_layout(o):
+    if isinstance(o, dict):
+        if set(o) == {"q", "t"}:
+            return {"q_wxyz": o["q"], "t": o["t"]}
+        return {k: _pose_layout(v) for k, v in o.items()}
+    if isinstance(o, list):
+        return [_pose_layout(v) for v in o]
+    return o
 
 
 def diff(a, b, path: str = "") -> list[str]:

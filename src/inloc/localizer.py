@@ -42,7 +42,7 @@ from .runlog import RETRY
 from .search import ProgressiveSearch
 from .store import Store
 from .threads import pin_library_threads, pin_this_thread, thread_map
-from .verify.acceptance import Decision, decide, inlier_spread
+from .verify.acceptance import Decision, decide
 from .verify.points import CandidatePoints
 from .verify.pv import dedup_poses, verify_candidates
 from .verify.render import render_camera
@@ -218,12 +218,12 @@ class Localizer:
             with timer("pnp"):
                 self._poses(st, order)
             if not search.worth_scoring(
-                stage, lambda: [c.evidence() for c in self._candidates(st, order)], cfg.acceptance
+                stage, lambda: [c.evidence() for c in st.candidates(order, self.db, self.config)], cfg.acceptance
             ):
                 continue  # no early answer possible: the head's DensePV would be wasted
             with timer("pv"):
                 self._densepv(st, order)
-            cands = self._candidates(st, order)
+            cands = st.candidates(order, self.db, self.config)
             dec = self._decide(cands)
             if search.stops(stage, dec):
                 break
@@ -362,42 +362,6 @@ class Localizer:
         st.pv.update(zip(render, pvs))
         for k, rep in share.items():
             st.pv[k] = st.pv[rep]
-
-    def _candidates(self, st: "QueryState", order: np.ndarray) -> list[CandidateResult]:
-        """The ranked candidates with every stage's evidence (what the log keeps and ``decide`` sees)."""
-        cfg = self.config
-        out = []
-        for k in (int(k) for k in order):
-            est, d = st.poses[k], self.db[int(st.idx[k])]
-            cov, hull = inlier_spread(
-                est.q_xy[est.inlier_mask] if est.ok else np.zeros((0, 2)),
-                st.camera.width,
-                st.camera.height,
-                cfg.acceptance.coverage_grid,
-            )
-            pv = st.pv.get(k)
-            out.append(
-                CandidateResult(
-                    db_name=d.name,
-                    retrieval_rank=k,
-                    retrieval_score=float(st.scores[k]),
-                    n_tentatives=int(len(st.fine[k].q_xy)),
-                    n_homography_inliers=int(st.n_h[k]),
-                    rerank_score=float(cfg.homography.retrieval_weight * st.scores[k] + st.n_h[k]),
-                    pose=est.pose,
-                    n_inliers=int(est.n_inliers),
-                    inlier_ratio=float(est.inlier_ratio),
-                    pnp_reason=est.reason,
-                    pv_score=float(pv.score) if pv is not None else 0.0,
-                    db_pose=d.pose,
-                    db_floor=d.floor,
-                    db_scan=d.scan,
-                    inlier_coverage=cov,
-                    inlier_hull=hull,
-                    pv_mask_fraction=float(pv.mask_fraction) if pv is not None else 0.0,
-                )
-            )
-        return out
 
     def _decide(self, cands: list[CandidateResult]) -> Decision:
         return decide([c.evidence() for c in cands], self.config.acceptance, use_pv=self.config.pv.enabled)

@@ -6,14 +6,18 @@ from __future__ import annotations
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass, field
-from typing import Iterator
+from typing import Iterator, Sequence
 
 import numpy as np
 
+from .config import Config
+from .datasets.model import DatabaseImage
 from .features.grids import DenseGrids
 from .geometry import Camera
 from .matching.coarse_to_fine import CoarseCells, Matches
 from .pose.pnp import PoseEstimate
+from .results import CandidateResult
+from .verify.acceptance import inlier_spread
 from .verify.pv import PVResult
 
 
@@ -52,3 +56,38 @@ class QueryState:
     def __post_init__(self) -> None:
         if self.n_h is None:
             self.n_h = np.full(len(self.idx), -1, np.int64)
+
+    def candidates(self, order: np.ndarray, db: Sequence[DatabaseImage], cfg: Config) -> list[CandidateResult]:
+        """The ranked candidates with every stage's evidence (what the log keeps and ``decide`` sees)."""
+        out = []
+        for k in (int(k) for k in order):
+            est, d = self.poses[k], db[int(self.idx[k])]
+            cov, hull = inlier_spread(
+                est.q_xy[est.inlier_mask] if est.ok else np.zeros((0, 2)),
+                self.camera.width,
+                self.camera.height,
+                cfg.acceptance.coverage_grid,
+            )
+            pv = self.pv.get(k)
+            out.append(
+                CandidateResult(
+                    db_name=d.name,
+                    retrieval_rank=k,
+                    retrieval_score=float(self.scores[k]),
+                    n_tentatives=int(len(self.fine[k].q_xy)),
+                    n_homography_inliers=int(self.n_h[k]),
+                    rerank_score=float(cfg.homography.retrieval_weight * self.scores[k] + self.n_h[k]),
+                    pose=est.pose,
+                    n_inliers=int(est.n_inliers),
+                    inlier_ratio=float(est.inlier_ratio),
+                    pnp_reason=est.reason,
+                    pv_score=float(pv.score) if pv is not None else 0.0,
+                    db_pose=d.pose,
+                    db_floor=d.floor,
+                    db_scan=d.scan,
+                    inlier_coverage=cov,
+                    inlier_hull=hull,
+                    pv_mask_fraction=float(pv.mask_fraction) if pv is not None else 0.0,
+                )
+            )
+        return out
