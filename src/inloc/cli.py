@@ -7,10 +7,34 @@ Each subcommand is registered by a ``_cmd_<name>(sub)`` function below that adds
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import signal
 import sys
+import threading
+from pathlib import Path
 
+from . import __version__
+from .baselines.ablation import ROWS, run_ablation
+from .build import build_database
+from .config import build_time_keys, get_config
+from .datasets.queries import is_hloc_intrinsics, load_queries
+from .datasets.results import read_results
+from .datasets.source import load_source, make_spec
+from .datasets.synthetic import generate
+from .demo import run_demo
+from .distributed import build_database_distributed, client_for, localize_distributed
 from .errors import InLocError
+from .evaluation import metrics
+from .evaluation.metrics import load_reference
+from .evaluation.plots import plot_recall_curves
+from .evaluation.report import write_report
+from .interchange import database_records, result_records
+from .interchange.hloc import write_pairs
+from .localizer import Localizer
+from .retrieval.evaluate import evaluate_retrieval_cli
+from .runlog import read_log
+from .store import Store
 
 EXIT_CODES = """exit codes: 0 done (every query localized or rejected); 1 done, but one or more queries failed
 (their reasons are in the log); 2 an error stopped the command (the message names the file and the
@@ -30,7 +54,6 @@ def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(
         prog="inloc", description="Indoor visual localization (InLoc) toolbox.", epilog=EXIT_CODES
     )
-    from . import __version__
 
     p.add_argument("--version", action="version", version=f"inloc {__version__}")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
@@ -41,8 +64,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    import signal
-    import threading
 
     args = build_parser().parse_args(argv)
     old = None
@@ -85,11 +106,6 @@ def _cmd_evaluate(sub) -> None:
     p.add_argument("--config", default="default", help="preset name or config .json (evaluation section)")
 
     def run(a) -> int:
-        from pathlib import Path
-
-        from .config import get_config
-        from .datasets.results import read_results
-        from .evaluation import metrics
 
         reference, floors = metrics.load_reference(a.reference, a.frames, **_rgbd_calibration(a))
         if a.floors:
@@ -97,8 +113,6 @@ def _cmd_evaluate(sub) -> None:
         report = metrics.evaluate(read_results(a.results), reference, floors, get_config(a.config).evaluation)
         print(metrics.format_table(report))
         if a.plot:
-            from .evaluation.plots import plot_recall_curves
-
             print(f"curves -> {plot_recall_curves({Path(a.results).name: report}, a.plot)}")
         return 0
 
@@ -124,7 +138,6 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
 
 def _config_from_args(args: argparse.Namespace):
     """The preset with the ``--set`` overrides, each parsed to its field's type and validated."""
-    from .config import get_config
 
     cfg = get_config(args.preset)
     over = {}
@@ -196,13 +209,11 @@ def _workers(a: argparse.Namespace) -> int:
 
 
 def _dask_client(a: argparse.Namespace):
-    from .distributed import client_for
 
     return client_for(None if a.scheduler == "local" else a.scheduler, a.workers)
 
 
 def _spec_from_args(root: str, args: argparse.Namespace):
-    from .datasets.source import make_spec
 
     return make_spec(
         root,
@@ -244,12 +255,9 @@ def _cmd_build(sub) -> None:
     _add_dask_args(p)
 
     def run(a):
-        from .build import build_database
 
         spec, cfg = _spec_from_args(a.source, a), _config_from_args(a)
         if a.scheduler:
-            from .distributed import build_database_distributed
-
             with _dask_client(a) as client:
                 store = build_database_distributed(spec, cfg, a.out, client)
         else:
@@ -262,13 +270,11 @@ def _cmd_build(sub) -> None:
 def _load_queries(a, store):
     """``--queries`` (one image, a folder of images, an InLoc-layout, kapture or RGB-D frames folder) with the
     command's intrinsics and RGB-D arguments: ``inloc.datasets.queries.load_queries``."""
-    from .datasets.queries import load_queries
 
     intrinsics = getattr(a, "intrinsics", None)
     if getattr(a, "hloc_queries", None):
         if intrinsics:
             raise InLocError("give --intrinsics or --hloc-queries, not both")
-        from .datasets.queries import is_hloc_intrinsics
 
         if not is_hloc_intrinsics(a.hloc_queries):
             raise InLocError(
@@ -295,7 +301,6 @@ def _load_queries(a, store):
 
 def _refuse_build_keys(a) -> None:
     """``--set`` of a key fixed at build time (the database's value is always used): an error naming it."""
-    from .config import build_time_keys
 
     bad = build_time_keys(kv.split("=", 1)[0].strip() for kv in a.set)
     if bad:
@@ -375,7 +380,6 @@ def _cmd_localize(sub) -> None:
     _add_dask_args(p)
 
     def run(a):
-        from .localizer import Localizer
 
         _refuse_build_keys(a)
         loc = Localizer(a.db, _config_from_args(a) if (a.set or a.preset != "default") else None)
@@ -384,8 +388,6 @@ def _cmd_localize(sub) -> None:
             loc.config = loc.config.replace(**{"retrieval.restrict_to_floor": a.floor})
         queries = _load_queries(a, loc.store)
         if a.scheduler:
-            from .distributed import localize_distributed
-
             with _dask_client(a) as client:
                 res = localize_distributed(a.db, queries, client, loc.config, a.out)
         else:
@@ -396,8 +398,6 @@ def _cmd_localize(sub) -> None:
         if summary:
             print(summary)
         if a.pairs_out:
-            from .interchange.hloc import write_pairs
-
             print(f"pairs -> {write_pairs(a.pairs_out, res)}")
         for r in res:
             if r.status == "failed":
@@ -431,7 +431,6 @@ def _cmd_serve(sub) -> None:
     _add_config_args(p)
 
     def run(a):
-        from .localizer import Localizer
         from .service import check_port, create_app, serve
 
         _refuse_build_keys(a)
@@ -459,7 +458,6 @@ def _cmd_query(sub) -> None:
     p.add_argument("--json", action="store_true", help="print the whole JSON answer")
 
     def run(a) -> int:
-        import json
 
         from .client import localize
 
@@ -517,32 +515,22 @@ def _cmd_export(sub) -> None:
     )
 
     def run(a):
-        from pathlib import Path
-
-        from .interchange import database_records, result_records
 
         if bool(a.log) == bool(a.results) and not a.db:
             raise InLocError("export what? give --db, or --log / --results (one of them)")
         floor_of = {}
         if a.db:
-            from .datasets.source import load_source
-            from .store import Store
-
             store = Store(a.db)
             store.require_complete()
             ds = load_source(store.read_source())
             names = [r["name"] for r in store.read_names()]
             floor_of = {d.name: d.floor for d in ds.database}
         if a.log or a.results:
-            from .runlog import read_log
-
             log = Path(a.log) if a.log else Path(a.results).with_suffix(".log.jsonl")
             if not log.is_file():
                 raise InLocError("no .log.jsonl beside the results file (cameras come from it); pass --log", log)
             res = read_log(log, superseded=False)
             if a.results:
-                from .datasets.results import read_results
-
                 keep = read_results(a.results)
                 res = [r for r in res if r.query in keep]
             recs = result_records(res, floor_of, localized_only=not a.all)
@@ -582,16 +570,10 @@ def _cmd_report(sub) -> None:
     )
 
     def run(a):
-        from .evaluation.metrics import load_reference
-        from .evaluation.report import write_report
-        from .localizer import Localizer
-        from .runlog import read_log
 
         ref, floors = load_reference(a.reference, a.frames, **_rgbd_calibration(a)) if a.reference else ({}, {})
         images = None
         if a.queries:
-            from .datasets.queries import load_queries
-
             images = {q.name: q.image_path for q in load_queries(a.queries, recursive=True, camera="7scenes")}
         out = write_report(
             read_log(a.log, superseded=False),
@@ -621,9 +603,6 @@ def _cmd_demo(sub) -> None:
     _add_config_args(p)
 
     def run(a):
-        from pathlib import Path
-
-        from .demo import run_demo
 
         run_demo(Path(a.out), a.building, a.seed, _config_from_args(a))
 
@@ -632,7 +611,6 @@ def _cmd_demo(sub) -> None:
 
 # ------------------------------------------------------------------------------- baselines (issue 8)
 def _cmd_ablation(sub) -> None:
-    from .baselines.ablation import ROWS
 
     p = sub.add_parser(
         "ablation",
@@ -653,9 +631,6 @@ def _cmd_ablation(sub) -> None:
     _add_rgbd_args(p, "when QUERIES is a frames folder")
 
     def run(a):
-        from .baselines.ablation import run_ablation
-        from .evaluation.metrics import load_reference
-        from .store import Store
 
         cfg = _config_from_args(a) if (a.set or a.preset != "default") else None
         queries = _load_queries(a, Store(a.db))
@@ -688,7 +663,6 @@ def _cmd_synth(sub) -> None:
     p.add_argument("--workers", type=int, default=2, help="threads writing cutouts (output does not depend on it)")
 
     def run(a):
-        from .datasets.synthetic import generate
 
         print(generate(a.preset, a.seed, a.out, overwrite=a.overwrite, workers=a.workers))
 
@@ -710,7 +684,6 @@ def _cmd_evaluate_retrieval(sub) -> None:
     _add_config_args(p)
 
     def run(a):
-        from .retrieval.evaluate import evaluate_retrieval_cli
 
         print(evaluate_retrieval_cli(a.dataset, _config_from_args(a), a.top, a.restrict_floor, a.json))
 
