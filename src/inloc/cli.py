@@ -149,10 +149,21 @@ def _config_from_args(args: argparse.Namespace):
     return cfg.replace_text(over) if over else cfg
 
 
+RGBD_CALIBRATION = ("color_intrinsics", "depth_intrinsics", "depth_to_color", "registered", "camera")
+
+
+def _rgbd_kwargs(a) -> dict:
+    """A command's RGB-D frames arguments (``_add_rgbd_args``) as ``make_spec`` / ``load_queries`` keywords."""
+    return {
+        "frames": a.frames,
+        **{k: getattr(a, k) for k in RGBD_CALIBRATION},
+        "skip_bad": bool(getattr(a, "skip_bad", False)),
+    }
+
+
 def _rgbd_calibration(a) -> dict:
-    """The RGB-D calibration arguments of a command (``_add_rgbd_args``), as ``make_spec`` keywords."""
-    keys = ("color_intrinsics", "depth_intrinsics", "depth_to_color", "registered", "camera")
-    return {k: getattr(a, k) for k in keys if getattr(a, k, None) not in (None, False)}
+    """Only the calibration the command was given (``make_spec`` keywords; for reference poses)."""
+    return {k: getattr(a, k) for k in RGBD_CALIBRATION if getattr(a, k, None) not in (None, False)}
 
 
 def _add_rgbd_args(p: argparse.ArgumentParser, what: str) -> None:
@@ -215,16 +226,7 @@ def _dask_client(a: argparse.Namespace):
 
 def _spec_from_args(root: str, args: argparse.Namespace):
 
-    return make_spec(
-        root,
-        frames=args.frames,
-        color_intrinsics=args.color_intrinsics,
-        depth_intrinsics=args.depth_intrinsics,
-        depth_to_color=args.depth_to_color,
-        registered=args.registered,
-        skip_bad=bool(getattr(args, "skip_bad", False)),
-        camera=args.camera,
-    )
+    return make_spec(root, **_rgbd_kwargs(args))
 
 
 def _cmd_build(sub) -> None:
@@ -284,14 +286,8 @@ def _load_queries(a, store):
     qs = load_queries(
         a.queries,
         intrinsics,
-        frames=a.frames,
-        color_intrinsics=a.color_intrinsics,
-        depth_intrinsics=a.depth_intrinsics,
-        depth_to_color=a.depth_to_color,
-        registered=a.registered,
-        skip_bad=bool(getattr(a, "skip_bad", False)),
+        **_rgbd_kwargs(a),
         query_camera=_config_from_args(a).query_camera,
-        camera=a.camera,
         recursive=bool(getattr(a, "recursive", False)),
     )
     for name, why in qs.skipped:
